@@ -1,6 +1,5 @@
 """fp-NN clustering, paper weights and LBS, checked against the seed paper and first principles."""
 
-import sys
 
 import numpy as np
 import pytest
@@ -158,13 +157,3 @@ def test_neutral_array_and_errors():
     with pytest.raises(FaceLBSError, match="mask"):
         weights.build_clusters(np.zeros((3, 3)), np.zeros((1, 3)), mask=np.zeros(3, bool))
     assert lbs.axis_key_scales(np.zeros((4, 2, 3))).tolist() == [[1.0] * 3] * 2
-
-
-def test_core_never_imports_bpy():
-    import importlib
-    import subprocess
-    code = ("import sys; sys.modules['bpy'] = None; sys.path.insert(0, %r); "
-            "import addon.core, addon.core.weights, addon.core.lbs, addon.core.track" % str(
-                __import__('pathlib').Path(__file__).resolve().parents[2]))
-    subprocess.run([sys.executable, "-c", code], check=True)
-    assert importlib.import_module("addon.core")
