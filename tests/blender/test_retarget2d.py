@@ -24,7 +24,7 @@ from mathutils.bvhtree import BVHTree  # noqa: E402
 
 from addon.blender import clip as clipmod  # noqa: E402
 from addon.blender import anim, pipeline, retarget2d  # noqa: E402
-from addon.core import project2d, sample  # noqa: E402
+from addon.core import meshgeom, project2d, sample  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 from addon.core.track import Track  # noqa: E402
 from blhelpers import activate, evaluated_coords, write_wide_csv  # noqa: E402
@@ -185,7 +185,6 @@ def test_bvh_ray_caster_hits_like_meshgeom(scene):
             assert t1[k] == i and math.isclose(d1[k], dd, rel_tol=1e-12)
             np.testing.assert_allclose(p1[k], tuple(loc), atol=1e-6)
     # The first hit, as meshgeom (the pure-Python default) finds it.
-    meshgeom = pytest.importorskip("addon.core.meshgeom")
     mp, mh, _mt, md = meshgeom.ray_cast(o, d, verts, tris)
     both = hit & mh
     assert (hit != mh).sum() <= 2                       # grazing rays may differ at an edge
@@ -212,7 +211,6 @@ def test_lift_track_takes_a_ray_caster(scene):
     assert calls == [len(NAMES) * (F + 1)]               # the neutral rays and every sample, in one call
     size = float(np.ptp(pos, axis=(0, 1)).max())
     assert rel(got.positions, pos, size) < 1e-5
-    pytest.importorskip("addon.core.meshgeom")
     ref, _ = project2d.lift_track(tr, neutral, 0, depth="SURFACE", mesh=(verts, tris))
     assert rel(got.positions, ref.positions, size) < 1e-6
 

@@ -393,8 +393,6 @@ def traced():
 
 @pytest.mark.parametrize("fmt", FORMATS)
 def test_fuzz(fmt, tmp_path, traced):
-    if fmt == "c3d":
-        pytest.importorskip("addon.core.readers.c3d", reason="the C3D reader has not landed yet")
     seeds = synthetic_seeds(fmt, tmp_path)
     for blob, _ in seeds:  # every seed is a good file of its format
         p = tmp_path / "seed.bin"

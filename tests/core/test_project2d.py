@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from addon.core import FaceLBSError
+from addon.core import meshgeom
 from addon.core import project2d as P
 from addon.core.track import Track
 
@@ -114,7 +115,7 @@ def rotate_to_y_up(p):
 @pytest.fixture
 def ray_cast():
     # SURFACE depth casts rays with meshgeom.ray_cast (its own tests live in test_meshgeom.py).
-    return pytest.importorskip("addon.core.meshgeom").ray_cast
+    return meshgeom.ray_cast
 
 
 # ---------------------------------------------------------------- front plane
