@@ -174,7 +174,8 @@ class FACELBS_OT_import_track(_FaceOperator, bpy.types.Operator):
     strip_prefixes: BoolProperty(name="Strip Prefixes", default=True,
                                  description="'Subject:Marker' becomes 'Marker' (as long as names stay unique)")
     include_unlabeled: BoolProperty(name="Include Unlabeled", default=False,
-                                    description="OptiTrack Motive CSV: also import the 'Unlabeled' markers")
+                                    description="OptiTrack Motive CSV and TRC: also import the unlabelled markers "
+                                                "(Motive's 'Unlabeled', TRC's columns past the named markers)")
     units: EnumProperty(name="Units", items=UNITS_ITEMS, default="FILE",
                         description="Units of the coordinates (a label; the values are not scaled)")
     take_name: StringProperty(name="Take Name", default="",

@@ -764,7 +764,8 @@ def import_track(ob, path, *, align="AUTO", neutral_frame=0, scene=None, context
     frame; 'TIME' keeps every sample, sample k on frame start + k * scene fps / capture rate;
     'SET_SCENE' sets the scene's fps to the capture rate and keys one sample per frame.
     frame_offset: scene frames added to the scene's start frame. units: 'FILE' or an override
-    (a label: coordinates are not scaled). include_unlabeled: Motive CSV's 'Unlabeled' markers.
+    (a label: coordinates are not scaled). include_unlabeled: Motive CSV's 'Unlabeled' markers,
+    TRC's unlabelled columns (Unlabeled1..N).
     neutral_frame indexes the PROCESSED samples from 0. reader_options go to load_track.
     take_name names the take (and its baked action FaceLBS.<take>); '' = the file stem.
     The retargeting options (stabilize ... local_scale) are import_track_data's.
@@ -781,10 +782,10 @@ def import_track(ob, path, *, align="AUTO", neutral_frame=0, scene=None, context
     fps = scene_fps(scene)
     notes = []
     reader = _sniff_reader(path)
-    if reader is not None and reader.name == "motive":
+    if reader is not None and readers.takes_option(reader, "include_unlabeled"):
         reader_options["include_unlabeled"] = bool(include_unlabeled)
     elif include_unlabeled:
-        notes.append("'Include Unlabeled' applies to OptiTrack Motive CSV exports only: ignored")
+        notes.append("'Include Unlabeled' applies to OptiTrack Motive CSV and TRC files only: ignored")
     try:
         tr = core_track.load_track(path, default_rate=fps, units=_UNITS[units], **reader_options)
     except OSError as err:

@@ -675,3 +675,16 @@ def test_real_motive_csv_end_to_end(scene, shared_data):
     assert run_import(path, include_unlabeled=True, rate_mode="SET_SCENE") == {"FINISHED"}
     assert len(s.markers) == 12 and s.n_frames == 250 and scene.render.fps == 120
     assert any(len(m.gaps) for m in s.markers)                # unlabeled markers come and go
+
+
+def test_real_trc_with_unlabelled_columns(scene, shared_data):
+    """BTK's Gait.trc: NumMarkers 66, 33 named markers, extra unlabelled columns on 218 rows."""
+    ob = make_face(scene)
+    path = shared_data / "trc" / "btk_Gait.trc"
+    assert run_import(path, align="NONE", rate_mode="SET_SCENE") == {"FINISHED"}
+    s = ob.facelbs
+    assert (len(s.markers), s.source_frames, s.source_rate, s.units) == (33, 487, 100.0, "mm")
+    assert run_import(path, align="NONE", rate_mode="SET_SCENE", include_unlabeled=True) == {"FINISHED"}
+    names = [m.name for m in s.markers]
+    assert len(names) > 33 and names[33] == "Unlabeled1"
+    assert all(len(m.gaps) or m.gap_fraction == 1.0 for m in s.markers[33:])   # they come and go

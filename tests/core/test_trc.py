@@ -71,6 +71,72 @@ def test_truncated_file_fails_cleanly(shared_data):
     assert info.value.line == 2
 
 
+def _gait(shared_data):
+    path = shared_data / "trc" / "btk_Gait.trc"
+    if not path.is_file():
+        pytest.skip(f"BTKData's Gait.trc is not present at {path}")
+    return path
+
+
+def _raw_cells(path):
+    """The frame rows as lists of cells, split here without the reader (CRLF, tab separated)."""
+    lines = path.read_bytes().decode("ascii").split("\r\n")
+    return lines, [ln.split("\t") for ln in lines[6:] if ln.strip()]
+
+
+def _cell(row, c):
+    return float(row[c]) if c < len(row) and row[c].strip() else math.nan
+
+
+def test_gait_with_unlabelled_columns(shared_data):
+    # NumMarkers 66 but 33 names; 218 rows have cells past the named markers (up to column 317).
+    path = _gait(shared_data)
+    t = load_track(path)
+    assert (t.n_markers, t.n_frames, t.dims) == (33, 487, 3)
+    assert t.rate == 100.0 and t.rate_from_file and t.first_frame == 1 and t.units == "mm"
+    assert t.names[:4] == ["R.Shoulder", "R.Offset", "R.Elbow", "R.Wrist"] and t.names[-2:] == ["IJ", "PX"]
+    assert len(t.warnings) == 1, t.warnings
+    w = t.warnings[0]
+    assert "NumMarkers 66" in w and "names 33 markers" in w and "218 rows carry unlabelled columns" in w, w
+    assert "up to 216 columns, 72 markers" in w and "include_unlabeled=True" in w, w
+
+    lines, body = _raw_cells(path)
+    assert [nm for nm in lines[3].split("\t")[2:] if nm] == t.names
+    assert [int(r[0]) for r in body] == list(range(1, 488))
+    assert sum(any(c.strip() for c in r[101:]) for r in body) == 218
+    # Cells read off the text: frame 160 R.Shoulder and PX (file line 166).
+    np.testing.assert_allclose(t.positions[159, 0], (1860.02161, 130.71878, 1334.42603), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(t.positions[159, 32], (1771.98303, -13.40671, 1083.27441), rtol=0, atol=1e-9)
+    assert np.isnan(t.positions[0]).all()                       # frame 1: every named marker blank
+    # Every named cell against the independent split (blank cells NaN, as BTK's occlusion).
+    raw = np.array([[_cell(r, c) for c in range(2, 101)] for r in body]).reshape(487, 33, 3)
+    raw[np.isnan(raw).any(axis=-1)] = np.nan
+    np.testing.assert_allclose(t.positions, raw, rtol=1e-15, atol=0, equal_nan=True)
+
+
+def test_gait_include_unlabeled(shared_data):
+    path = _gait(shared_data)
+    t = load_track(path)
+    u = load_track(path, include_unlabeled=True)
+    assert (u.n_markers, u.n_frames) == (33 + 72, 487)
+    assert u.names[:33] == t.names and u.names[33:] == [f"Unlabeled{k}" for k in range(1, 73)]
+    assert len(u.warnings) == 1 and "218 rows" in u.warnings[0] and "Unlabeled1..Unlabeled72" in u.warnings[0]
+    np.testing.assert_array_equal(u.positions[:, :33], t.positions)   # the named part is the same read
+
+    _, body = _raw_cells(path)
+    # Frame 1 (line 7): its only cells are columns 201-206, markers 67 and 68 = Unlabeled34 and 35.
+    np.testing.assert_allclose(u.positions[0, 66], (4012.05127, 112.96879, 1347.57288), rtol=0, atol=1e-9)
+    np.testing.assert_allclose(u.positions[0, 67], (3072.72217, -147.32408, 758.08044), rtol=0, atol=1e-9)
+    assert np.isnan(np.delete(u.positions[0], [66, 67], axis=0)).all()
+    np.testing.assert_allclose(u.positions[439, 33], (-2160.40894, 130.37848, 1401.62415), rtol=0, atol=1e-9)
+    # Rows that stop before a column give NaN there, like blank cells.
+    raw = np.array([[_cell(r, c) for c in range(101, 317)] for r in body]).reshape(487, 72, 3)
+    raw[np.isnan(raw).any(axis=-1)] = np.nan
+    np.testing.assert_allclose(u.positions[:, 33:], raw, rtol=1e-15, atol=0, equal_nan=True)
+    assert np.isnan(u.positions[:, 33:]).mean() > 0.9            # they come and go
+    assert int(np.isnan(u.positions[:, 33:, 0]).all(axis=0).sum()) == 13   # slots no row fills
+
+
 # ---------------------------------------------------------------- synthetic files
 
 def test_basic_layout(tmp_path):
@@ -224,6 +290,63 @@ def test_malformed(tmp_path, text, where, what):
     assert what in msg, msg
 
 
+def _wide_text(n_markers, rows):
+    """Two named markers (Jaw, Lip) and rows of any width: the Gait.trc layout in small."""
+    return trc_text(frames=[(k + 1, k / 100, cells) for k, cells in enumerate(rows)], n_markers=n_markers)
+
+
+def test_unlabelled_columns_when_num_markers_says_more(tmp_path):
+    named = (1, 2, 3, 4, 5, 6)
+    rows = [named, named + (None, None, None, 7, 8, 9), named + (10, 11, 12), (None,) * 6 + (13, 14, 15)]
+    p = write(tmp_path, _wide_text(3, rows))     # NumMarkers 3 < the extras' 4: no bound, as in Gait.trc
+    t = load_track(p)
+    assert t.names == ["Jaw", "Lip"] and t.positions.shape == (4, 2, 3)
+    np.testing.assert_array_equal(t.positions[2], [[1, 2, 3], [4, 5, 6]])
+    assert np.isnan(t.positions[3]).all()
+    assert t.warnings == [("the header says NumMarkers 3 (line 3) but names 2 markers; 3 rows carry unlabelled "
+                           "columns past the 2 named markers (up to 6 columns, 2 markers): only the 2 named "
+                           "markers are read (include_unlabeled=True adds the others)")]
+    u = load_track(p, include_unlabeled=True)
+    assert u.names == ["Jaw", "Lip", "Unlabeled1", "Unlabeled2"]
+    nan = [np.nan] * 3
+    np.testing.assert_array_equal(u.positions[:, 2:], [[nan, nan], [nan, [7, 8, 9]], [[10, 11, 12], nan],
+                                                       [[13, 14, 15], nan]])
+    assert len(u.warnings) == 1 and "read as markers Unlabeled1..Unlabeled2" in u.warnings[0]
+
+    # A marker already called Unlabeled1 keeps its name; the extra one steps aside.
+    text = _wide_text(3, rows).replace("Lip", "Unlabeled1")
+    assert load_track(write(tmp_path, text), include_unlabeled=True).names == \
+        ["Jaw", "Unlabeled1", "Unlabeled1 #2", "Unlabeled2"]
+    # A partial group is a gap with the usual warning; a bad extra cell is named when read.
+    u = load_track(write(tmp_path, _wide_text(3, [named + (1, 2)])), include_unlabeled=True)
+    assert np.isnan(u.positions[0, 2]).all() and any("1 samples had some" in w for w in u.warnings)
+    text = _wide_text(3, [named + (1, "x", 3)])
+    assert load_track(write(tmp_path, text)).n_markers == 2      # left out, so not parsed (as BTK)
+    msg = fails(tmp_path, text, include_unlabeled=True)
+    assert "line 7, column 10 (Unlabeled1 Y): 'x' is not a number" in msg, msg
+
+
+@pytest.mark.parametrize("n_markers, says", [(2, "NumMarkers 2"), (1, "NumMarkers 1"), (None, "no NumMarkers")])
+def test_row_wider_than_the_header_allows(tmp_path, n_markers, says):
+    named = (1, 2, 3, 4, 5, 6)
+    text = _wide_text(n_markers or 2, [named, named + (None, 7.5)])
+    if n_markers is None:
+        text = text.replace("\tNumMarkers", "").replace("\t2\tmm", "\tmm")
+    for flag in (False, True):
+        msg = fails(tmp_path, text, include_unlabeled=flag)
+        assert msg == (f"take.trc, line 8, column 10: '7.5' is past the last marker's columns: the header names "
+                       f"2 markers ({says}, line 3), 8 columns with Frame# and Time"), msg
+
+
+def test_include_unlabeled_refuses_a_runaway_row(tmp_path):
+    # One damaged row must not widen every row to a table far larger than the file.
+    rows = [(1, 2, 3)] * 2000 + [(1, 2, 3) + (None,) * 600_000 + (9, 9, 9)]
+    text = trc_text(names=("A",), frames=[(k + 1, k / 100, c) for k, c in enumerate(rows)], n_markers=2)
+    assert load_track(write(tmp_path, text)).n_markers == 1
+    msg = fails(tmp_path, text, include_unlabeled=True)
+    assert "line 2007: line 2007 is 600008 columns wide" in msg and "without include_unlabeled" in msg, msg
+
+
 def test_nul_byte_message_names_trc(tmp_path):
     # The NUL is past the sniffed head, so the TRC reader sees it and names what it expected.
     rows = [(i, i / 100, (i, 1, 2)) for i in range(1, 4000)]
@@ -235,6 +358,9 @@ def test_nul_byte_message_names_trc(tmp_path):
 def test_direct_parse_and_options(tmp_path):
     t = trc.parse_text(trc_text(), "x.trc")
     assert t.names == ["Jaw", "Lip"] and t.source == "x.trc"
+    assert load_track(write(tmp_path, trc_text()), include_unlabeled=True).names == ["Jaw", "Lip"]  # none there
+    with pytest.raises(readers.OptionError, match="include_unlabeled must be True or False"):
+        load_track(write(tmp_path, trc_text()), include_unlabeled="yes")
     with pytest.raises(TypeError):
-        load_track(write(tmp_path, trc_text()), include_unlabeled=True)  # a Motive option, not a TRC one
+        load_track(write(tmp_path, trc_text()), delimiter=",")  # a CSV option, not a TRC one
     assert math.isclose(load_track(write(tmp_path, trc_text()), up_axis="Z").rate, 100.0)

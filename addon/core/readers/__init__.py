@@ -11,13 +11,15 @@ Add a new reader to ``_BUILTIN`` below (or call register() at run time).
 from __future__ import annotations
 
 import csv
+import inspect
 import os
 import struct
 
 from ..errors import FaceLBSError, TrackFormatError
 from ._common import SNIFF_BYTES, UNITS, OptionError, Reader, check_options, describe_head, head_text, read_bytes
 
-__all__ = ["Reader", "OptionError", "register", "readers", "find_reader", "read_track", "SNIFF_BYTES", "UNITS"]
+__all__ = ["Reader", "OptionError", "register", "readers", "find_reader", "takes_option", "read_track",
+           "SNIFF_BYTES", "UNITS"]
 
 _REGISTRY: list = []
 
@@ -38,6 +40,11 @@ def find_reader(head: bytes, path="") -> Reader | None:
         if r.sniff(head, os.fspath(path)):
             return r
     return None
+
+
+def takes_option(reader: Reader, name: str) -> bool:
+    """Whether the reader's load() declares the keyword option ``name`` (e.g. include_unlabeled)."""
+    return name in inspect.signature(reader.load).parameters
 
 
 # Failures a reader's own checks missed on malformed bytes; reported as a bad file

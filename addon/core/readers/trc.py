@@ -12,6 +12,16 @@ names on line 2, so their order does not matter. Blank cells and short rows are
 gaps. The rate is DataRate (else the Time column, else the caller's default);
 the first frame is the first Frame#. NumFrames / NumMarkers are only claims:
 checked against the data (a warning when they differ), never used to size arrays.
+
+Unlabelled columns: Motion Analysis exports can carry cells past the named
+markers' columns (BTKData's Gait.trc: NumMarkers 66, 33 names, rows up to 105
+markers wide). They are allowed only when NumMarkers is larger than the number
+of named markers (the header's sign that such columns exist; NumMarkers is no
+bound on them, since that export's rows run past it); otherwise a non-blank cell
+past the last named marker is an error. By default they are left out, as BTK
+does, with one warning; include_unlabeled=True reads them as markers named
+Unlabeled1, Unlabeled2, ... in column order after the named markers (one per
+X/Y/Z group, up to the widest row), gaps where a row lacks them.
 """
 
 from __future__ import annotations
@@ -23,7 +33,7 @@ import numpy as np
 
 from ..errors import TrackFormatError
 from ..track import Track
-from ._common import Reader, decode_text, first_line, header_or_time_rate, head_text, is_number, read_bytes
+from ._common import OptionError, Reader, decode_text, first_line, header_or_time_rate, head_text, is_number, read_bytes
 from ._textrows import (fill_blanks, fit_line, numeric_lines, place_frames, shown, split_lines, unit_code,
                         whole_gaps)
 
@@ -31,6 +41,8 @@ _KEYS = ("DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
          "OrigDataRate", "OrigDataStartFrame", "OrigNumFrames")
 _COORD = re.compile(r"^([XYZ])(\d*)$", re.I)
 _AXES = "XYZ"
+# Cells always allowed for include_unlabeled's dense table, however small the file.
+_DENSE_FREE = 1_000_000
 
 
 def _cells(line: str) -> list:
@@ -179,7 +191,9 @@ class _Header:
                 raise TrackFormatError(f"marker {nm!r} appears twice (markers {seen[nm] + 1} and {k + 1})",
                                        path=self.path, line=i + 1)
             seen[nm] = k
+        self.markers_note = None   # index of the NumMarkers warning, reworded when unlabelled columns turn up
         if self.claim_markers is not None and self.claim_markers != self.n:
+            self.markers_note = len(self.warnings)
             self.warnings.append(f"the header says NumMarkers {self.claim_markers} (line {self.values_line}) "
                                  f"but names {self.n} markers; the {self.n} named ones are read")
 
@@ -199,16 +213,37 @@ class _Header:
         self.n = len(labels) // self.dims
 
 
-def parse_text(text: str, path="", *, default_rate=None, warnings=None) -> Track:
+def _check_flag(include_unlabeled):
+    if not isinstance(include_unlabeled, bool):
+        raise OptionError(f"include_unlabeled must be True or False, got {include_unlabeled!r}")
+
+
+def _unlabeled_names(taken, count) -> list:
+    """Unlabeled1..count, kept clear of the named markers."""
+    out = []
+    for k in range(1, count + 1):
+        name, j = f"Unlabeled{k}", 2
+        while name in taken:
+            name, j = f"Unlabeled{k} #{j}", j + 1
+        out.append(name)
+    return out
+
+
+def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False, warnings=None) -> Track:
     """A Track from TRC text (``path`` only names the file in messages)."""
+    _check_flag(include_unlabeled)
     warnings = list(warnings or [])
     lines = split_lines(text)
     hd = _Header(lines, path, warnings)
     n, dims = hd.n, hd.dims
     width = 2 + n * dims
+    # NumMarkers above the named markers announces unlabelled columns past them.
+    extras_ok = hd.claim_markers is not None and hd.claim_markers > n
 
     rows, line_no = [], []
     short = 0
+    wide = 0        # rows with non-blank cells past the named markers
+    widest = width  # cells up to the last non-blank one, over all rows
     for i in range(hd.data_start, len(lines)):
         line = lines[i]
         if not line.strip():
@@ -217,15 +252,47 @@ def parse_text(text: str, path="", *, default_rate=None, warnings=None) -> Track
             line = "\t".join(line.split())
         fitted, padded, bad = fit_line(line, "\t", width)
         if fitted is None:
-            cell = line.split("\t")[bad - 1]
-            raise TrackFormatError(f"{shown(cell)} is past the last marker's columns: the header has {n} "
-                                   f"markers, {width} columns with Frame# and Time", path=path, line=i + 1,
-                                   column=bad)
+            if not extras_ok:
+                cell = line.split("\t")[bad - 1]
+                says = "no NumMarkers" if hd.claim_markers is None else f"NumMarkers {hd.claim_markers}"
+                raise TrackFormatError(f"{shown(cell)} is past the last marker's columns: the header names {n} "
+                                       f"markers ({says}, line {hd.values_line}), {width} columns with Frame# "
+                                       "and Time", path=path, line=i + 1, column=bad)
+            full = line.rstrip("\t ")
+            wide += 1
+            if full.count("\t") + 1 > widest:
+                widest, widest_line = full.count("\t") + 1, i + 1
+            fitted = full if include_unlabeled else "\t".join(line.split("\t", width)[:width])
         short += padded
-        rows.append(fill_blanks(fitted, "\t"))
+        rows.append(fitted)
         line_no.append(i + 1)
     if not rows:
         raise TrackFormatError("no frames after the header", path=path, line=hd.data_start)
+
+    names = list(hd.names)
+    n_extra = -(-(widest - width) // dims)   # whole X/Y/Z groups up to the widest row
+    if wide:
+        some = f"{wide} rows carry unlabelled columns past the {n} named markers (up to {widest - width} " \
+               f"columns, {n_extra} markers)"
+        if include_unlabeled:
+            names += _unlabeled_names(set(names), n_extra)
+            tail = f"read as markers {names[n]}..{names[-1]}, gaps where a row lacks them"
+        else:
+            tail = f"only the {n} named markers are read (include_unlabeled=True adds the others)"
+        # One warning for both facts: the NumMarkers claim and the columns behind it.
+        warnings[hd.markers_note] = f"the header says NumMarkers {hd.claim_markers} (line {hd.values_line}) " \
+                                    f"but names {n} markers; {some}: {tail}"
+    if include_unlabeled and wide:
+        width += n_extra * dims
+        if len(rows) * width > 2 * len(text) + _DENSE_FREE:
+            # Every row gets the widest row's columns: one damaged row must not make that huge.
+            raise TrackFormatError(f"line {widest_line} is {widest} columns wide: its unlabelled columns for all "
+                                   f"{len(rows)} rows would be {len(rows) * width} cells from "
+                                   f"{len(text)} characters of text; read it without include_unlabeled",
+                                   path=path, line=widest_line)
+        rows = [r + "\t" * (width - 1 - r.count("\t")) for r in rows]
+    rows = [fill_blanks(r, "\t") for r in rows]
+    m = len(names)
     if short:
         warnings.append(f"{short} rows end early; their missing markers are gaps")
     if hd.claim_frames is not None and hd.claim_frames != len(rows):
@@ -240,28 +307,30 @@ def parse_text(text: str, path="", *, default_rate=None, warnings=None) -> Track
         if c < 2:
             return f"{c + 1} ({'Frame#' if c == 0 else 'Time'})"
         k, a = divmod(c - 2, dims)
-        return f"{c + 1} ({hd.names[k]} {_AXES[a]})"
+        return f"{c + 1} ({names[k]} {_AXES[a]})"
 
     line_no = np.asarray(line_no, dtype=np.int64)
     vals = numeric_lines(rows, range(width), line_no, "\t", path=path, label=label)
     del rows
     first, n_frames, index = place_frames(vals[:, 0], line_no, path=path, column=label(0), warnings=warnings)
 
-    samples = whole_gaps(vals[:, 2:].reshape(len(vals), n, dims), warnings)
-    positions = np.full((n_frames, n, dims), np.nan)
+    samples = whole_gaps(vals[:, 2:].reshape(len(vals), m, dims), warnings)
+    positions = np.full((n_frames, m, dims), np.nan)
     positions[index] = samples
 
     rate, from_file = header_or_time_rate(hd.rate, index, vals[:, 1], line_no, path=path, column=label(1),
                                           default_rate=default_rate, what="DataRate", warnings=warnings)
-    return Track(names=list(hd.names), positions=positions, rate=float(rate), first_frame=first,
+    return Track(names=names, positions=positions, rate=float(rate), first_frame=first,
                  units=hd.units, up_axis=None, source=str(path), rate_from_file=from_file,
                  warnings=warnings, format="trc")
 
 
-def load(path, *, default_rate=None) -> Track:
+def load(path, *, default_rate=None, include_unlabeled=False) -> Track:
     """Read a TRC file (see the module docstring). Problems raise TrackFormatError."""
+    _check_flag(include_unlabeled)
     text, warnings = decode_text(read_bytes(path), path, expected="TRC text")
-    return parse_text(text, path, default_rate=default_rate, warnings=warnings)
+    return parse_text(text, path, default_rate=default_rate, include_unlabeled=include_unlabeled,
+                      warnings=warnings)
 
 
 def sniff(head: bytes, path: str = "") -> bool:
