@@ -2,6 +2,7 @@
 storage the standard allows, unusual layouts, and malformed files (pure Python, no bpy)."""
 
 import struct
+import warnings
 
 import numpy as np
 import pytest
@@ -141,6 +142,32 @@ def test_mocap36_malformed_description(shared_data):
     np.testing.assert_array_equal(t.positions[0, 0], words[0, 0, :3])
 
 
+def test_dance_labels_past_the_counted_parameter_blocks(shared_data):
+    pyc3d = pytest.importorskip("c3d", reason="py-c3d is not installed (pip install c3d==0.6.0, "
+                                              "requirements-dev.txt)")
+    path = shared_data / "c3d" / "btk_Dance.c3d"
+    t = load_track(path)
+    assert (t.n_markers, t.n_frames, t.first_frame, t.units, t.up_axis) == (40, 499, 1, "mm", "Z")
+    assert t.rate == pytest.approx(65.05334, abs=1e-5)
+    # Header block count 3, items up to block 7, data at block 8: the labels are read, not invented.
+    assert t.warnings[0] == ("the C3D parameter section's header counts 3 blocks but its items run on to "
+                             "block 7 (the data starts at block 8); all of them were read")
+    assert not any("no label" in w for w in t.warnings), t.warnings
+    assert t.names[:3] == ["Channel101", "Channel102", "Channel103"] and t.names[-1] == "Channel164"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # py-c3d notes DATA_START 0 and absent descriptions
+        with open(path, "rb") as f:
+            reader = pyc3d.Reader(f)
+            frames = np.asarray([points.copy() for _, points, _ in reader.read_frames()])
+    assert t.names == [s.strip() for s in reader.point_labels]
+    assert frames.shape == (499, 40, 5) and t.rate == pytest.approx(float(reader.point_rate), rel=1e-7)
+    gap = frames[..., 3] < 0
+    np.testing.assert_array_equal(np.isnan(t.positions).any(axis=2), gap)
+    # Both decode the same float32 words; allow one float32 ulp at the largest coordinate.
+    tol = float(np.abs(frames[..., :3]).max()) * 2.0 ** -23
+    np.testing.assert_allclose(t.positions[~gap], frames[..., :3][~gap].astype(np.float64), rtol=0, atol=tol)
+
+
 def test_kistler_analog_only_is_refused(shared_data):
     msg = fails(shared_data / "c3d" / "ezc3dtf_Kistler.c3d")
     assert "no marker data" in msg and "16 analog channels only" in msg
@@ -241,6 +268,39 @@ def test_analog_channels_are_skipped(tmp_path, storage, samples):
     t = load_track(p)
     assert t.warnings == []
     assert_same_points(t, track, tol)
+
+
+@pytest.mark.parametrize("processor", PROCESSORS)
+@pytest.mark.parametrize("channels, samples", ((0, 2), (5, 1), (5, 4)))
+def test_analog_header_matches_analog_rate(tmp_path, processor, channels, samples):
+    """The spec: ANALOG:RATE = POINT:RATE x header word 10, and word 3 = ANALOG:USED x word 10."""
+    track = make_track(markers=3, frames=10, rate=24.0)
+    p = written(tmp_path, track, processor=processor, analog_channels=channels, analog_samples_per_frame=samples)
+    data = p.read_bytes()
+    fmt = c3d._Format({"intel": 84, "dec": 85, "sgi": 86}[processor])
+    hdr = c3d._Header(data[:512], fmt)
+    params = c3d._parse_params(data[512:1024], fmt, [])
+    per_frame = samples if channels else 1  # no channels: 1 per frame, never a 0 to divide by
+    assert hdr.analog_samples == per_frame and hdr.analog_per_frame == channels * per_frame
+    assert params.number("ANALOG:USED") == channels
+    assert params.number("ANALOG:RATE") == params.number("POINT:RATE") * per_frame == 24.0 * per_frame
+    assert load_track(p).warnings == []
+
+
+def test_parameters_past_the_counted_blocks(tmp_path):
+    """A block count smaller than the parameters: read up to the header's data start."""
+    track = make_track(markers=100, frames=5, names=[f"Marker_{i:03d}" for i in range(100)])
+    buf = bytearray(written(tmp_path, track).read_bytes())
+    nblocks, data_block = buf[512 + 2], struct.unpack_from("<H", buf, 16)[0]
+    assert nblocks == 3 and data_block == 5
+    buf[512 + 2] = 1
+    p = tmp_path / "undercounted.c3d"
+    p.write_bytes(buf)
+    t = load_track(p)
+    assert t.names == track.names
+    assert t.warnings == [("the C3D parameter section's header counts 1 block but its items run on to block 4 "
+                           "(the data starts at block 5); all of them were read")]
+    assert_same_points(t, track)
 
 
 def test_first_frame(tmp_path):

@@ -11,9 +11,11 @@ the prefix apart, and duplicates are made unique with a suffix (and a warning).
 
 The parameter section is parsed defensively: items are walked by their next-item
 offsets, which are bounds-checked; descriptions are never trusted (they are not
-needed); an item that does not fit is dropped with a warning. The data section is
-read with one np.fromfile into a (frames, stride) array and the points are sliced
-out of it; the frame count is capped by what the file size can hold.
+needed); an item that does not fit is dropped with a warning. The section runs up
+to the header's data start when its own block count is smaller (some writers
+undercount it). The data section is read with one np.fromfile into a (frames,
+stride) array and the points are sliced out of it; the frame count is capped by
+what the file size can hold.
 """
 
 from __future__ import annotations
@@ -109,9 +111,10 @@ class _Format:
 class _Params:
     """The parameters of a C3D file: 'GROUP:NAME' -> (type, dims, data bytes)."""
 
-    def __init__(self, items: dict, fmt: _Format):
+    def __init__(self, items: dict, fmt: _Format, extent: int = 0):
         self.items = items
         self.fmt = fmt
+        self.extent = extent  # bytes of the section the walked items span
 
     def __contains__(self, key):
         return key in self.items
@@ -180,7 +183,7 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
     """Walk the group/parameter items of a parameter section (buf starts at its first byte)."""
     limit = len(buf)
     groups, raw = {}, []
-    pos = 4
+    pos = extent = 4
     problem = None
     while pos + 2 <= limit:
         name_len = struct.unpack_from("b", buf, pos)[0]
@@ -201,6 +204,7 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
             break
         if gid < 0:
             groups.setdefault(-gid, name)
+            extent = max(extent, off_at + 2)
         else:
             body = off_at + 2
             item = _parse_item(buf, body, end, fmt)
@@ -209,6 +213,7 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
                                 "section does not fit its space; ignored")
             else:
                 raw.append((gid, name, item))
+                extent = max(extent, body + 2 + len(item[1]) + len(item[2]))
         if nxt is None:
             break
         if nxt > limit:
@@ -222,7 +227,7 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
         group = groups.get(gid)
         if group is not None:
             items.setdefault(f"{group}:{name}", item)
-    return _Params(items, fmt)
+    return _Params(items, fmt, extent)
 
 
 def _parse_item(buf: bytes, body: int, end: int, fmt: _Format):
@@ -303,10 +308,17 @@ def _load(path, default_rate) -> Track:
     fmt = _Format(code)
     hdr = _Header(head, fmt)
     nblocks = first4[2] or 1
-    pbuf = _open_read(path, pstart, nblocks * BLOCK)
+    # The header's data start bounds the section too: some writers undercount its blocks.
+    span = max(nblocks, min(hdr.data_block - pblock, 255))
+    pbuf = _open_read(path, pstart, span * BLOCK)
     if len(pbuf) < nblocks * BLOCK:
         warnings.append(f"the C3D parameter section is cut short ({len(pbuf)} of {nblocks * BLOCK} bytes)")
     params = _parse_params(pbuf, fmt, warnings)
+    if params.extent > nblocks * BLOCK:
+        counted = f"{nblocks} block{'s' * (nblocks > 1)}"
+        warnings.append(f"the C3D parameter section's header counts {counted} but its items run on to block "
+                        f"{pblock + (params.extent - 1) // BLOCK} (the data starts at block {hdr.data_block}); "
+                        "all of them were read")
 
     # ---- points
     used = params.number("POINT:USED")
@@ -747,7 +759,9 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
         pw.string(1, "Y_SCREEN", "+" + track.up_axis)
     pw.group(2, "ANALOG")
     pw.ints(2, "USED", analog_channels, scalar=True)
-    pw.floats(2, "RATE", rate * (analog_samples_per_frame if analog_channels else 1), scalar=True)
+    # Spec: ANALOG:RATE = POINT:RATE x header word 10; no channels -> 1 per frame (as BTK), as 0 divides/decodes badly.
+    per_frame = analog_samples_per_frame if analog_channels else 1
+    pw.floats(2, "RATE", rate * per_frame, scalar=True)
     if analog_channels:
         pw.strings(2, "LABELS", [f"A{i + 1}" for i in range(analog_channels)], 4)
         pw.floats(2, "SCALE", np.ones(analog_channels))
@@ -778,7 +792,7 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
     struct.pack_into(e + "H", h, 6, min(first, 65535))
     struct.pack_into(e + "H", h, 8, min(first + n_frames - 1, 65535))
     struct.pack_into(e + "H", h, 16, data_block)
-    struct.pack_into(e + "H", h, 18, analog_samples_per_frame if analog_channels else 0)
+    struct.pack_into(e + "H", h, 18, per_frame)
     for at, value in ((12, -scale if is_float else scale), (20, rate)):
         v = np.array([value], dtype=np.float32)
         h[at:at + 4] = ieee_to_dec(v).tobytes() if proc == 85 else v.astype(fmt.f4).tobytes()
