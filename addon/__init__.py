@@ -7,9 +7,11 @@ Python (tests, the CLI's pure parts, pipelines without bpy).
 
 def register():
     from . import blender
+
     blender.register()
 
 
 def unregister():
     from . import blender
+
     blender.unregister()

@@ -36,16 +36,16 @@ import addon  # noqa: E402
 from addon.blender import pipeline, vgroups  # noqa: E402
 from addon.core import sample, weights  # noqa: E402
 
-NAIVE_BAKE_FRAMES = 1000        # keyframe_insert is timed on this many frames, then scaled
-NAIVE_BAKE_CO_MARKERS = 3       # per-vertex key co writes timed on this many markers' keys, then scaled
+NAIVE_BAKE_FRAMES = 1000  # keyframe_insert is timed on this many frames, then scaled
+NAIVE_BAKE_CO_MARKERS = 3  # per-vertex key co writes timed on this many markers' keys, then scaled
 
 
 @dataclass
 class Row:
     step: str
     seconds: float
-    target: float | None = None     # seconds; None: informational
-    naive: float | None = None      # seconds for the naive way (possibly extrapolated)
+    target: float | None = None  # seconds; None: informational
+    naive: float | None = None  # seconds for the naive way (possibly extrapolated)
     notes: list = field(default_factory=list)
 
 
@@ -82,6 +82,7 @@ def say(msg):
 
 
 # ---------------------------------------------------------------- scene set-up
+
 
 def face_grid(n_target: int):
     """A front-facing (XZ) quad grid of about n_target vertices with a face-like bulge toward -Y."""
@@ -131,10 +132,16 @@ def feature_positions(ob):
 
 # ---------------------------------------------------------------- benchmarks
 
+
 def bench_import(ctx):
     t = once(lambda: pipeline.import_track(ctx.ob, ctx.track_path, align="NONE"))
-    return [Row(f"import_track ({ctx.n_frames:,}-frame CSV)", t,
-                notes=["informational: parse + 33 animated empties; not a target"])]
+    return [
+        Row(
+            f"import_track ({ctx.n_frames:,}-frame CSV)",
+            t,
+            notes=["informational: parse + 33 animated empties; not a target"],
+        )
+    ]
 
 
 def _naive_clusters(ctx, falloff):
@@ -153,6 +160,7 @@ def _naive_clusters(ctx, falloff):
                 for i in members:
                     if w[i] > 0.0:
                         vg.add([i], w[i], "REPLACE")
+
     try:
         return once(run)
     finally:
@@ -197,6 +205,7 @@ def _naive_bake(ctx, plan, dF, scale, W, basis, frames):
                 data = kbs[i].data
                 for v, p in enumerate(co.tolist()):
                     data[v].co = p
+
         t_co = once(write_co) * len(plan) / max(1, len(co_subset))
 
         nf = min(NAIVE_BAKE_FRAMES, len(frames))
@@ -209,6 +218,7 @@ def _naive_bake(ctx, plan, dF, scale, W, basis, frames):
                 for f, v in zip(fr, vals):
                     kb.value = v
                     kb.keyframe_insert("value", frame=f)
+
         t_keys = once(insert_keys) * len(frames) / nf
     finally:
         remove_object(tmp)
@@ -218,7 +228,7 @@ def _naive_bake(ctx, plan, dF, scale, W, basis, frames):
 def bench_bake(ctx):
     ob = ctx.ob
     t = best_of(ctx.repeat, lambda: pipeline.bake(ob))
-    res = pipeline.bake(ob)   # untimed: the pieces the floor and the naive way need
+    res = pipeline.bake(ob)  # untimed: the pieces the floor and the naive way need
     keys = res.info["keys"]
     dF, scale, frames = res.info["dF"], res.info["scales"], res.info["frames"]
     names = pipeline.marker_names(ob)
@@ -243,18 +253,31 @@ def bench_bake(ctx):
             kv[0::2] = frames
             kv[1::2] = dF[:, j, a] / scale[j, a]
             fc.keyframe_points.foreach_set("co", kv)
+
     t_floor = best_of(ctx.repeat, floor)
 
     naive, n_co, nf = _naive_bake(ctx, plan, dF, scale, W, basis, frames)
     n_keys = len(keys)
     return [
-        Row(f"bake ({n_keys} keys x {len(frames):,} frames)", t, 1.0, naive,
-            [f"naive bake: per-vertex key.data[i].co timed on {NAIVE_BAKE_CO_MARKERS} markers' "
-             f"{n_co} keys and scaled to {n_keys}; keyframe_insert timed on {nf:,} frames "
-             f"and scaled linearly to {len(frames):,}"]),
-        Row("bake numpy floor (offsets + foreach_set)", t_floor,
-            notes=["floor: key offsets computed and copied into existing keys/curves; "
-                   "no group reading, no key or curve creation"]),
+        Row(
+            f"bake ({n_keys} keys x {len(frames):,} frames)",
+            t,
+            1.0,
+            naive,
+            [
+                f"naive bake: per-vertex key.data[i].co timed on {NAIVE_BAKE_CO_MARKERS} markers' "
+                f"{n_co} keys and scaled to {n_keys}; keyframe_insert timed on {nf:,} frames "
+                f"and scaled linearly to {len(frames):,}"
+            ],
+        ),
+        Row(
+            "bake numpy floor (offsets + foreach_set)",
+            t_floor,
+            notes=[
+                "floor: key offsets computed and copied into existing keys/curves; "
+                "no group reading, no key or curve creation"
+            ],
+        ),
     ]
 
 
@@ -262,35 +285,47 @@ def bench_c3d_load(ctx):
     """Issue 3: a 100-marker x 100,000-frame float C3D (160 MB) loads in <= 1 s."""
     from addon.core.readers import c3d
     from addon.core.track import Track, load_track
+
     rng = np.random.default_rng(1)
     n_f, n_m = 100_000, 100
     pos = np.cumsum(rng.normal(scale=0.5, size=(n_f, n_m, 3)), axis=0).astype(np.float32)
     pos[rng.random((n_f, n_m)) < 0.01] = np.nan
     path = ctx.tmp / "bench_100x100k.c3d"
-    c3d.write_c3d(path, Track(names=[f"M{i:03d}" for i in range(n_m)], positions=pos, rate=100.0,
-                              units="mm"), processor="intel", storage="float")
+    c3d.write_c3d(
+        path,
+        Track(names=[f"M{i:03d}" for i in range(n_m)], positions=pos, rate=100.0, units="mm"),
+        processor="intel",
+        storage="float",
+    )
     del pos
     gc.collect()
     t_bytes = best_of(ctx.repeat, lambda: path.read_bytes())
     t = best_of(ctx.repeat, lambda: load_track(path))
     size = path.stat().st_size / 1e6
     path.unlink()
-    return [Row(f"load C3D ({n_m} markers x {n_f:,} frames, {size:.0f} MB)", t, 1.0,
-                notes=[f"reading the C3D's bytes alone: {t_bytes:.3f} s"])]
+    return [
+        Row(
+            f"load C3D ({n_m} markers x {n_f:,} frames, {size:.0f} MB)",
+            t,
+            1.0,
+            notes=[f"reading the C3D's bytes alone: {t_bytes:.3f} s"],
+        )
+    ]
 
 
 def _bench_video(path, n_frames, width=1280, height=720, fps=30.0, seed=2):
     """A 720p MPEG-4 (mp4v) take: the 33 sample markers as white, green, blue and yellow dots
     (radius 5 px, anti-aliased) swaying and smiling on shaded, textured skin."""
     import cv2
+
     rng = np.random.default_rng(seed)
     tex = cv2.GaussianBlur(rng.normal(0.0, 1.0, (height, width)).astype(np.float32), (0, 0), 3.0) * 25.0
     yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
     shade = 0.75 + 0.25 * np.cos((xx - width / 2) / width * 2.5) * np.cos((yy - height / 2) / height * 2.0)
-    skin = np.array([120, 150, 200], np.float32)                                      # BGR
+    skin = np.array([120, 150, 200], np.float32)  # BGR
     back = np.clip(skin * shade[..., None] + tex[..., None], 0, 255).astype(np.uint8)
     lay = np.array([sample.LAYOUTS["HUMAN"][n] for n in sample.FACE_MARKERS_33])
-    base = np.c_[width / 2 + 260 * lay[:, 0], height / 2 + 300 - 600 * lay[:, 1]]    # image pixels, y down
+    base = np.c_[width / 2 + 260 * lay[:, 0], height / 2 + 300 - 600 * lay[:, 1]]  # image pixels, y down
     mouth = np.array([n.startswith(("Mouth", "Lip", "Chin", "Jaw")) for n in sample.FACE_MARKERS_33])
     colours = [(255, 255, 255), (60, 220, 60), (230, 120, 40), (40, 220, 230)]
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
@@ -308,7 +343,9 @@ def _bench_video(path, n_frames, width=1280, height=720, fps=30.0, seed=2):
 def bench_video(ctx):
     """Issue 5: face markers from video, decoding included, >= 200 frames/s for 33 dots in 720p."""
     import cv2
+
     from addon.core import video
+
     n = 300
     path = ctx.tmp / "bench_720p_33dots.mp4"
     _bench_video(path, n)
@@ -318,14 +355,23 @@ def bench_video(ctx):
         while cap.read()[0]:
             pass
         cap.release()
+
     t_decode = best_of(ctx.repeat, decode)
     tracks = []
     t = best_of(ctx.repeat, lambda: tracks.append(video.extract_track(path)))
     tr = tracks[-1]
     path.unlink()
-    return [Row(f"extract_track (1280x720 MP4, {n} frames, {tr.n_markers} dots)", t, n / 200.0,
-                notes=[f"video: {n / t:.0f} frames/s extracted (target >= 200), decoding alone "
-                       f"{n / t_decode:.0f} frames/s; {100 * tr.gap_fraction:.1f}% gaps"])]
+    return [
+        Row(
+            f"extract_track (1280x720 MP4, {n} frames, {tr.n_markers} dots)",
+            t,
+            n / 200.0,
+            notes=[
+                f"video: {n / t:.0f} frames/s extracted (target >= 200), decoding alone "
+                f"{n / t_decode:.0f} frames/s; {100 * tr.gap_fraction:.1f}% gaps"
+            ],
+        )
+    ]
 
 
 def mesh_edges(ob):
@@ -345,12 +391,20 @@ def bench_clusters_smooth(ctx):
     def run():
         nonlocal cw
         cw = weights.build_clusters(rest, pos, falloff="SMOOTH", method="GEODESIC", edges=mesh_edges(ctx.ob))
+
     t = best_of(ctx.repeat, run)
-    t_write = once(lambda: vgroups.write_groups(
-        ctx.ob, {f"bench.smooth.{m}": cw.group_values(j, 0) for j, m in enumerate(names)}))
+    t_write = once(
+        lambda: vgroups.write_groups(ctx.ob, {f"bench.smooth.{m}": cw.group_values(j, 0) for j, m in enumerate(names)})
+    )
     vgroups.remove_groups(ctx.ob, [f"bench.smooth.{m}" for m in names])
-    return [Row(f"SMOOTH weights GEODESIC ({len(names)} markers, core + edge read)", t, 5.0,
-                notes=[f"SMOOTH weights: writing the {len(names)} groups takes another {t_write:.3f} s"])]
+    return [
+        Row(
+            f"SMOOTH weights GEODESIC ({len(names)} markers, core + edge read)",
+            t,
+            5.0,
+            notes=[f"SMOOTH weights: writing the {len(names)} groups takes another {t_write:.3f} s"],
+        )
+    ]
 
 
 BENCHMARKS = [
@@ -366,19 +420,22 @@ BENCHMARKS = [
 
 # ---------------------------------------------------------------- report
 
+
 def fmt_table(rows):
     head = ["step", "time (s)", "target", "met?", "naive (s)", "ratio"]
     body = []
     for r in rows:
         met = "" if r.target is None else ("yes" if r.seconds <= r.target else "NO")
-        body.append([
-            r.step,
-            f"{r.seconds:.3f}",
-            "-" if r.target is None else f"<= {r.target:g}",
-            met or "-",
-            "-" if r.naive is None else f"{r.naive:.2f}",
-            "-" if r.naive is None else f"{r.naive / r.seconds:.2g}x",
-        ])
+        body.append(
+            [
+                r.step,
+                f"{r.seconds:.3f}",
+                "-" if r.target is None else f"<= {r.target:g}",
+                met or "-",
+                "-" if r.naive is None else f"{r.naive:.2f}",
+                "-" if r.naive is None else f"{r.naive / r.seconds:.2g}x",
+            ]
+        )
     widths = [max(len(h), *(len(b[i]) for b in body)) for i, h in enumerate(head)]
     line = lambda cells: "| " + " | ".join(c.ljust(w) for c, w in zip(cells, widths)) + " |"  # noqa: E731
     out = [line(head), "|" + "|".join("-" * (w + 2) for w in widths) + "|"]
@@ -406,19 +463,25 @@ def main(argv=None) -> int:
         neutral = sample.place_markers(verts, front_axis="-Y", up_axis="Z")
         take = sample.sample_performance(neutral, rate=24.0, seconds=args.frames / 24.0, seed=0)
         track_path = Path(sample.write_csv(take, tmp / "bench_take.csv"))
-        say(f"Blender {bpy.app.version_string}: {len(verts):,} vertices, {take.n_markers} markers, "
-            f"{take.n_frames:,} frames ({track_path.stat().st_size / 1e6:.0f} MB CSV)")
+        say(
+            f"Blender {bpy.app.version_string}: {len(verts):,} vertices, {take.n_markers} markers, "
+            f"{take.n_frames:,} frames ({track_path.stat().st_size / 1e6:.0f} MB CSV)"
+        )
         ctx = Context(ob=ob, track_path=track_path, n_frames=take.n_frames, repeat=args.repeat, tmp=tmp)
         for bench in BENCHMARKS:
             t0 = time.perf_counter()
             new = bench(ctx)
             rows += new
-            say(f"{bench.__name__}: {', '.join(f'{r.seconds:.3f} s' for r in new)} "
-                f"({time.perf_counter() - t0:.0f} s with naive runs)")
+            say(
+                f"{bench.__name__}: {', '.join(f'{r.seconds:.3f} s' for r in new)} "
+                f"({time.perf_counter() - t0:.0f} s with naive runs)"
+            )
 
     print()
-    print(f"FaceLBS benchmark, Blender {bpy.app.version_string}, {len(verts):,} vertices, "
-          f"{take.n_markers} markers, {take.n_frames:,} frames; fast paths: best of {args.repeat}")
+    print(
+        f"FaceLBS benchmark, Blender {bpy.app.version_string}, {len(verts):,} vertices, "
+        f"{take.n_markers} markers, {take.n_frames:,} frames; fast paths: best of {args.repeat}"
+    )
     print(fmt_table(rows))
     notes = [n for r in rows for n in r.notes]
     for n in notes:

@@ -66,7 +66,8 @@ def find_blender_ext() -> tuple[Path, Path | None]:
     if spec is None or not spec.submodule_search_locations:
         raise BuildError(
             f"bpy is not installed for {sys.executable}; run this script with the venv Python "
-            "(e.g. .venv/bin/python scripts/build_extension.py)")
+            "(e.g. .venv/bin/python scripts/build_extension.py)"
+        )
     bpy_dir = Path(list(spec.submodule_search_locations)[0])
     # bpy/<major.minor>/scripts/...: the version directory is found, not assumed.
     found = sorted(bpy_dir.glob("*/scripts/addons_core/bl_pkg/cli/blender_ext.py"))
@@ -90,8 +91,11 @@ def _cached_wheel(cache: Path, requirement: str) -> Path | None:
     dist, version = _dist_prefix(requirement)
     hits = [p for p in cache.glob("*.whl") if p.name.lower().startswith(f"{dist}-{version}-".lower())]
     if len(hits) > 1:
-        raise BuildError(f"several cached wheels for {requirement} in {cache}: "
-                         + ", ".join(p.name for p in hits) + " (delete the wrong ones)")
+        raise BuildError(
+            f"several cached wheels for {requirement} in {cache}: "
+            + ", ".join(p.name for p in hits)
+            + " (delete the wrong ones)"
+        )
     return hits[0] if hits else None
 
 
@@ -105,8 +109,18 @@ def obtain_wheel(requirement: str, platform: str, cache_root: Path) -> Path:
     # Download into a scratch dir first so an interrupted download never
     # leaves a partial file that a later build would take for a cache hit.
     with tempfile.TemporaryDirectory(dir=cache, prefix=".download-") as tmp:
-        cmd = [sys.executable, "-m", "pip", "download", "--only-binary=:all:", "--no-deps",
-               "--python-version", PYTHON_VERSION, "--dest", tmp]
+        cmd = [
+            sys.executable,
+            "-m",
+            "pip",
+            "download",
+            "--only-binary=:all:",
+            "--no-deps",
+            "--python-version",
+            PYTHON_VERSION,
+            "--dest",
+            tmp,
+        ]
         for tag in PIP_PLATFORMS[platform]:
             cmd += ["--platform", tag]
         cmd.append(requirement)
@@ -137,7 +151,7 @@ def rewrite_manifest(text: str, platforms_line: str, wheels_block: str) -> str:
     """Replace (or add) the top-level platforms/wheels arrays; everything else stays as written."""
     for key, new in (("platforms", platforms_line), ("wheels", wheels_block)):
         if _KEY_RE[key].search(text):
-            text = _KEY_RE[key].sub(lambda _m: new, text, count=1)
+            text = _KEY_RE[key].sub(lambda _m, new=new: new, text, count=1)
         else:
             # Top-level keys must precede the first [table].
             m = re.search(r"^\[", text, re.M)
@@ -147,8 +161,9 @@ def rewrite_manifest(text: str, platforms_line: str, wheels_block: str) -> str:
 
 
 def run_cli(cli: Path, args: list[str], what: str, stage: Path | None = None) -> str:
-    proc = subprocess.run([sys.executable, str(cli), *args],
-                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.run(
+        [sys.executable, str(cli), *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
     if proc.returncode != 0:
         out = proc.stdout.strip()
         if stage is not None:
@@ -184,8 +199,10 @@ def build(platforms: list[str], output_dir: Path, cache_root: Path, update_manif
             src_manifest.write_text(staged_text, encoding="utf-8")
             log(f"updated platforms/wheels in {src_manifest}")
         else:
-            log(f"note: {MANIFEST} in the repo lists other platforms/wheels than this build; "
-                "run with --update-manifest to refresh it")
+            log(
+                f"note: {MANIFEST} in the repo lists other platforms/wheels than this build; "
+                "run with --update-manifest to refresh it"
+            )
 
     output_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="facelbs-stage-") as tmp:
@@ -203,8 +220,9 @@ def build(platforms: list[str], output_dir: Path, cache_root: Path, update_manif
         if zip_path.exists():
             zip_path.unlink()  # a stale zip must not survive a failed build
         run_cli(cli, ["validate", str(stage), *tag_args], "validate (staged source)", stage)
-        out = run_cli(cli, ["build", "--source-dir", str(stage), "--output-dir", str(output_dir), *tag_args],
-                      "build", stage)
+        out = run_cli(
+            cli, ["build", "--source-dir", str(stage), "--output-dir", str(output_dir), *tag_args], "build", stage
+        )
         if not zip_path.is_file():
             raise BuildError(f"Blender's build reported success but {zip_path} is missing:\n{out.strip()}")
     run_cli(cli, ["validate", str(zip_path), *tag_args], "validate (built zip)")
@@ -213,13 +231,25 @@ def build(platforms: list[str], output_dir: Path, cache_root: Path, update_manif
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--platform", action="append", choices=sorted(PIP_PLATFORMS), dest="platforms",
-                    help="Blender platform to bundle wheels for (repeatable; default linux-x64)")
+    ap.add_argument(
+        "--platform",
+        action="append",
+        choices=sorted(PIP_PLATFORMS),
+        dest="platforms",
+        help="Blender platform to bundle wheels for (repeatable; default linux-x64)",
+    )
     ap.add_argument("--output-dir", type=Path, default=ROOT / "dist", help="where the zip goes (default dist/)")
-    ap.add_argument("--wheel-cache", type=Path, default=ROOT / "wheels",
-                    help="downloaded wheels, reused when present (default wheels/, gitignored)")
-    ap.add_argument("--update-manifest", action="store_true",
-                    help="also write the generated platforms/wheels into the repo's blender_manifest.toml")
+    ap.add_argument(
+        "--wheel-cache",
+        type=Path,
+        default=ROOT / "wheels",
+        help="downloaded wheels, reused when present (default wheels/, gitignored)",
+    )
+    ap.add_argument(
+        "--update-manifest",
+        action="store_true",
+        help="also write the generated platforms/wheels into the repo's blender_manifest.toml",
+    )
     args = ap.parse_args(argv)
     platforms = list(dict.fromkeys(args.platforms or ["linux-x64"]))
     try:

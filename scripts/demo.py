@@ -35,17 +35,17 @@ for p in (ROOT, ROOT / "scripts"):
         sys.path.insert(0, str(p))
 
 import bpy  # noqa: E402
+import facelbs as cli  # noqa: E402  (scripts/facelbs.py: the pipeline run, camera and render helpers)
 import numpy as np  # noqa: E402
 
-import facelbs as cli  # noqa: E402  (scripts/facelbs.py: the pipeline run, camera and render helpers)
 from addon.core import mapping, sample  # noqa: E402
 
 FPS = 24
 SECONDS = 8.0
-SUBSURF_LEVELS = 2          # Suzanne's 507 vertices -> 7,958
+SUBSURF_LEVELS = 2  # Suzanne's 507 vertices -> 7,958
 FACE_NAME = "Suzanne"
 TAKE_NAME = "demo_take"
-PRESET = "optitrack_face_33"    # the marker layout of FACE_MARKERS_33
+PRESET = "optitrack_face_33"  # the marker layout of FACE_MARKERS_33
 # The head turns +-12 degrees (left during the smile, right during the jaw opening) and nods 4.
 HEAD_TURN, HEAD_NOD = 12.0, 4.0
 # A short dropout the import fills (fill_gaps, up to 10 frames): the left upper cheek, 7 frames.
@@ -102,8 +102,10 @@ def write_take(take, out: Path) -> Path:
 def add_lights(scene, ob):
     """A key and a fill area light aimed at the face (for Eevee/Cycles; Workbench has its own)."""
     target = ob.matrix_world.translation
-    for name, energy, size, loc in (("Key Light", 400.0, 3.0, (2.5, -4.0, 3.0)),
-                                    ("Fill Light", 120.0, 4.0, (-3.0, -3.5, 0.5))):
+    for name, energy, size, loc in (
+        ("Key Light", 400.0, 3.0, (2.5, -4.0, 3.0)),
+        ("Fill Light", 120.0, 4.0, (-3.0, -3.5, 0.5)),
+    ):
         data = bpy.data.lights.new(name, "AREA")
         data.energy = energy
         data.size = size
@@ -127,7 +129,7 @@ def render_contact_sheet(scene, cells, path):
     rows = math.ceil(len(cells) / CONTACT_COLUMNS)
     sheet = np.ones((rows * h, CONTACT_COLUMNS * w, 4), dtype=np.float32)
     with tempfile.TemporaryDirectory() as tmp:
-        for i, (label, frame) in enumerate(cells):
+        for i, (_label, frame) in enumerate(cells):
             scene.frame_set(frame)
             r.filepath = os.path.join(tmp, f"cell{i}.png")
             bpy.ops.render.render(write_still=True)
@@ -138,7 +140,7 @@ def render_contact_sheet(scene, cells, path):
             # Image rows run bottom-up; the sheet's first row is its top.
             row, col = divmod(i, CONTACT_COLUMNS)
             y0 = (rows - 1 - row) * h
-            sheet[y0:y0 + h, col * w:(col + 1) * w] = px.reshape(h, w, 4)
+            sheet[y0 : y0 + h, col * w : (col + 1) * w] = px.reshape(h, w, 4)
     out = bpy.data.images.new("FaceLBS contact sheet", CONTACT_COLUMNS * w, rows * h, alpha=True)
     out.pixels.foreach_set(sheet.ravel())
     out.filepath_raw = os.fspath(path)
@@ -159,8 +161,11 @@ def main(argv=None) -> int:
     ap.add_argument("--video-frames", metavar="A-B", help="render only these frames into the movie")
     ap.add_argument("--no-contact", action="store_true", help="skip the contact-sheet render")
     ap.add_argument("--method", default="EUCLIDEAN", help="clustering method (default EUCLIDEAN, the paper's)")
-    ap.add_argument("--falloff", default=FALLOFF,
-                    help=f"weight falloff (default {FALLOFF}; PAPER_AXIS is the paper's, with its seams)")
+    ap.add_argument(
+        "--falloff",
+        default=FALLOFF,
+        help=f"weight falloff (default {FALLOFF}; PAPER_AXIS is the paper's, with its seams)",
+    )
     args = ap.parse_args(argv)
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -190,41 +195,65 @@ def _run(api, args, out, blend_path, video_path, contact_path, video_frames) -> 
 
     # Head stabilization turns the head motion into an object transform; a pipeline without it
     # would bake the turn into the shape keys and tear the face, so that take holds the head still.
-    opts, _missing = cli.accepted_kwargs(api.pipeline.import_track,
-                                         {"stabilize": True, "head_motion": "EMPTY", "orientation": "AUTO",
-                                          "stable_markers": ""})
+    opts, _missing = cli.accepted_kwargs(
+        api.pipeline.import_track,
+        {"stabilize": True, "head_motion": "EMPTY", "orientation": "AUTO", "stable_markers": ""},
+    )
     stabilized = "stabilize" in opts and "head_motion" in opts
     # AUTO alignment fits the take onto the face (units, axes, position); without the fitting
     # options it means NONE and the file must be in Suzanne's own coordinates (metres).
     fitted = "orientation" in opts
     neutral = sample.place_markers(verts, front_axis="-Y", up_axis="Z", layout="SUZANNE")
-    take = sample.sample_performance(neutral, rate=FPS, seconds=SECONDS, seed=0, jitter=0.0005, gap=GAP,
-                                     head_motion=stabilized, head_turn=HEAD_TURN, head_nod=HEAD_NOD)
+    take = sample.sample_performance(
+        neutral,
+        rate=FPS,
+        seconds=SECONDS,
+        seed=0,
+        jitter=0.0005,
+        gap=GAP,
+        head_motion=stabilized,
+        head_turn=HEAD_TURN,
+        head_nod=HEAD_NOD,
+    )
     if fitted:
         take_path = write_take(take, out)
     else:
         take_path = out / "demo_take.csv"
         sample.write_csv(dataclasses.replace(take, units="m"), take_path)
-    say(f"sample performance: {take.summary()}, head motion {'on' if stabilized else 'off'}, "
-        f"gap {GAP[0]} frames {GAP[1]}-{GAP[1] + GAP[2] - 1} -> {take_path}")
+    say(
+        f"sample performance: {take.summary()}, head motion {'on' if stabilized else 'off'}, "
+        f"gap {GAP[0]} frames {GAP[1]}-{GAP[1] + GAP[2] - 1} -> {take_path}"
+    )
 
     # The markers this layout's preset calls stable (forehead, nose bridge): they move only with
     # the skull. The automatic choice would also take the lower eyelids, which the smile lifts.
     stable = ", ".join(mapping.stable_markers(take.names, mapping.load_preset(PRESET)))
     bpy.context.view_layer.objects.active = ob
     ob.select_set(True)
-    cli.run_pipeline(api, ob, str(take_path), align="AUTO" if fitted else "NONE", take_name=TAKE_NAME,
-                     stabilize=True if stabilized else None, head_motion="EMPTY" if stabilized else None,
-                     stable_markers=stable if "stable_markers" in opts else None,
-                     method=args.method.upper(), falloff=args.falloff.upper(), scene=scene, log=lambda step, msg: say(f"{step}: {msg}"))
+    cli.run_pipeline(
+        api,
+        ob,
+        str(take_path),
+        align="AUTO" if fitted else "NONE",
+        take_name=TAKE_NAME,
+        stabilize=True if stabilized else None,
+        head_motion="EMPTY" if stabilized else None,
+        stable_markers=stable if "stable_markers" in opts else None,
+        method=args.method.upper(),
+        falloff=args.falloff.upper(),
+        scene=scene,
+        log=lambda step, msg: say(f"{step}: {msg}"),
+    )
     s = ob.facelbs
     # The fit must have put the markers on Suzanne's face: feature points where they were placed.
     fps = api.pipeline.feature_points(ob)
     got = np.array([tuple(fps[m].location) for m in sample.FACE_MARKERS_33])
     miss = float(np.linalg.norm(got - neutral, axis=1).max()) / sample.face_size(neutral)
     if miss > 0.02:
-        raise SystemExit(f"demo: the take did not land on Suzanne's face (feature points up to "
-                         f"{100 * miss:.1f}% of the face size from the markers)")
+        raise SystemExit(
+            f"demo: the take did not land on Suzanne's face (feature points up to "
+            f"{100 * miss:.1f}% of the face size from the markers)"
+        )
     say(f"feature points within {100 * miss:.3f}% of the face size of where the markers were placed")
 
     scene.frame_start = int(math.floor(s.bake_frame_start))
@@ -253,14 +282,15 @@ def _run(api, args, out, blend_path, video_path, contact_path, video_frames) -> 
             scene.frame_start, scene.frame_end = video_frames
         t = time.perf_counter()
         cli.render_animation(scene, str(video_path), log=lambda step, msg: say(f"{step}: {msg}"))
-        say(f"movie {video_path}: {scene.frame_end - scene.frame_start + 1} frames in "
-            f"{time.perf_counter() - t:.1f} s")
+        say(f"movie {video_path}: {scene.frame_end - scene.frame_start + 1} frames in {time.perf_counter() - t:.1f} s")
         scene.frame_start, scene.frame_end = saved
 
     cells = []
     if not args.no_contact:
-        cells = poses + [("smile->surprise", (poses[1][1] + poses[2][1]) // 2),
-                         ("back to neutral", first + int(0.78 * (take.n_frames - 1)))]
+        cells = poses + [
+            ("smile->surprise", (poses[1][1] + poses[2][1]) // 2),
+            ("back to neutral", first + int(0.78 * (take.n_frames - 1))),
+        ]
         scene.display.render_aa = "8"
         render_contact_sheet(scene, cells, contact_path)
         say(f"contact sheet {contact_path}")
@@ -268,13 +298,14 @@ def _run(api, args, out, blend_path, video_path, contact_path, video_frames) -> 
     print()
     print("FaceLBS demo done:")
     print(f"  take ({take_path.suffix[1:].upper()})       {take_path}   ({_size(take_path)})")
-    print(f"  scene            {blend_path}   ({_size(blend_path)}; frames {scene.frame_start}-"
-          f"{scene.frame_end}, plays and renders without the add-on)")
+    print(
+        f"  scene            {blend_path}   ({_size(blend_path)}; frames {scene.frame_start}-"
+        f"{scene.frame_end}, plays and renders without the add-on)"
+    )
     if not args.no_video:
         print(f"  movie            {video_path}   ({_size(video_path)})")
     if not args.no_contact:
-        print(f"  contact sheet    {contact_path}   ({_size(contact_path)}: "
-              f"{', '.join(n for n, _f in cells)})")
+        print(f"  contact sheet    {contact_path}   ({_size(contact_path)}: {', '.join(n for n, _f in cells)})")
     return 0
 
 

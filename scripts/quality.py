@@ -50,7 +50,7 @@ def load_obj(path):
     if _load is not None:
         return _load(path)
     verts, tris = [], []
-    with open(path, "r", encoding="utf-8", errors="replace") as fh:
+    with open(path, encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, 1):
             if line.startswith("v "):
                 try:
@@ -124,6 +124,7 @@ def farthest_point_sampling(verts, candidates, n, *, tris=None, seed=None, metri
         def dist(i):
             return csgraph.dijkstra(graph, directed=False, indices=i)[candidates]
     elif metric == "euclidean":
+
         def dist(i):
             return np.linalg.norm(verts[candidates] - verts[i], axis=1)
     else:
@@ -165,8 +166,9 @@ def evaluate(neutral, target, tris, markers, region=None, pairs=None):
     neutral = np.asarray(neutral, dtype=np.float64)
     target = np.asarray(target, dtype=np.float64)
     if neutral.shape != target.shape:
-        raise FaceLBSError(f"the target has {len(target)} vertices, the neutral mesh {len(neutral)}: "
-                           "they must share one topology")
+        raise FaceLBSError(
+            f"the target has {len(target)} vertices, the neutral mesh {len(neutral)}: they must share one topology"
+        )
     n = len(neutral)
     region = np.arange(n) if region is None else np.asarray(region, dtype=np.int64)
     markers = np.asarray(markers, dtype=np.int64)
@@ -180,8 +182,15 @@ def evaluate(neutral, target, tris, markers, region=None, pairs=None):
         cw = weights.build_clusters(neutral, neutral[markers], falloff=falloff, method=method, tris=tris)
         dt = time.perf_counter() - t0
         off = lbs.offsets(cw.dense(), dF) if cw.full is None else cw.full @ dF
-        rows.append({"method": method, "falloff": falloff, "rms": relative_rms(off, true, region),
-                     "seam": seam_metric(off, true, edges), "seconds": dt})
+        rows.append(
+            {
+                "method": method,
+                "falloff": falloff,
+                "rms": relative_rms(off, true, region),
+                "seam": seam_metric(off, true, edges),
+                "seconds": dt,
+            }
+        )
     return rows
 
 
@@ -226,14 +235,15 @@ def main(argv=None) -> int:
                 cands = front_candidates(neutral, tris, cands, args.front, args.front_cos)
                 sign, axis = _axis(args.front)
                 seed = int(cands[np.argmax(sign * neutral[cands, axis])]) if len(cands) else None
-            markers = farthest_point_sampling(neutral, cands, args.fps, tris=tris, seed=seed,
-                                              metric=args.fps_metric)
+            markers = farthest_point_sampling(neutral, cands, args.fps, tris=tris, seed=seed, metric=args.fps_metric)
         rows = evaluate(neutral, target, tris, markers, region)
     except FaceLBSError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(f"{Path(args.neutral).name} -> {Path(args.target).name}: {n:,} vertices, {len(region):,} measured, "
-          f"{len(markers)} markers")
+    print(
+        f"{Path(args.neutral).name} -> {Path(args.target).name}: {n:,} vertices, {len(region):,} measured, "
+        f"{len(markers)} markers"
+    )
     print(f"markers: {','.join(str(int(i)) for i in markers)}")
     print(format_rows(rows))
     return 0

@@ -41,7 +41,7 @@ def pick_frames(ob, n_cells):
     pos = pipeline.sample_markers(ob)
     motion = np.nanmax(np.linalg.norm(pos - pos[ob.facelbs.neutral_frame], axis=2), axis=1)
     picks = [ob.facelbs.neutral_frame]
-    gap = len(pos) / (n_cells + 1)          # different moments of the take, not one pose twice
+    gap = len(pos) / (n_cells + 1)  # different moments of the take, not one pose twice
     for k in np.argsort(-np.nan_to_num(motion), kind="stable"):
         if len(picks) == n_cells:
             break
@@ -63,7 +63,7 @@ def setup_view(scene, ob, size):
     cam.data.ortho_scale = extent
     cam.data.clip_end = 10 * extent
     cam.location = (centre[0], lo[1] - 3 * extent, centre[2])
-    cam.rotation_euler = (math.pi / 2, 0.0, 0.0)           # looking along +Y at the face
+    cam.rotation_euler = (math.pi / 2, 0.0, 0.0)  # looking along +Y at the face
     scene.camera = cam
     label = bpy.data.objects.new("Label", bpy.data.curves.new("Label", "FONT"))
     scene.collection.objects.link(label)
@@ -75,17 +75,17 @@ def setup_view(scene, ob, size):
     r.resolution_x = r.resolution_y = size
     r.resolution_percentage = 100
     r.image_settings.file_format = "PNG"
-    r.image_settings.color_mode = "BW"         # one colour anyway: a third of the PNG
+    r.image_settings.color_mode = "BW"  # one colour anyway: a third of the PNG
     r.image_settings.color_depth = "8"
     r.image_settings.compression = 100
-    r.dither_intensity = 0.0                # no noise: smaller PNG
+    r.dither_intensity = 0.0  # no noise: smaller PNG
     shading = scene.display.shading
     shading.light = "STUDIO"
     shading.color_type = "OBJECT"
     shading.show_cavity = True
     ob.color = (0.8, 0.62, 0.52, 1.0)
     label.color = (0.02, 0.02, 0.02, 1.0)
-    scene.view_settings.view_transform = "Standard"      # the colours as given: a light background
+    scene.view_settings.view_transform = "Standard"  # the colours as given: a light background
     if scene.world is None:
         scene.world = bpy.data.worlds.new("World")
     scene.world.color = (0.9, 0.9, 0.9)
@@ -108,13 +108,13 @@ def render_row(scene, ob, samples, label, size, tag):
             px = np.empty(size * size * 4, dtype=np.float32)
             img.pixels.foreach_get(px)
             bpy.data.images.remove(img)
-            sheet[:, i * size:(i + 1) * size] = px.reshape(size, size, 4)
+            sheet[:, i * size : (i + 1) * size] = px.reshape(size, size, 4)
             print(f"  {tag} cell {i + 1}/{len(samples)}: scene frame {f}", flush=True)
     return sheet
 
 
 def save_sheet(scene, rows, path):
-    sheet = np.concatenate(rows[::-1], axis=0)               # image rows run bottom-up: first row on top
+    sheet = np.concatenate(rows[::-1], axis=0)  # image rows run bottom-up: first row on top
     out = bpy.data.images.new("contact", sheet.shape[1], sheet.shape[0])
     out.pixels.foreach_set(sheet.ravel())
     # Through the scene's settings: 8-bit grey at full compression keeps the sheet small for the README.
@@ -128,8 +128,11 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", type=int, default=4, help="frames per row (the neutral one first)")
     ap.add_argument("--size", type=int, default=320, help="pixels per cell (square)")
     ap.add_argument("--head-motion", action="store_true", help="key the removed head motion too")
-    ap.add_argument("--falloff", default="PAPER_AXIS,SMOOTH",
-                    help="cluster weights, one row each (PAPER_AXIS: the paper's hard clusters; SMOOTH; LINEAR)")
+    ap.add_argument(
+        "--falloff",
+        default="PAPER_AXIS,SMOOTH",
+        help="cluster weights, one row each (PAPER_AXIS: the paper's hard clusters; SMOOTH; LINEAR)",
+    )
     args = ap.parse_args(argv)
     if not TAKE.is_file() or not MESH.is_file():
         print(f"render_contact: needs {TAKE} and {MESH}", file=sys.stderr)
@@ -145,15 +148,20 @@ def main(argv=None) -> int:
         ob = bpy.context.selected_objects[0]
         bpy.context.view_layer.objects.active = ob
         ob.data.shade_smooth()
-        res = pipeline.import_track(ob, TAKE, align="AUTO", units="CM", up_axis="Y",
-                                    head_motion="EMPTY" if args.head_motion else "NONE")
+        res = pipeline.import_track(
+            ob, TAKE, align="AUTO", units="CM", up_axis="Y", head_motion="EMPTY" if args.head_motion else "NONE"
+        )
         print(res.message)
         for w in res.warnings:
             print("warning:", w)
         samples, motion = pick_frames(ob, args.cells)
         size = ob.facelbs.align_face_size
-        print("cells: " + ", ".join(f"sample {k} (largest marker motion {100 * motion[k] / size:.1f}% of the face)"
-                                    for k in samples))
+        print(
+            "cells: "
+            + ", ".join(
+                f"sample {k} (largest marker motion {100 * motion[k] / size:.1f}% of the face)" for k in samples
+            )
+        )
         label = setup_view(scene, ob, args.size)
         rows = []
         for falloff in [f.strip() for f in args.falloff.split(",") if f.strip()]:
@@ -163,7 +171,7 @@ def main(argv=None) -> int:
         save_sheet(scene, rows, out)
         print(f"contact sheet {out} ({out.stat().st_size // 1024} KB)")
     finally:
-        addon.unregister()          # bpy 4.5 hangs at exit with classes still registered
+        addon.unregister()  # bpy 4.5 hangs at exit with classes still registered
     return 0
 
 

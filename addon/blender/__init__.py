@@ -10,8 +10,15 @@ from . import clip, mapping_ui, operators, panel, props, video_ops
 # Registered in this order, unregistered in reverse: property groups before
 # the pointer that uses them, operators before the file handler and the panel
 # that name them.
-CLASSES = (props.CLASSES + operators.CLASSES + clip.CLASSES + video_ops.CLASSES + operators.FILE_HANDLERS + panel.CLASSES
-           + mapping_ui.CLASSES)   # its sub-panel after the main panel
+CLASSES = (
+    props.CLASSES
+    + operators.CLASSES
+    + clip.CLASSES
+    + video_ops.CLASSES
+    + operators.FILE_HANDLERS
+    + panel.CLASSES
+    + mapping_ui.CLASSES
+)  # its sub-panel after the main panel
 
 
 def register():
@@ -20,7 +27,7 @@ def register():
     bpy.types.Object.facelbs = bpy.props.PointerProperty(type=props.FACELBS_PG_settings)
     mapping_ui.register_properties()
     menu = bpy.types.TOPBAR_MT_file_import
-    menu.remove(operators.menu_func_import)     # never listed twice
+    menu.remove(operators.menu_func_import)  # never listed twice
     menu.append(operators.menu_func_import)
 
 

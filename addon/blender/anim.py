@@ -28,8 +28,7 @@ def ensure_action(id_block, default_name: str):
         adt.action = action
     if adt.action_slot is None:
         # (bpy_extras' action_get_first_suitable_slot is 5.0 only.)
-        slot = next((s for s in action.slots if s.target_id_type in (id_block.id_type, "UNSPECIFIED")),
-                    None)
+        slot = next((s for s in action.slots if s.target_id_type in (id_block.id_type, "UNSPECIFIED")), None)
         if slot is None:
             slot = action.slots.new(id_type=id_block.id_type, name=id_block.name)
         adt.action_slot = slot
@@ -54,8 +53,17 @@ def find_fcurve(id_block, data_path: str, index: int = 0):
     return bag.fcurves.find(data_path, index=index) if bag is not None else None
 
 
-def write_fcurve(id_block, data_path: str, index: int, frames, values, *, group=None,
-                 default_action_name="FaceLBS", interpolation="LINEAR"):
+def write_fcurve(
+    id_block,
+    data_path: str,
+    index: int,
+    frames,
+    values,
+    *,
+    group=None,
+    default_action_name="FaceLBS",
+    interpolation="LINEAR",
+):
     """Replace the keys of one curve with (frames, values), in bulk."""
     action, _slot = ensure_action(id_block, default_action_name)
     fc = action.fcurve_ensure_for_datablock(id_block, data_path, index=index)

@@ -45,6 +45,7 @@ _MAX_NAME_BYTES = 63
 
 # ---------------------------------------------------------------- helpers
 
+
 def _where(clip, obj=None) -> str:
     s = f"movie clip {clip.name!r}"
     return s if obj is None else f"{s}, tracking object {obj.name!r}"
@@ -66,10 +67,11 @@ def _tracking_object(clip, name, *, create=False):
         return obj
     if create:
         obj = clip.tracking.objects.new(name)
-        if obj.name != name:   # Blender renamed it (too long): the caller could not find it again
+        if obj.name != name:  # Blender renamed it (too long): the caller could not find it again
             clip.tracking.objects.remove(obj)
-            raise FaceLBSError(f"{_where(clip)}: {name!r} cannot be a tracking object name "
-                               f"(longer than {_MAX_NAME_BYTES} bytes)")
+            raise FaceLBSError(
+                f"{_where(clip)}: {name!r} cannot be a tracking object name (longer than {_MAX_NAME_BYTES} bytes)"
+            )
         return obj
     have = ", ".join(repr(o.name) for o in clip.tracking.objects)
     raise FaceLBSError(f"{_where(clip)} has no tracking object {name!r} (it has {have})")
@@ -78,8 +80,7 @@ def _tracking_object(clip, name, *, create=False):
 def _clip_size(clip):
     w, h = (int(v) for v in clip.size)
     if w <= 0 or h <= 0:
-        raise FaceLBSError(f"{_where(clip)}: the footage has no frame size (is the file "
-                           f"{clip.filepath!r} missing?)")
+        raise FaceLBSError(f"{_where(clip)}: the footage has no frame size (is the file {clip.filepath!r} missing?)")
     return w, h
 
 
@@ -96,6 +97,7 @@ def _read_markers(t):
 
 
 # ---------------------------------------------------------------- clip -> Track
+
 
 def track_from_clip(clip, tracking_object=None, *, selected_only=False, scene=None) -> Track:
     """The 2D tracks of a movie clip as a Track in pixels, y up (see the module notes).
@@ -129,22 +131,28 @@ def track_from_clip(clip, tracking_object=None, *, selected_only=False, scene=No
 
     scene = scene if scene is not None else bpy.context.scene
     scene_rate = pipeline.scene_fps(scene)
-    warnings = [f"{_where(clip, obj)}: positions are pixels of the {w}x{h} frame, "
-                f"y up from the bottom edge (Blender's convention)"]
+    warnings = [
+        f"{_where(clip, obj)}: positions are pixels of the {w}x{h} frame, "
+        f"y up from the bottom edge (Blender's convention)"
+    ]
     clip_rate = float(clip.fps)
     if clip_rate > 0:
         rate, from_file = clip_rate, True
         if abs(clip_rate - scene_rate) > 1e-6 * scene_rate:
-            warnings.append(f"{_where(clip)} runs at {clip_rate:g} fps, the scene at {scene_rate:g} fps: "
-                            f"the take keeps the clip's real-time rate, so its keys drift from the clip's "
-                            f"frames; set the scene to {clip_rate:g} fps to line them up")
+            warnings.append(
+                f"{_where(clip)} runs at {clip_rate:g} fps, the scene at {scene_rate:g} fps: "
+                f"the take keeps the clip's real-time rate, so its keys drift from the clip's "
+                f"frames; set the scene to {clip_rate:g} fps to line them up"
+            )
     else:
         rate, from_file = scene_rate, False
         warnings.append(f"{_where(clip)} has no frame rate (image sequence): the scene's {scene_rate:g} fps used")
     aspect = float(clip.tracking.camera.pixel_aspect)
     if abs(aspect - 1.0) > 1e-6:
-        warnings.append(f"{_where(clip)} has a pixel aspect of {aspect:g}: x and y are raw pixels, "
-                        f"so the image is {aspect:g} times wider than they say")
+        warnings.append(
+            f"{_where(clip)} has a pixel aspect of {aspect:g}: x and y are raw pixels, "
+            f"so the image is {aspect:g} times wider than they say"
+        )
 
     return Track(
         names=[t.name for t in tracks],
@@ -162,6 +170,7 @@ def track_from_clip(clip, tracking_object=None, *, selected_only=False, scene=No
 
 # ---------------------------------------------------------------- Track -> clip
 
+
 def _check_names(clip, names):
     seen = set()
     for m in names:
@@ -170,8 +179,10 @@ def _check_names(clip, names):
         if m in seen:
             raise FaceLBSError(f"{_where(clip)}: the marker name appears twice in the track", marker=m)
         if len(m.encode()) > _MAX_NAME_BYTES:
-            raise FaceLBSError(f"{_where(clip)}: the marker name is longer than {_MAX_NAME_BYTES} bytes, "
-                               f"Blender would cut it", marker=m)
+            raise FaceLBSError(
+                f"{_where(clip)}: the marker name is longer than {_MAX_NAME_BYTES} bytes, Blender would cut it",
+                marker=m,
+            )
         seen.add(m)
 
 
@@ -218,14 +229,17 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
     track_from_clip reads the result back exactly (to float32, Blender's storage).
     """
     if track.dims != 2:
-        raise FaceLBSError(f"{_where(clip)}: only 2D tracks go into a movie clip, this one is {track.dims}D",
-                           path=track.source or None)
+        raise FaceLBSError(
+            f"{_where(clip)}: only 2D tracks go into a movie clip, this one is {track.dims}D", path=track.source or None
+        )
     if track.units not in ("px", "unknown"):
-        raise FaceLBSError(f"{_where(clip)}: the track is in {track.units!r}, a movie clip needs pixels",
-                           path=track.source or None)
+        raise FaceLBSError(
+            f"{_where(clip)}: the track is in {track.units!r}, a movie clip needs pixels", path=track.source or None
+        )
     if track.up_axis == "Z":
-        raise FaceLBSError(f"{_where(clip)}: a 2D track cannot have Z up; pixels with y up are expected",
-                           path=track.source or None)
+        raise FaceLBSError(
+            f"{_where(clip)}: a 2D track cannot have Z up; pixels with y up are expected", path=track.source or None
+        )
     if track.n_frames == 0 or track.n_markers == 0:
         raise FaceLBSError(f"{_where(clip)}: the track has no samples", path=track.source or None)
     names = [str(m) for m in track.names]
@@ -233,8 +247,11 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
     clip_rate = float(clip.fps)
     if clip_rate > 0 and abs(track.rate - clip_rate) > 1e-6 * clip_rate:
         # One marker per clip frame: another rate would slide them off the footage.
-        raise FaceLBSError(f"{_where(clip)} runs at {clip_rate:g} fps but the track at {track.rate:g} Hz: "
-                           f"resample the track to {clip_rate:g} Hz first", path=track.source or None)
+        raise FaceLBSError(
+            f"{_where(clip)} runs at {clip_rate:g} fps but the track at {track.rate:g} Hz: "
+            f"resample the track to {clip_rate:g} Hz first",
+            path=track.source or None,
+        )
     w, h = _clip_size(clip)
     size = np.array([w, h], dtype=np.float64)
 
@@ -242,17 +259,21 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
     c0 = f0 - int(clip.frame_start) + 1
     c_end = c0 + track.n_frames - 1
     if c0 < _MIN_CLIP_FRAME or c_end > _MAX_CLIP_FRAME:
-        raise FaceLBSError(f"{_where(clip)}: the track's scene frames {f0}-{f0 + track.n_frames - 1} are clip "
-                           f"frames {c0}-{c_end}, outside Blender's {_MIN_CLIP_FRAME}-{_MAX_CLIP_FRAME}",
-                           path=track.source or None)
+        raise FaceLBSError(
+            f"{_where(clip)}: the track's scene frames {f0}-{f0 + track.n_frames - 1} are clip "
+            f"frames {c0}-{c_end}, outside Blender's {_MIN_CLIP_FRAME}-{_MAX_CLIP_FRAME}",
+            path=track.source or None,
+        )
 
     obj = _tracking_object(clip, tracking_object, create=True)
     existing = {t.name: t for t in obj.tracks}
     clashes = [m for m in names if m in existing]
     if clashes and not replace:
-        raise FaceLBSError(f"{_where(clip, obj)} already has tracks "
-                           f"{', '.join(repr(m) for m in clashes)}: remove them, write into another "
-                           f"tracking object, or replace them")
+        raise FaceLBSError(
+            f"{_where(clip, obj)} already has tracks "
+            f"{', '.join(repr(m) for m in clashes)}: remove them, write into another "
+            f"tracking object, or replace them"
+        )
 
     p = np.asarray(track.positions, dtype=np.float64)
     valid = np.isfinite(p).all(axis=2)
@@ -279,9 +300,10 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
         for f in np.setdiff1d(old, want):
             t.markers.delete_frame(int(f))
         got = _read_markers(t)[0]
-        if not np.array_equal(got, want):   # Blender keeps markers sorted by frame
-            raise FaceLBSError(f"{_where(clip, obj)}: Blender did not store the markers of {m!r} "
-                               f"on frames {c0}-{c_end}", marker=m)
+        if not np.array_equal(got, want):  # Blender keeps markers sorted by frame
+            raise FaceLBSError(
+                f"{_where(clip, obj)}: Blender did not store the markers of {m!r} on frames {c0}-{c_end}", marker=m
+            )
         n = len(want)
         t.markers.foreach_set("co", co.ravel())
         t.markers.foreach_set("mute", ~keep)
@@ -294,6 +316,7 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
 
 # ---------------------------------------------------------------- operator
 
+
 class FACELBS_OT_import_clip(_FaceOperator, bpy.types.Operator):
     """Import the 2D tracks of a movie clip (Movie Clip Editor) onto the active face, like a track file"""
 
@@ -301,14 +324,19 @@ class FACELBS_OT_import_clip(_FaceOperator, bpy.types.Operator):
     bl_label = "Import Clip Tracks"
 
     clip: StringProperty(name="Movie Clip", description="The movie clip whose tracks are imported")
-    tracking_object: StringProperty(name="Tracking Object",
-                                    description="Tracking object of the clip whose tracks are read "
-                                                "(empty: the camera)")
-    selected_only: BoolProperty(name="Selected Tracks Only", default=False,
-                                description="Only the tracks selected in the Movie Clip Editor")
+    tracking_object: StringProperty(
+        name="Tracking Object", description="Tracking object of the clip whose tracks are read (empty: the camera)"
+    )
+    selected_only: BoolProperty(
+        name="Selected Tracks Only", default=False, description="Only the tracks selected in the Movie Clip Editor"
+    )
     align: EnumProperty(name="Align", items=ALIGN_ITEMS, default="AUTO")
-    neutral_frame: IntProperty(name="Neutral Frame", default=0, min=0,
-                               description="Index (from 0) of the track sample where the face is at rest")
+    neutral_frame: IntProperty(
+        name="Neutral Frame",
+        default=0,
+        min=0,
+        description="Index (from 0) of the track sample where the face is at rest",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -350,9 +378,16 @@ class FACELBS_OT_import_clip(_FaceOperator, bpy.types.Operator):
         tr = track_from_clip(clip, self.tracking_object, selected_only=self.selected_only, scene=context.scene)
         take = clip.name if not self.tracking_object else f"{clip.name}.{self.tracking_object}"
         # Keyed from the clip's own scene frames, so the empties line up with the footage.
-        return pipeline.import_track_data(ob, tr, align=self.align, neutral_frame=self.neutral_frame,
-                                          scene=context.scene, context=context, take_name=take,
-                                          frame_start=tr.first_frame)
+        return pipeline.import_track_data(
+            ob,
+            tr,
+            align=self.align,
+            neutral_frame=self.neutral_frame,
+            scene=context.scene,
+            context=context,
+            take_name=take,
+            frame_start=tr.first_frame,
+        )
 
 
 CLASSES = (FACELBS_OT_import_clip,)

@@ -28,12 +28,15 @@ from ..core import mapping as core_mapping
 from ..core import track as core_track
 from ..core.errors import FaceLBSError
 from . import pipeline
-from .operators import _FaceOperator, _active_mesh
+from .operators import _active_mesh, _FaceOperator
 
 DEPTH_ITEMS = (
-    ("SURFACE", "Surface",
-     "A marker's depth follows the face's neutral surface along the view axis at its moved position "
-     "(a marker sliding over the cheek follows the cheek)"),
+    (
+        "SURFACE",
+        "Surface",
+        "A marker's depth follows the face's neutral surface along the view axis at its moved position "
+        "(a marker sliding over the cheek follows the cheek)",
+    ),
     ("ZERO", "Zero", "Markers move in the front plane only and keep their feature point's depth"),
 )
 VIEW_AXIS_ITEMS = (
@@ -49,43 +52,62 @@ _FEATURE_POINTS = "FEATURE_POINTS"
 # Shipped presets are files in the package: listed once, so the enum's strings live as long as the module.
 _PRESETS = tuple(core_mapping.list_presets())
 LOAD_ITEMS = ((_FILE, "From File...", "Read a FaceLBS mapping (.json) chosen in the file browser"),) + tuple(
-    (p, p, f"The shipped preset {p!r}") for p in _PRESETS)
-AUTO_ITEMS = ((_FEATURE_POINTS, "Face's Feature Points",
-               "Match the markers to the names of the face's feature points"),) + tuple(
+    (p, p, f"The shipped preset {p!r}") for p in _PRESETS
+)
+AUTO_ITEMS = (
+    (_FEATURE_POINTS, "Face's Feature Points", "Match the markers to the names of the face's feature points"),
+) + tuple(
     (p, f"Preset {p}", f"Match the markers to the layout of the shipped preset {p!r} (its own pairs first)")
-    for p in _PRESETS)
+    for p in _PRESETS
+)
 
 
 # ---------------------------------------------------------------- properties
 
+
 class FACELBS_PG_mapping_pair(bpy.types.PropertyGroup):
     marker: StringProperty(name="Marker", description="Marker name as the track file or clip has it")
-    feature_point: StringProperty(name="Feature Point",
-                                  description="The face's feature point this marker drives (empty: its own name)")
+    feature_point: StringProperty(
+        name="Feature Point", description="The face's feature point this marker drives (empty: its own name)"
+    )
 
 
 class FACELBS_PG_mapping(bpy.types.PropertyGroup):
     """2D import options and the marker -> feature point mapping of one face."""
 
-    depth_2d: EnumProperty(name="2D Depth", items=DEPTH_ITEMS, default="SURFACE",
-                           description="Depth of 2D (video, movie clip) markers on the face")
-    view_axis: EnumProperty(name="View Axis", items=VIEW_AXIS_ITEMS, default="-Y",
-                            description="Direction the face looks along: 2D tracks are its front view")
-    y_down: BoolProperty(name="Y Down", default=False,
-                         description="The 2D track's y runs down the image (video tools, OpenCV); Blender's "
-                                     "movie clips are y up")
+    depth_2d: EnumProperty(
+        name="2D Depth",
+        items=DEPTH_ITEMS,
+        default="SURFACE",
+        description="Depth of 2D (video, movie clip) markers on the face",
+    )
+    view_axis: EnumProperty(
+        name="View Axis",
+        items=VIEW_AXIS_ITEMS,
+        default="-Y",
+        description="Direction the face looks along: 2D tracks are its front view",
+    )
+    y_down: BoolProperty(
+        name="Y Down",
+        default=False,
+        description="The 2D track's y runs down the image (video tools, OpenCV); Blender's movie clips are y up",
+    )
     pairs: CollectionProperty(type=FACELBS_PG_mapping_pair, name="Pairs")
     pair_index: IntProperty(name="Active Pair", default=0)
-    stable: StringProperty(name="Stable Markers",
-                           description="Comma-separated marker or feature-point names that move only with the "
-                                       "head (forehead, nose bridge): 2D head motion is removed on them "
-                                       "(empty: no stabilization)")
+    stable: StringProperty(
+        name="Stable Markers",
+        description="Comma-separated marker or feature-point names that move only with the "
+        "head (forehead, nose bridge): 2D head motion is removed on them "
+        "(empty: no stabilization)",
+    )
     preset: StringProperty(name="Mapping", description="Name of the mapping loaded or guessed")
-    layout: StringProperty(options={"HIDDEN"},
-                           description="Comma-separated feature-point names of the loaded mapping's layout")
+    layout: StringProperty(
+        options={"HIDDEN"}, description="Comma-separated feature-point names of the loaded mapping's layout"
+    )
 
 
 # ---------------------------------------------------------------- helpers
+
 
 def pairs_dict(pg) -> dict:
     """marker -> feature point of the pairs with both names."""
@@ -120,15 +142,19 @@ def document(pg, name=None) -> dict:
     if not m:
         raise FaceLBSError("the mapping is empty: add pairs, guess them (Auto) or load a mapping first")
     targets = list(m.values())
-    doc = {"format": core_mapping.FORMAT, "version": core_mapping.VERSION,
-           "name": pg.preset if name is None else name, "mapping": m}
+    doc = {
+        "format": core_mapping.FORMAT,
+        "version": core_mapping.VERSION,
+        "name": pg.preset if name is None else name,
+        "mapping": m,
+    }
     layout = _names(pg.layout)
     if layout and set(targets) <= set(layout):
         doc["layout"] = layout
     pool = set(doc.get("layout", targets))
     stable = []
     for s in _names(pg.stable):
-        t = m.get(s, s)            # a marker name stands for its feature point
+        t = m.get(s, s)  # a marker name stands for its feature point
         if t in pool and t not in stable:
             stable.append(t)
     if stable:
@@ -207,13 +233,17 @@ def rename_markers(ob, renames: dict) -> pipeline.Result:
     for old, new in todo.items():
         for g in pipeline._all_group_names([new]):
             if g in ob.vertex_groups and g not in own_groups:
-                raise FaceLBSError(f"{ob.name!r} already has a vertex group {g!r} that is not this take's: "
-                                   f"rename or remove it first", marker=old)
+                raise FaceLBSError(
+                    f"{ob.name!r} already has a vertex group {g!r} that is not this take's: rename or remove it first",
+                    marker=old,
+                )
         for a in range(3):
             k = pipeline._key_name(new, a)
             if k in kb_names and k not in own_keys:
-                raise FaceLBSError(f"{ob.name!r} already has a shape key {k!r} that is not this take's: "
-                                   f"rename or remove it first", marker=old)
+                raise FaceLBSError(
+                    f"{ob.name!r} already has a shape key {k!r} that is not this take's: rename or remove it first",
+                    marker=old,
+                )
 
     empties = {pipeline.ROLE_MARKER: pipeline.marker_empties(ob), pipeline.ROLE_FEATURE: pipeline.feature_points(ob)}
     tag = {pipeline.ROLE_MARKER: "MK", pipeline.ROLE_FEATURE: "FP"}
@@ -253,7 +283,7 @@ def rename_markers(ob, renames: dict) -> pipeline.Result:
         temp.append((kind, t if kind in ("GROUP", "KEY") else item, name))
     for kind, item, name in temp:
         rename(kind, item, name)
-    for role, objs in empties.items():
+    for objs in empties.values():
         for old, new in todo.items():
             if old in objs:
                 objs[old][pipeline.MARKER_PROP] = new
@@ -262,8 +292,9 @@ def rename_markers(ob, renames: dict) -> pipeline.Result:
             item.name = todo[item.name]
     ob.data.update()
     shown = ", ".join(f"{o} -> {n}" for o, n in list(todo.items())[:5]) + (" ..." if len(todo) > 5 else "")
-    return pipeline.Result(f"Renamed {len(todo)} markers to their feature points: {shown}",
-                           info={"renamed": dict(todo)})
+    return pipeline.Result(
+        f"Renamed {len(todo)} markers to their feature points: {shown}", info={"renamed": dict(todo)}
+    )
 
 
 def apply_pairs(ob) -> pipeline.Result:
@@ -278,6 +309,7 @@ def apply_pairs(ob) -> pipeline.Result:
 
 
 # ---------------------------------------------------------------- UI list and operators
+
 
 class FACELBS_UL_mapping(bpy.types.UIList):
     """marker -> feature point pairs; markers not in the imported take are dimmed."""
@@ -313,10 +345,12 @@ class FACELBS_OT_mapping_auto(_MappingOperator, bpy.types.Operator):
     bl_idname = "facelbs.mapping_auto"
     bl_label = "Auto Mapping"
 
-    source: EnumProperty(name="Match To", items=AUTO_ITEMS,
-                         description="Names to match the markers to")
-    filepath: StringProperty(name="Track File", subtype="FILE_PATH",
-                             description="Read the marker names from this track file (empty: the imported take)")
+    source: EnumProperty(name="Match To", items=AUTO_ITEMS, description="Names to match the markers to")
+    filepath: StringProperty(
+        name="Track File",
+        subtype="FILE_PATH",
+        description="Read the marker names from this track file (empty: the imported take)",
+    )
 
     def run(self, context, ob):
         items, doc = auto_pairs(ob, self.source, self.filepath)
@@ -331,8 +365,11 @@ class FACELBS_OT_mapping_auto(_MappingOperator, bpy.types.Operator):
         missing = [n for n, t in items if not t]
         warnings = []
         if missing:
-            warnings.append(f"{len(missing)} markers matched no feature point: " + ", ".join(missing[:8])
-                            + (" ..." if len(missing) > 8 else ""))
+            warnings.append(
+                f"{len(missing)} markers matched no feature point: "
+                + ", ".join(missing[:8])
+                + (" ..." if len(missing) > 8 else "")
+            )
         return pipeline.Result(f"Mapped {len(items) - len(missing)} of {len(items)} markers", warnings)
 
 
@@ -380,8 +417,7 @@ class FACELBS_OT_mapping_save(_MappingOperator, bpy.types.Operator):
     filepath: StringProperty(name="File Path", subtype="FILE_PATH", options={"SKIP_SAVE"})
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
     check_existing: BoolProperty(default=True, options={"HIDDEN"})
-    mapping_name: StringProperty(name="Name",
-                                 description="Name stored in the file (empty: the mapping's current name)")
+    mapping_name: StringProperty(name="Name", description="Name stored in the file (empty: the mapping's current name)")
 
     def invoke(self, context, event):
         if not self.filepath:
@@ -473,4 +509,3 @@ def unregister_properties():
     """Remove Object.facelbs_mapping (before CLASSES are unregistered)."""
     if hasattr(bpy.types.Object, "facelbs_mapping"):
         del bpy.types.Object.facelbs_mapping
-

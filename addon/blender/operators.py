@@ -6,8 +6,19 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 from ..core import readers
 from ..core.errors import FaceLBSError
 from . import pipeline
-from .props import (ALIGN_ITEMS, FALLOFF_ITEMS, FILL_METHOD_ITEMS, FILTER_METHOD_ITEMS, HEAD_MOTION_ITEMS,
-                    MESH_UP_ITEMS, METHOD_ITEMS, ORIENTATION_ITEMS, RATE_MODE_ITEMS, UNITS_ITEMS, UP_AXIS_ITEMS)
+from .props import (
+    ALIGN_ITEMS,
+    FALLOFF_ITEMS,
+    FILL_METHOD_ITEMS,
+    FILTER_METHOD_ITEMS,
+    HEAD_MOTION_ITEMS,
+    MESH_UP_ITEMS,
+    METHOD_ITEMS,
+    ORIENTATION_ITEMS,
+    RATE_MODE_ITEMS,
+    UNITS_ITEMS,
+    UP_AXIS_ITEMS,
+)
 
 
 def _track_glob() -> str:
@@ -117,76 +128,137 @@ class FACELBS_OT_import_track(_FaceOperator, bpy.types.Operator):
 
     # Alignment
     align: EnumProperty(name="Align", items=ALIGN_ITEMS, default="AUTO")
-    neutral_frame: IntProperty(name="Neutral Frame", default=0, min=0,
-                               description="Index (from 0) of the imported sample where the face is at rest, "
-                                           "counted after the frame range and resampling")
-    neutral_frame_end: IntProperty(name="Neutral End", default=-1, min=-1,
-                                   description="-1: the neutral pose is the Neutral Frame alone; else it is "
-                                               "averaged over the samples Neutral Frame..Neutral End")
-    up_axis: EnumProperty(name="Capture Up", items=UP_AXIS_ITEMS, default="FILE",
-                          description="The capture's up axis (a preference for the automatic fit)")
-    orientation: EnumProperty(name="Orientation", items=ORIENTATION_ITEMS, default="AUTO",
-                              description="The capture's axes (up and the direction its face looks along), "
-                                          "instead of searching for them")
-    mesh_up: EnumProperty(name="Mesh Up", items=MESH_UP_ITEMS, default="AUTO",
-                          description="The face mesh's up axis (it decides which way is left and up)")
+    neutral_frame: IntProperty(
+        name="Neutral Frame",
+        default=0,
+        min=0,
+        description="Index (from 0) of the imported sample where the face is at rest, "
+        "counted after the frame range and resampling",
+    )
+    neutral_frame_end: IntProperty(
+        name="Neutral End",
+        default=-1,
+        min=-1,
+        description="-1: the neutral pose is the Neutral Frame alone; else it is "
+        "averaged over the samples Neutral Frame..Neutral End",
+    )
+    up_axis: EnumProperty(
+        name="Capture Up",
+        items=UP_AXIS_ITEMS,
+        default="FILE",
+        description="The capture's up axis (a preference for the automatic fit)",
+    )
+    orientation: EnumProperty(
+        name="Orientation",
+        items=ORIENTATION_ITEMS,
+        default="AUTO",
+        description="The capture's axes (up and the direction its face looks along), instead of searching for them",
+    )
+    mesh_up: EnumProperty(
+        name="Mesh Up",
+        items=MESH_UP_ITEMS,
+        default="AUTO",
+        description="The face mesh's up axis (it decides which way is left and up)",
+    )
     # Retargeting (3D tracks)
-    stabilize: BoolProperty(name="Stabilize Head", default=True,
-                            description="3D tracks: take the rigid head motion out of the markers (fitted per "
-                                        "frame on the stable markers), so only the face's own motion deforms it")
-    stable_markers: StringProperty(name="Stable Markers", default="",
-                                   description="Comma-separated markers that move rigidly with the skull "
-                                               "(forehead, temples, nose bridge); empty: the most rigid set "
-                                               "of the take is chosen")
+    stabilize: BoolProperty(
+        name="Stabilize Head",
+        default=True,
+        description="3D tracks: take the rigid head motion out of the markers (fitted per "
+        "frame on the stable markers), so only the face's own motion deforms it",
+    )
+    stable_markers: StringProperty(
+        name="Stable Markers",
+        default="",
+        description="Comma-separated markers that move rigidly with the skull "
+        "(forehead, temples, nose bridge); empty: the most rigid set "
+        "of the take is chosen",
+    )
     head_motion: EnumProperty(name="Head Motion", items=HEAD_MOTION_ITEMS, default="NONE")
-    gain: FloatProperty(name="Gain", default=1.0, min=0.0, soft_max=3.0,
-                        description="All marker motion is multiplied by this when baking (editable in the "
-                                    "panel afterwards, as are per-marker gains)")
-    local_scale: BoolProperty(name="Local Proportions", default=False,
-                              description="Scale each marker's motion by how much bigger the character is "
-                                          "around it than the actor")
+    gain: FloatProperty(
+        name="Gain",
+        default=1.0,
+        min=0.0,
+        soft_max=3.0,
+        description="All marker motion is multiplied by this when baking (editable in the "
+        "panel afterwards, as are per-marker gains)",
+    )
+    local_scale: BoolProperty(
+        name="Local Proportions",
+        default=False,
+        description="Scale each marker's motion by how much bigger the character is around it than the actor",
+    )
     # Gaps & jitter
-    fill_gaps: BoolProperty(name="Fill Gaps", default=True,
-                            description="Interpolate short gaps inside the take; longer gaps and gaps at its "
-                                        "ends stay gaps, where the bake holds the marker at rest")
-    max_gap: IntProperty(name="Max Gap", default=10, min=0, soft_max=120,
-                         description="Longest gap to fill, in frames of the capture")
+    fill_gaps: BoolProperty(
+        name="Fill Gaps",
+        default=True,
+        description="Interpolate short gaps inside the take; longer gaps and gaps at its "
+        "ends stay gaps, where the bake holds the marker at rest",
+    )
+    max_gap: IntProperty(
+        name="Max Gap", default=10, min=0, soft_max=120, description="Longest gap to fill, in frames of the capture"
+    )
     fill_method: EnumProperty(name="Method", items=FILL_METHOD_ITEMS, default="PCHIP")
-    filter_jitter: BoolProperty(name="Filter Jitter", default=False,
-                                description="Smooth high-frequency jitter without lag (after gap filling)")
-    cutoff_hz: FloatProperty(name="Cutoff", default=10.0, min=0.01, soft_max=30.0,
-                             description="Filter cutoff in Hz; must be below half the capture rate")
+    filter_jitter: BoolProperty(
+        name="Filter Jitter", default=False, description="Smooth high-frequency jitter without lag (after gap filling)"
+    )
+    cutoff_hz: FloatProperty(
+        name="Cutoff",
+        default=10.0,
+        min=0.01,
+        soft_max=30.0,
+        description="Filter cutoff in Hz; must be below half the capture rate",
+    )
     filter_method: EnumProperty(name="Filter", items=FILTER_METHOD_ITEMS, default="BUTTERWORTH")
     # Timing
-    rate_mode: EnumProperty(name="Rate", items=RATE_MODE_ITEMS, default="RESAMPLE",
-                            description="How the capture's rate maps onto the scene's frames")
-    frame_range_start: IntProperty(name="Start", default=0,
-                                   description="First frame to import, in the file's frame numbers "
-                                               "(0: the take's first)")
-    frame_range_end: IntProperty(name="End", default=0,
-                                 description="Last frame to import, in the file's frame numbers "
-                                             "(0: the take's last)")
-    frame_offset: IntProperty(name="Frame Offset", default=0,
-                              description="Scene frames added to the scene's start frame for the first sample")
+    rate_mode: EnumProperty(
+        name="Rate",
+        items=RATE_MODE_ITEMS,
+        default="RESAMPLE",
+        description="How the capture's rate maps onto the scene's frames",
+    )
+    frame_range_start: IntProperty(
+        name="Start", default=0, description="First frame to import, in the file's frame numbers (0: the take's first)"
+    )
+    frame_range_end: IntProperty(
+        name="End", default=0, description="Last frame to import, in the file's frame numbers (0: the take's last)"
+    )
+    frame_offset: IntProperty(
+        name="Frame Offset", default=0, description="Scene frames added to the scene's start frame for the first sample"
+    )
     # Markers
-    markers: StringProperty(name="Markers", default="",
-                            description="Comma-separated names of the markers to import (empty: all)")
-    strip_prefixes: BoolProperty(name="Strip Prefixes", default=True,
-                                 description="'Subject:Marker' becomes 'Marker' (as long as names stay unique)")
-    include_unlabeled: BoolProperty(name="Include Unlabeled", default=False,
-                                    description="OptiTrack Motive CSV and TRC: also import the unlabelled markers "
-                                                "(Motive's 'Unlabeled', TRC's columns past the named markers)")
-    units: EnumProperty(name="Units", items=UNITS_ITEMS, default="FILE",
-                        description="Units of the coordinates (a label; the values are not scaled)")
-    take_name: StringProperty(name="Take Name", default="",
-                              description="Names the take and its baked action FaceLBS.<take> "
-                                          "(empty: the file name without extension)")
+    markers: StringProperty(
+        name="Markers", default="", description="Comma-separated names of the markers to import (empty: all)"
+    )
+    strip_prefixes: BoolProperty(
+        name="Strip Prefixes",
+        default=True,
+        description="'Subject:Marker' becomes 'Marker' (as long as names stay unique)",
+    )
+    include_unlabeled: BoolProperty(
+        name="Include Unlabeled",
+        default=False,
+        description="OptiTrack Motive CSV and TRC: also import the unlabelled markers "
+        "(Motive's 'Unlabeled', TRC's columns past the named markers)",
+    )
+    units: EnumProperty(
+        name="Units",
+        items=UNITS_ITEMS,
+        default="FILE",
+        description="Units of the coordinates (a label; the values are not scaled)",
+    )
+    take_name: StringProperty(
+        name="Take Name",
+        default="",
+        description="Names the take and its baked action FaceLBS.<take> (empty: the file name without extension)",
+    )
 
     def invoke(self, context, event):
         if self.filepath:
             # Dropped on the 3D View (FACELBS_FH_marker_track): the file is known, ask for the options.
-            return context.window_manager.invoke_props_dialog(self, width=360, title="Import Facial Marker Track",
-                                                              confirm_text="Import")
+            return context.window_manager.invoke_props_dialog(
+                self, width=360, title="Import Facial Marker Track", confirm_text="Import"
+            )
         context.window_manager.fileselect_add(self)
         return {"RUNNING_MODAL"}
 
@@ -206,17 +278,36 @@ class FACELBS_OT_import_track(_FaceOperator, bpy.types.Operator):
         # 0 leaves that end of the range open (the file's own numbering may start at 0 or 1).
         frame_range = (self.frame_range_start or None, self.frame_range_end or None)
         return pipeline.import_track(
-            ob, self.filepath, align=self.align, neutral_frame=self.neutral_frame,
-            scene=context.scene, context=context,
-            fill_gaps=self.fill_gaps, max_gap=self.max_gap, fill_method=self.fill_method,
-            filter_jitter=self.filter_jitter, cutoff_hz=self.cutoff_hz, filter_method=self.filter_method,
-            rate_mode=self.rate_mode, frame_range=frame_range, frame_offset=self.frame_offset,
-            markers=self.markers, strip_prefixes=self.strip_prefixes,
-            include_unlabeled=self.include_unlabeled, units=self.units,
-            stabilize=self.stabilize, stable_markers=self.stable_markers,
-            neutral_frame_end=self.neutral_frame_end, head_motion=self.head_motion, up_axis=self.up_axis,
-            orientation=self.orientation, mesh_up=self.mesh_up, gain=self.gain, local_scale=self.local_scale,
-            take_name=self.take_name)
+            ob,
+            self.filepath,
+            align=self.align,
+            neutral_frame=self.neutral_frame,
+            scene=context.scene,
+            context=context,
+            fill_gaps=self.fill_gaps,
+            max_gap=self.max_gap,
+            fill_method=self.fill_method,
+            filter_jitter=self.filter_jitter,
+            cutoff_hz=self.cutoff_hz,
+            filter_method=self.filter_method,
+            rate_mode=self.rate_mode,
+            frame_range=frame_range,
+            frame_offset=self.frame_offset,
+            markers=self.markers,
+            strip_prefixes=self.strip_prefixes,
+            include_unlabeled=self.include_unlabeled,
+            units=self.units,
+            stabilize=self.stabilize,
+            stable_markers=self.stable_markers,
+            neutral_frame_end=self.neutral_frame_end,
+            head_motion=self.head_motion,
+            up_axis=self.up_axis,
+            orientation=self.orientation,
+            mesh_up=self.mesh_up,
+            gain=self.gain,
+            local_scale=self.local_scale,
+            take_name=self.take_name,
+        )
 
 
 class FACELBS_FH_marker_track(bpy.types.FileHandler):
@@ -269,8 +360,9 @@ class FACELBS_OT_build_clusters(_FaceOperator, bpy.types.Operator):
 
     method: EnumProperty(name="Method", items=METHOD_ITEMS, default="EUCLIDEAN")
     falloff: EnumProperty(name="Falloff", items=FALLOFF_ITEMS, default="PAPER_AXIS")
-    mask_group: StringProperty(name="Mask Group",
-                               description="Only vertices in this vertex group are clustered (empty: all)")
+    mask_group: StringProperty(
+        name="Mask Group", description="Only vertices in this vertex group are clustered (empty: all)"
+    )
 
     def draw(self, context):
         layout = self.layout
@@ -283,8 +375,9 @@ class FACELBS_OT_build_clusters(_FaceOperator, bpy.types.Operator):
             layout.prop(self, "mask_group")
 
     def run(self, context, ob):
-        return pipeline.build_clusters(ob, method=self.method, falloff=self.falloff,
-                                       mask_group=self.mask_group, context=context)
+        return pipeline.build_clusters(
+            ob, method=self.method, falloff=self.falloff, mask_group=self.mask_group, context=context
+        )
 
 
 class FACELBS_OT_bake(_FaceOperator, bpy.types.Operator):

@@ -17,7 +17,7 @@ class FACELBS_UL_markers(bpy.types.UIList):
         row.label(text=item.name, icon="ERROR" if held else ("PINNED" if item.stable else "EMPTY_AXIS"))
         if held:
             pct = 100 * item.gap_fraction
-            row.label(text=f"{pct:.0f}% gaps" if pct >= 0.5 else "<1% gaps")   # any gap shows
+            row.label(text=f"{pct:.0f}% gaps" if pct >= 0.5 else "<1% gaps")  # any gap shows
         if item.filled:
             row.label(text=f"filled {item.filled}")
         if data.aligned and data.align_face_size > 0:
@@ -80,8 +80,7 @@ class FACELBS_PT_main(bpy.types.Panel):
         box.operator("facelbs.import_track", icon="IMPORT")
         box.operator("facelbs.extract_video", icon="FILE_MOVIE")
         if s.has_track:
-            box.label(text=f"{s.take}: {len(s.markers)} markers, {s.n_frames} frames, "
-                           f"{s.rate:g} Hz, {s.units}")
+            box.label(text=f"{s.take}: {len(s.markers)} markers, {s.n_frames} frames, {s.rate:g} Hz, {s.units}")
             if s.summary:
                 col = box.column(align=True)
                 for line in _wrapped(s.summary):
@@ -104,8 +103,10 @@ class FACELBS_PT_main(bpy.types.Panel):
             if s.aligned:
                 col = box.column(align=True)
                 col.label(text=f"Aligned {s.align_orientation}, scale {s.align_scale:.4g}", icon="ORIENTATION_GLOBAL")
-                col.label(text=f"Fit residual median {s.align_residual_median:.2f}%, "
-                               f"worst {s.align_residual_max:.2f}% of the face")
+                col.label(
+                    text=f"Fit residual median {s.align_residual_median:.2f}%, "
+                    f"worst {s.align_residual_max:.2f}% of the face"
+                )
             if s.head_object is not None:
                 box.label(text=f"Head motion on {s.head_object.name}", icon="CON_CHILDOF")
             box.prop(s, "gain")

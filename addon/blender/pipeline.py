@@ -48,21 +48,21 @@ from ..core.errors import FaceLBSError
 from . import anim, vgroups
 from .progress import Progress
 
-ROLE = "facelbs_role"            # custom prop on objects/actions the add-on made
-MARKER_PROP = "facelbs_marker"   # custom prop on empties: the marker name
+ROLE = "facelbs_role"  # custom prop on objects/actions the add-on made
+MARKER_PROP = "facelbs_marker"  # custom prop on empties: the marker name
 ROLE_MARKER = "MARKER"
 ROLE_FEATURE = "FEATURE"
 ROLE_MARKER_ACTION = "MARKER_ACTION"
 ROLE_KEY_ACTION = "KEY_ACTION"
-TAKE_PROP = "facelbs_take"       # custom prop on a take's action: the take name
-SCALES_PROP = "facelbs_scales"   # custom prop on the Key: shape-key name -> its scale s_ja
-USER_TRACK = "FaceLBS: your action"   # the NLA track that holds the user's own shape-key action
+TAKE_PROP = "facelbs_take"  # custom prop on a take's action: the take name
+SCALES_PROP = "facelbs_scales"  # custom prop on the Key: shape-key name -> its scale s_ja
+USER_TRACK = "FaceLBS: your action"  # the NLA track that holds the user's own shape-key action
 
 KEY_PREFIX = "FaceLBS."
 _FC_PREFIX = f'key_blocks["{KEY_PREFIX}'
 AXES = "XYZ"
 FCURVE_GROUP = "FaceLBS"
-_MARKER_FCURVE_GROUP = "Object Transforms"   # Blender's own group for transforms
+_MARKER_FCURVE_GROUP = "Object Transforms"  # Blender's own group for transforms
 SNAP_ELEMENTS = {"VERTEX", "FACE_NEAREST"}
 
 # Display sizes of the empties as a fraction of the mesh's bounding-box diagonal.
@@ -80,6 +80,7 @@ class Result:
 
 
 # ---------------------------------------------------------------- helpers
+
 
 def _check_face(ob):
     if ob is None:
@@ -134,8 +135,7 @@ def rest_positions(ob) -> np.ndarray:
 
 def _empties(ob, role) -> dict:
     """marker name -> the add-on's empty of that role parented to ``ob``."""
-    return {c[MARKER_PROP]: c for c in ob.children
-            if c.get(ROLE) == role and MARKER_PROP in c}
+    return {c[MARKER_PROP]: c for c in ob.children if c.get(ROLE) == role and MARKER_PROP in c}
 
 
 def marker_empties(ob) -> dict:
@@ -245,11 +245,11 @@ def _only_user_is(id_data, owner) -> bool:
 
 
 def _action_is_empty(action) -> bool:
-    return all(len(bag.fcurves) == 0
-               for layer in action.layers for strip in layer.strips for bag in strip.channelbags)
+    return all(len(bag.fcurves) == 0 for layer in action.layers for strip in layer.strips for bag in strip.channelbags)
 
 
 # ---------------------------------------------------------------- import
+
 
 def _align_none(local, ob):
     return local
@@ -265,7 +265,8 @@ def _track_to_face_local(tr, ob, align, neutral_frame=0) -> np.ndarray:
     if tr.dims == 2 and align != "NONE":
         # Pixels onto the face's front plane through its feature points, depth from the surface
         # (options: ob.facelbs_mapping); the notes go onto tr.warnings.
-        from . import retarget2d   # lazily: it imports this module
+        from . import retarget2d  # lazily: it imports this module
+
         return retarget2d.lift_for_import(ob, tr, neutral_frame)
     if tr.dims == 2:
         # NONE: a 2D (image) track is the face's front plane as it is: x -> X, y -> Z.
@@ -296,8 +297,11 @@ def _check_marker_names(names, path):
         seen.add(m)
         longest = max(_key_name(m, 0), weights.group_names(m, "PAPER_AXIS")[0], key=lambda s: len(s.encode()))
         if len(longest.encode()) > _MAX_NAME_BYTES:
-            raise FaceLBSError(f"the marker name is too long for Blender: {longest!r} would exceed "
-                               f"{_MAX_NAME_BYTES} bytes", path=path, marker=m)
+            raise FaceLBSError(
+                f"the marker name is too long for Blender: {longest!r} would exceed {_MAX_NAME_BYTES} bytes",
+                path=path,
+                marker=m,
+            )
 
 
 # ---------------------------------------------------------------- retargeting (3D tracks)
@@ -321,16 +325,16 @@ _LOOSE_STABLE = 0.01
 class Retarget:
     """What the 3D retargeting did: face-local marker positions for the empties and what to report."""
 
-    positions: np.ndarray                 # (F, M, 3) face-local, NaN in gaps
-    neutral: np.ndarray                   # (M, 3) face-local neutral of ``positions``
-    feature_points: np.ndarray | None     # (M, 3) surface points (AUTO), None: nearest vertices of neutral
-    head: np.ndarray | None               # (F, 4, 4) head motion in face-local space (neutral head -> frame f)
-    stab: object = None                   # stabilize.Stabilization or None
-    fit: object = None                    # align.AlignResult or None
-    sim: object = None                    # align.Similarity capture -> face-local
-    ratios: np.ndarray | None = None      # local scale ratios (M,) or None
+    positions: np.ndarray  # (F, M, 3) face-local, NaN in gaps
+    neutral: np.ndarray  # (M, 3) face-local neutral of ``positions``
+    feature_points: np.ndarray | None  # (M, 3) surface points (AUTO), None: nearest vertices of neutral
+    head: np.ndarray | None  # (F, 4, 4) head motion in face-local space (neutral head -> frame f)
+    stab: object = None  # stabilize.Stabilization or None
+    fit: object = None  # align.AlignResult or None
+    sim: object = None  # align.Similarity capture -> face-local
+    ratios: np.ndarray | None = None  # local scale ratios (M,) or None
     stable_names: list = field(default_factory=list)
-    face_size: float = 0.0                # capture units
+    face_size: float = 0.0  # capture units
     summary: list = field(default_factory=list)
     warnings: list = field(default_factory=list)
 
@@ -342,8 +346,11 @@ def _neutral_range(neutral_frame, neutral_frame_end, n, src):
             raise FaceLBSError(f"the {what} must be a whole number, not {v!r}", path=src)
     nf, ne = int(neutral_frame), int(neutral_frame_end)
     if not 0 <= nf < n:
-        raise FaceLBSError(f"neutral frame {nf} is outside the take: it counts the imported samples from 0 "
-                           f"(after the frame range and resampling), 0..{n - 1}", path=src)
+        raise FaceLBSError(
+            f"neutral frame {nf} is outside the take: it counts the imported samples from 0 "
+            f"(after the frame range and resampling), 0..{n - 1}",
+            path=src,
+        )
     if ne < 0:
         return nf, nf
     if ne < nf:
@@ -360,17 +367,19 @@ def neutral_positions(p, rng, names=None) -> np.ndarray:
     it (as the bake reads its curve); one with no samples at all stays NaN.
     """
     from ..core import stabilize
+
     lo, hi = rng
     m = p.shape[1]
     out = np.full((m, 3), np.nan)
     ok = np.isfinite(p).all(axis=2)
-    seen = ok[lo:hi + 1].any(axis=0)
+    seen = ok[lo : hi + 1].any(axis=0)
     if seen.any():
-        out[seen] = stabilize.neutral_pose(p[:, seen], (lo, hi) if hi > lo else lo,
-                                           names=[names[j] for j in np.flatnonzero(seen)] if names else None)
+        out[seen] = stabilize.neutral_pose(
+            p[:, seen], (lo, hi) if hi > lo else lo, names=[names[j] for j in np.flatnonzero(seen)] if names else None
+        )
     t = np.arange(len(p), dtype=np.float64)
     rows = np.arange(lo, hi + 1, dtype=np.float64)
-    for j in np.flatnonzero(~seen & ok.any(axis=0)):     # markers, not vertices
+    for j in np.flatnonzero(~seen & ok.any(axis=0)):  # markers, not vertices
         out[j] = [np.interp(rows, t[ok[:, j]], p[ok[:, j], j, a]).mean() for a in range(3)]
     return out
 
@@ -400,6 +409,7 @@ def mesh_triangles(ob):
 
 def _safe_units(units):
     from ..core import align as core_align
+
     try:
         core_align.unit_scale(units)
     except FaceLBSError:
@@ -437,25 +447,51 @@ def _fit(neutral, rest, tris, names, units, up_axis, orientation, frames):
     """align.auto_align in the first mesh frame of ``frames`` that gives a clean fit (else the best)."""
     from ..core import align as core_align
     from ..core.meshgeom import MeshIndex
+
     index = MeshIndex(rest, tris)
     orient = None if orientation in (None, "", "AUTO") else orientation
     best = None
     for mu, mf in frames:
-        r = core_align.auto_align(neutral, rest, tris, names=names, units=_safe_units(units), up_axis=up_axis,
-                                  mesh_units=None, mesh_up=mu, mesh_front=mf, orientation=orient, index=index)
+        r = core_align.auto_align(
+            neutral,
+            rest,
+            tris,
+            names=names,
+            units=_safe_units(units),
+            up_axis=up_axis,
+            mesh_units=None,
+            mesh_up=mu,
+            mesh_front=mf,
+            orientation=orient,
+            index=index,
+        )
         r.mesh_frame = (mu, mf)
         if best is None or r.score < best.score:
             best = r
-        clean = not any(v > 0 for v in r.penalties.values()) and \
-            np.nanmedian(r.relative_residuals) < _CLEAN_FIT
+        clean = not any(v > 0 for v in r.penalties.values()) and np.nanmedian(r.relative_residuals) < _CLEAN_FIT
         if clean or orient is not None:
             break
     return best
 
 
-def retarget_3d(p, names, rng, *, align="AUTO", stabilize=True, stable_markers="", units=None, up_axis=None,
-                orientation="AUTO", mesh_frames=(("Z", "-Y"),), local_scale=False, rest=None, tris=None,
-                first_frame=0, src=None) -> Retarget:
+def retarget_3d(
+    p,
+    names,
+    rng,
+    *,
+    align="AUTO",
+    stabilize=True,
+    stable_markers="",
+    units=None,
+    up_axis=None,
+    orientation="AUTO",
+    mesh_frames=(("Z", "-Y"),),
+    local_scale=False,
+    rest=None,
+    tris=None,
+    first_frame=0,
+    src=None,
+) -> Retarget:
     """Neutral pose -> head stabilization -> alignment onto the mesh -> face-local marker positions.
 
     p (F, M, 3): the capture (NaN in gaps); rng: neutral (start, end) sample range. The result's
@@ -467,6 +503,7 @@ def retarget_3d(p, names, rng, *, align="AUTO", stabilize=True, stable_markers="
     from ..core import align as core_align
     from ..core import retarget as core_retarget
     from ..core import stabilize as core_stab
+
     warnings, summary = [], []
     m = p.shape[1]
     neutral0 = neutral_positions(p, rng, names)
@@ -491,28 +528,34 @@ def retarget_3d(p, names, rng, *, align="AUTO", stabilize=True, stable_markers="
                 stab = core_stab.stabilize(p, neutral0, stable, names=names, first_frame=first_frame)
             except FaceLBSError as err:
                 if user_stable is not None:
-                    raise FaceLBSError(f"cannot stabilize on the stable markers given: {err.message}",
-                                       path=src, marker=err.marker) from None
+                    raise FaceLBSError(
+                        f"cannot stabilize on the stable markers given: {err.message}", path=src, marker=err.marker
+                    ) from None
                 warnings.append(f"not stabilized: {err.message}")
     if stab is not None:
         stable_names = [names[k] for k in stab.stable]
         warnings.extend(stab.warnings)
         pos = stab.positions
-        neutral = neutral_positions(pos, rng, names)   # refined: averaged in head coordinates
+        neutral = neutral_positions(pos, rng, names)  # refined: averaged in head coordinates
         res = stab.residual[np.isfinite(stab.residual)]
         med = float(np.median(res)) if len(res) else 0.0
         if face_size > 0 and med > _LOOSE_STABLE * face_size:
-            warnings.append(f"the stable markers do not move as one rigid body (median misfit "
-                            f"{100 * med / face_size:.1f}% of the face size): stabilization may add motion; "
-                            f"pick the stable markers by hand or turn stabilization off")
+            warnings.append(
+                f"the stable markers do not move as one rigid body (median misfit "
+                f"{100 * med / face_size:.1f}% of the face size): stabilization may add motion; "
+                f"pick the stable markers by hand or turn stabilization off"
+            )
 
     fit, sim, fps, head, ratios = None, None, None, None, None
     if align == "AUTO":
         try:
             fit = _fit(neutral, rest, tris, names, units, up_axis, orientation, mesh_frames)
         except FaceLBSError as err:
-            raise FaceLBSError(f"automatic alignment: {err.message} (Align: None uses the track's coordinates "
-                               f"as the face's own)", path=src, marker=err.marker) from None
+            raise FaceLBSError(
+                f"automatic alignment: {err.message} (Align: None uses the track's coordinates as the face's own)",
+                path=src,
+                marker=err.marker,
+            ) from None
         sim = fit.sim
         warnings.extend(fit.warnings)
         fps = fit.closest
@@ -522,7 +565,7 @@ def retarget_3d(p, names, rng, *, align="AUTO", stabilize=True, stable_markers="
     neutral_l = sim.apply(neutral)
     if local_scale:
         fp_ref = fps
-        if fp_ref is None:                    # NONE: the feature points will be the nearest vertices
+        if fp_ref is None:  # NONE: the feature points will be the nearest vertices
             fp_ref = np.full((m, 3), np.nan)
             if ok_n.any():
                 fp_ref[ok_n] = rest[weights.nearest_vertices(rest, neutral_l[ok_n])]
@@ -532,18 +575,30 @@ def retarget_3d(p, names, rng, *, align="AUTO", stabilize=True, stable_markers="
         aligned = neutral_l[None] + ratios[None, :, None] * (aligned - neutral_l[None])
     if stab is not None:
         head = core_stab.head_motion(stab, to_mesh=sim if align == "AUTO" else None)
-    return Retarget(positions=aligned, neutral=neutral_l, feature_points=fps, head=head, stab=stab, fit=fit,
-                    sim=sim, ratios=ratios, stable_names=stable_names, face_size=face_size, summary=summary,
-                    warnings=warnings)
+    return Retarget(
+        positions=aligned,
+        neutral=neutral_l,
+        feature_points=fps,
+        head=head,
+        stab=stab,
+        fit=fit,
+        sim=sim,
+        ratios=ratios,
+        stable_names=stable_names,
+        face_size=face_size,
+        summary=summary,
+        warnings=warnings,
+    )
 
 
 def _check_retarget_options(head_motion, up_axis, mesh_up, orientation, gain):
     from ..core import align as core_align
+
     _pick(head_motion, HEAD_MOTION_MODES, "head motion")
     _pick(up_axis, tuple(UP_AXES), "up axis")
     _pick(mesh_up, MESH_UPS, "mesh up axis")
     if orientation not in (None, "", "AUTO"):
-        core_align.parse_orientation(orientation, core_align.axis_frame("Z", "-Y"))   # says what is wrong
+        core_align.parse_orientation(orientation, core_align.axis_frame("Z", "-Y"))  # says what is wrong
     try:
         g = float(gain)
     except (TypeError, ValueError):
@@ -582,8 +637,7 @@ def _store_retarget(s, rt, units):
         s.n_flagged = int(st.flagged.sum())
         u = "" if units in ("unknown", "", None) else f" {units}"
         rel = f" ({_pct(med / size)} / {_pct(worst / size)} of the face size)" if size > 0 else ""
-        text = (f"stabilized on {len(rt.stable_names)} markers: misfit median {med:.3g}{u}, "
-                f"max {worst:.3g}{u}{rel}")
+        text = f"stabilized on {len(rt.stable_names)} markers: misfit median {med:.3g}{u}, max {worst:.3g}{u}{rel}"
         if s.n_flagged:
             text += f", {s.n_flagged} frames flagged"
         s.stabilize_summary = text
@@ -630,8 +684,11 @@ def remove_head_motion(ob) -> int:
     n = 0
     head = s.head_object
     for con in list(ob.constraints):
-        if con.type == "CHILD_OF" and con.name.startswith(HEAD_CONSTRAINT) and (
-                con.target is None or con.target == head or con.target.get(ROLE) == ROLE_HEAD):
+        if (
+            con.type == "CHILD_OF"
+            and con.name.startswith(HEAD_CONSTRAINT)
+            and (con.target is None or con.target == head or con.target.get(ROLE) == ROLE_HEAD)
+        ):
             ob.constraints.remove(con)
             n += 1
     if head is not None:
@@ -644,6 +701,7 @@ def remove_head_motion(ob) -> int:
 def _key_head_motion(ob, coll, frames, head, diag):
     """The '<face>.HEAD' empty keyed with the head motion and the face's Child Of constraint on it."""
     from scipy.spatial.transform import Rotation
+
     mats, pm = _head_empty_matrices(ob, head)
     e = bpy.data.objects.new(f"{ob.name}.HEAD", None)
     e.empty_display_type = "ARROWS"
@@ -655,17 +713,19 @@ def _key_head_motion(ob, coll, frames, head, diag):
     # Non-uniform face scale shears W0 H W0^-1; its closest rotation is what an empty can carry.
     u, _sv, vt = np.linalg.svd(lin)
     rot = u @ vt
-    q = Rotation.from_matrix(rot).as_quat()[:, [3, 0, 1, 2]]     # (w, x, y, z)
+    q = Rotation.from_matrix(rot).as_quat()[:, [3, 0, 1, 2]]  # (w, x, y, z)
     # One hemisphere from key to key, so linear interpolation never swings the long way round.
     flips = np.concatenate(([1.0], np.sign(np.einsum("fi,fi->f", q[1:], q[:-1]))))
     flips[flips == 0] = 1.0
     q = q * np.cumprod(flips)[:, None]
     for a in range(3):
-        anim.write_fcurve(e, "location", a, frames, mats[:, a, 3], group=_MARKER_FCURVE_GROUP,
-                          default_action_name=e.name)
+        anim.write_fcurve(
+            e, "location", a, frames, mats[:, a, 3], group=_MARKER_FCURVE_GROUP, default_action_name=e.name
+        )
     for a in range(4):
-        anim.write_fcurve(e, "rotation_quaternion", a, frames, q[:, a], group=_MARKER_FCURVE_GROUP,
-                          default_action_name=e.name)
+        anim.write_fcurve(
+            e, "rotation_quaternion", a, frames, q[:, a], group=_MARKER_FCURVE_GROUP, default_action_name=e.name
+        )
     e.animation_data.action[ROLE] = ROLE_HEAD_ACTION
     e.matrix_world = Matrix(pm.tolist())
     con = ob.constraints.new("CHILD_OF")
@@ -681,8 +741,8 @@ RATE_MODES = ("RESAMPLE", "TIME", "SET_SCENE")
 _FILL_METHODS = {"PCHIP": "pchip", "CUBIC": "cubic", "LINEAR": "linear"}
 _FILTER_METHODS = {"BUTTERWORTH": "butterworth", "ONE_EURO": "one_euro"}
 _UNITS = {"FILE": None, "M": "m", "CM": "cm", "MM": "mm", "PX": "px", "UNKNOWN": "unknown"}
-_MAX_FPS = 32767                 # RenderSettings.fps hard maximum
-_SHOWN_MARKERS = 5               # markers named in one warning
+_MAX_FPS = 32767  # RenderSettings.fps hard maximum
+_SHOWN_MARKERS = 5  # markers named in one warning
 
 
 def _pick(value, allowed, what):
@@ -730,8 +790,7 @@ def _with_path(err: FaceLBSError, path) -> FaceLBSError:
     """The same error naming the file, for processing errors that do not know it."""
     if err.path is not None:
         return err
-    return type(err)(err.message, path=path, line=err.line, column=err.column, frame=err.frame,
-                     marker=err.marker)
+    return type(err)(err.message, path=path, line=err.line, column=err.column, frame=err.frame, marker=err.marker)
 
 
 def _sniff_reader(path):
@@ -739,18 +798,43 @@ def _sniff_reader(path):
         with open(path, "rb") as f:
             head = f.read(readers.SNIFF_BYTES)
     except OSError:
-        return None             # load_track says what is wrong with the file
+        return None  # load_track says what is wrong with the file
     return readers.find_reader(head, path)
 
 
-def import_track(ob, path, *, align="AUTO", neutral_frame=0, scene=None, context=None,
-                 fill_gaps=True, max_gap=10, fill_method="PCHIP",
-                 filter_jitter=False, cutoff_hz=10.0, filter_method="BUTTERWORTH",
-                 rate_mode="RESAMPLE", frame_range=None, frame_offset=0,
-                 markers=None, strip_prefixes=True, include_unlabeled=False, units="FILE",
-                 stabilize=True, stable_markers="", neutral_frame_end=-1, head_motion="NONE",
-                 up_axis="FILE", orientation="AUTO", mesh_up="AUTO", gain=1.0, local_scale=False,
-                 take_name="", **reader_options) -> Result:
+def import_track(
+    ob,
+    path,
+    *,
+    align="AUTO",
+    neutral_frame=0,
+    scene=None,
+    context=None,
+    fill_gaps=True,
+    max_gap=10,
+    fill_method="PCHIP",
+    filter_jitter=False,
+    cutoff_hz=10.0,
+    filter_method="BUTTERWORTH",
+    rate_mode="RESAMPLE",
+    frame_range=None,
+    frame_offset=0,
+    markers=None,
+    strip_prefixes=True,
+    include_unlabeled=False,
+    units="FILE",
+    stabilize=True,
+    stable_markers="",
+    neutral_frame_end=-1,
+    head_motion="NONE",
+    up_axis="FILE",
+    orientation="AUTO",
+    mesh_up="AUTO",
+    gain=1.0,
+    local_scale=False,
+    take_name="",
+    **reader_options,
+) -> Result:
     """Read a marker-track file, clean it up and put it on ``ob`` (import_track_data).
 
     The defaults are the operator's. Processing (addon.core.processing.process) runs in this order:
@@ -797,25 +881,48 @@ def import_track(ob, path, *, align="AUTO", neutral_frame=0, scene=None, context
     try:
         out, summary = processing.process(
             tr,
-            fill_max_gap=int(max_gap) if fill_gaps else None, fill_method=_FILL_METHODS[fill_method],
-            cutoff_hz=float(cutoff_hz) if filter_jitter else None, filter_method=_FILTER_METHODS[filter_method],
+            fill_max_gap=int(max_gap) if fill_gaps else None,
+            fill_method=_FILL_METHODS[fill_method],
+            cutoff_hz=float(cutoff_hz) if filter_jitter else None,
+            filter_method=_FILTER_METHODS[filter_method],
             rate=fps if rate_mode == "RESAMPLE" else None,
-            frame_range=_frame_range(frame_range), markers=parse_marker_list(markers),
-            strip_prefixes=bool(strip_prefixes))
+            frame_range=_frame_range(frame_range),
+            markers=parse_marker_list(markers),
+            strip_prefixes=bool(strip_prefixes),
+        )
     except FaceLBSError as err:
         raise _with_path(err, path) from None
     except ImportError as err:
         # Gap filling (cubic/PCHIP), the jitter filter and downsampling use SciPy.
-        raise FaceLBSError(f"this clean-up needs SciPy, which this Blender cannot import ({err}): use Linear "
-                           f"gap filling, no jitter filter and Keep Samples timing", path=path) from None
+        raise FaceLBSError(
+            f"this clean-up needs SciPy, which this Blender cannot import ({err}): use Linear "
+            f"gap filling, no jitter filter and Keep Samples timing",
+            path=path,
+        ) from None
     out.warnings.extend(notes)
-    return import_track_data(ob, out, align=align, neutral_frame=neutral_frame, scene=scene, context=context,
-                             frame_offset=frame_offset, set_scene_rate=rate_mode == "SET_SCENE",
-                             gap_report=summary["gap_report"], original=tr, rate_mode=rate_mode,
-                             stabilize=stabilize, stable_markers=stable_markers,
-                             neutral_frame_end=neutral_frame_end, head_motion=head_motion, up_axis=up_axis,
-                             orientation=orientation, mesh_up=mesh_up, gain=gain, local_scale=local_scale,
-                             take_name=take_name or None)
+    return import_track_data(
+        ob,
+        out,
+        align=align,
+        neutral_frame=neutral_frame,
+        scene=scene,
+        context=context,
+        frame_offset=frame_offset,
+        set_scene_rate=rate_mode == "SET_SCENE",
+        gap_report=summary["gap_report"],
+        original=tr,
+        rate_mode=rate_mode,
+        stabilize=stabilize,
+        stable_markers=stable_markers,
+        neutral_frame_end=neutral_frame_end,
+        head_motion=head_motion,
+        up_axis=up_axis,
+        orientation=orientation,
+        mesh_up=mesh_up,
+        gain=gain,
+        local_scale=local_scale,
+        take_name=take_name or None,
+    )
 
 
 def _runs(mask):
@@ -830,11 +937,31 @@ def _named(items) -> str:
     return shown + (f" and {len(items) - _SHOWN_MARKERS} more" if len(items) > _SHOWN_MARKERS else "")
 
 
-def import_track_data(ob, track, *, align="AUTO", neutral_frame=0, take_name=None, scene=None, context=None,
-                      frame_start=None, frame_offset=0, set_scene_rate=False, gap_report=None,
-                      original=None, rate_mode=None, stabilize=True, stable_markers="", neutral_frame_end=-1,
-                      head_motion="NONE", up_axis="FILE", orientation="AUTO", mesh_up="AUTO", gain=1.0,
-                      local_scale=False) -> Result:
+def import_track_data(
+    ob,
+    track,
+    *,
+    align="AUTO",
+    neutral_frame=0,
+    take_name=None,
+    scene=None,
+    context=None,
+    frame_start=None,
+    frame_offset=0,
+    set_scene_rate=False,
+    gap_report=None,
+    original=None,
+    rate_mode=None,
+    stabilize=True,
+    stable_markers="",
+    neutral_frame_end=-1,
+    head_motion="NONE",
+    up_axis="FILE",
+    orientation="AUTO",
+    mesh_up="AUTO",
+    gain=1.0,
+    local_scale=False,
+) -> Result:
     """Put an in-memory Track on ``ob``: animated marker empties and feature points.
 
     The track is used as it is: no gap filling, filtering or resampling (import_track does those
@@ -887,12 +1014,23 @@ def import_track_data(ob, track, *, align="AUTO", neutral_frame=0, take_name=Non
     if track.dims == 3:
         up = track.up_axis if up_axis == "FILE" else UP_AXES[up_axis]
         try:
-            rt = retarget_3d(local, names, (nf, ne), align=align, stabilize=bool(stabilize),
-                             stable_markers=stable_markers, units=track.units, up_axis=up,
-                             orientation=orientation, mesh_frames=mesh_frames(ob, mesh_up),
-                             local_scale=bool(local_scale), rest=rest,
-                             tris=mesh_triangles(ob) if align == "AUTO" else None,
-                             first_frame=track.first_frame, src=src)
+            rt = retarget_3d(
+                local,
+                names,
+                (nf, ne),
+                align=align,
+                stabilize=bool(stabilize),
+                stable_markers=stable_markers,
+                units=track.units,
+                up_axis=up,
+                orientation=orientation,
+                mesh_frames=mesh_frames(ob, mesh_up),
+                local_scale=bool(local_scale),
+                rest=rest,
+                tris=mesh_triangles(ob) if align == "AUTO" else None,
+                first_frame=track.first_frame,
+                src=src,
+            )
         except FaceLBSError as err:
             raise _with_path(err, src) from None
         local = rt.positions
@@ -904,8 +1042,10 @@ def import_track_data(ob, track, *, align="AUTO", neutral_frame=0, take_name=Non
     if rt is not None and rt.head is not None and head_motion == "EMPTY":
         sc = np.array(ob.matrix_world.to_scale())
         if np.ptp(sc) > 1e-6 * np.abs(sc).max():
-            warnings.append(f"{ob.name!r} is scaled non-uniformly: the head motion on the empty is its closest "
-                            f"rigid motion (apply the scale for an exact one)")
+            warnings.append(
+                f"{ob.name!r} is scaled non-uniformly: the head motion on the empty is its closest "
+                f"rigid motion (apply the scale for an exact one)"
+            )
 
     # Everything above only looked; from here on the scene and the face change.
     rate_note = ""
@@ -924,18 +1064,20 @@ def import_track_data(ob, track, *, align="AUTO", neutral_frame=0, take_name=Non
     first = (scene.frame_start if frame_start is None else frame_start) + offset
     frames = first + np.arange(n, dtype=np.float64) * step
     if frames[0] < scene.frame_start:
-        warnings.append(f"the take starts on frame {frames[0]:g}, before the scene's start frame "
-                        f"{scene.frame_start}")
-    gaps = np.isnan(local).any(axis=2)            # (F, M)
+        warnings.append(f"the take starts on frame {frames[0]:g}, before the scene's start frame {scene.frame_start}")
+    gaps = np.isnan(local).any(axis=2)  # (F, M)
     unfilled = [j for j in range(n_markers) if gaps[:, j].any() and not gaps[:, j].all()]
     if unfilled:
-        warnings.append(f"{len(unfilled)} markers have unfilled gaps, where the bake holds them at their "
-                        f"neutral offset: " + _named([f"{names[j]} ({100 * gaps[:, j].mean():.0f}%)"
-                                                      for j in unfilled]))
+        warnings.append(
+            f"{len(unfilled)} markers have unfilled gaps, where the bake holds them at their "
+            f"neutral offset: " + _named([f"{names[j]} ({100 * gaps[:, j].mean():.0f}%)" for j in unfilled])
+        )
     at_rest_missing = [names[j] for j in unfilled if gaps[nf, j]]
     if at_rest_missing:
-        warnings.append(f"{len(at_rest_missing)} markers are missing at the neutral frame {nf}; their rest "
-                        f"positions are interpolated from the samples around it: {_named(at_rest_missing)}")
+        warnings.append(
+            f"{len(at_rest_missing)} markers are missing at the neutral frame {nf}; their rest "
+            f"positions are interpolated from the samples around it: {_named(at_rest_missing)}"
+        )
 
     _remove_empties(list(marker_empties(ob).values()) + list(feature_points(ob).values()))
     remove_head_motion(ob)
@@ -953,8 +1095,15 @@ def import_track_data(ob, track, *, align="AUTO", neutral_frame=0, take_name=Non
                 prog.step()
                 continue
             for a in axes:
-                anim.write_fcurve(e, "location", a, frames[ok], local[ok, j, a],
-                                  group=_MARKER_FCURVE_GROUP, default_action_name=e.name)
+                anim.write_fcurve(
+                    e,
+                    "location",
+                    a,
+                    frames[ok],
+                    local[ok, j, a],
+                    group=_MARKER_FCURVE_GROUP,
+                    default_action_name=e.name,
+                )
             e.animation_data.action[ROLE] = ROLE_MARKER_ACTION
             neutral[j] = ref_neutral[j]
             e.location = neutral[j]
@@ -1034,11 +1183,22 @@ def import_track_data(ob, track, *, align="AUTO", neutral_frame=0, take_name=Non
     extended = _cover_frames(scene, frames[-1])
     if extended:
         msg += f"; {extended}"
-    return Result(msg, warnings, {"track": track, "frames": frames, "n_feature_points": int(len(seen)),
-                                  "summary": d, "gaps": gaps, "retarget": rt})
+    return Result(
+        msg,
+        warnings,
+        {
+            "track": track,
+            "frames": frames,
+            "n_feature_points": int(len(seen)),
+            "summary": d,
+            "gaps": gaps,
+            "retarget": rt,
+        },
+    )
 
 
 # ---------------------------------------------------------------- feature points
+
 
 def snap_feature_points(ob) -> Result:
     """Move every feature point onto the mesh vertex nearest its current position."""
@@ -1074,6 +1234,7 @@ def set_snapping(scene, settings, enable):
 
 
 # ---------------------------------------------------------------- clusters
+
 
 def build_clusters(ob, *, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="", context=None) -> Result:
     """fp-NN clusters around the feature points' current positions, as vertex groups."""
@@ -1116,12 +1277,15 @@ def build_clusters(ob, *, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="
     s.cluster_mask_group = s.built_mask_group = mask_group
     s.n_groups = n_groups
     sizes = np.bincount(cw.labels[cw.labels >= 0], minlength=len(use))
-    msg = (f"Built {len(use)} clusters ({falloff}, {n_groups} groups) over "
-           f"{int((cw.labels >= 0).sum())} vertices; smallest {int(sizes.min())}, largest {int(sizes.max())}")
+    msg = (
+        f"Built {len(use)} clusters ({falloff}, {n_groups} groups) over "
+        f"{int((cw.labels >= 0).sum())} vertices; smallest {int(sizes.min())}, largest {int(sizes.max())}"
+    )
     return Result(msg, warnings, {"clusters": cw, "markers": use})
 
 
 # ---------------------------------------------------------------- bake
+
 
 def bake_frames(ob) -> np.ndarray:
     """Scene frames of the take's samples (where markers and shape keys are keyed)."""
@@ -1197,7 +1361,7 @@ def gap_mask(ob, frames=None) -> np.ndarray:
         keys = _key_frames(e) if e is not None else np.zeros(0)
         keyed = np.zeros(k, dtype=bool)
         if len(keys):
-            i = np.searchsorted(keys, lo, side="right")          # the first key after lo
+            i = np.searchsorted(keys, lo, side="right")  # the first key after lo
             keyed = (i < len(keys)) & (keys[np.minimum(i, len(keys) - 1)] < hi)
         for a, b in zip(lo[~keyed], hi[~keyed]):
             out[(frames > a) & (frames < b), j] = True
@@ -1213,8 +1377,9 @@ def neutral_sample_range(ob) -> tuple:
     if ne < 0:
         return nf, nf
     if not nf <= ne < s.n_frames:
-        raise FaceLBSError(f"the neutral range {nf}-{ne} is not inside the take (0..{s.n_frames - 1}) "
-                           f"or ends before it starts")
+        raise FaceLBSError(
+            f"the neutral range {nf}-{ne} is not inside the take (0..{s.n_frames - 1}) or ends before it starts"
+        )
     return nf, ne
 
 
@@ -1257,15 +1422,17 @@ def bake(ob, *, scene=None, context=None) -> Result:
     gains = marker_gains(ob)
     plan, warnings = _bake_plan(ob, names)
     if not plan:
-        raise FaceLBSError(f"no FP.* vertex groups for the markers of {s.take!r} on {ob.name!r}: "
-                           "build clusters first (FaceLBS panel, step 3)")
+        raise FaceLBSError(
+            f"no FP.* vertex groups for the markers of {s.take!r} on {ob.name!r}: "
+            "build clusters first (FaceLBS panel, step 3)"
+        )
     empties = marker_empties(ob)
     warnings += [f"marker {m!r} has no marker empty: it contributes nothing" for m in names if m not in empties]
 
     frames = bake_frames(ob)
     pos = sample_markers(ob, frames)
     with np.errstate(invalid="ignore"):
-        neutral = pos[nf] if ne == nf else np.nanmean(pos[nf:ne + 1], axis=0)
+        neutral = pos[nf] if ne == nf else np.nanmean(pos[nf : ne + 1], axis=0)
     # Gains are applied here, not at import, so animators can tweak them and re-bake.
     dF = (pos - neutral[None]) * gains[None, :, None]
     # Where a marker has no data it holds its neutral offset (see gap_mask).
@@ -1281,8 +1448,9 @@ def bake(ob, *, scene=None, context=None) -> Result:
 
     me = ob.data
     if me.shape_keys is not None and not me.shape_keys.use_relative:
-        raise FaceLBSError(f"the shape keys of {ob.name!r} are absolute ('Relative' is off): "
-                           "FaceLBS needs relative shape keys")
+        raise FaceLBSError(
+            f"the shape keys of {ob.name!r} are absolute ('Relative' is off): FaceLBS needs relative shape keys"
+        )
     if me.shape_keys is None:
         ob.shape_key_add(name="Basis", from_mix=False)
         s.made_basis = True
@@ -1299,8 +1467,9 @@ def bake(ob, *, scene=None, context=None) -> Result:
 
     with Progress(len(wanted) + 2, context) as prog:
         # This take's curves for keys it no longer has; the keys themselves go once no take uses them.
-        stale = {kb.name for kb in key.key_blocks
-                 if kb.name.startswith(KEY_PREFIX) and kb != ref and kb.name not in wanted}
+        stale = {
+            kb.name for kb in key.key_blocks if kb.name.startswith(KEY_PREFIX) and kb != ref and kb.name not in wanted
+        }
         if stale:
             stale_paths = {_key_path(n) for n in stale}
             anim.remove_fcurves(key, lambda fc: fc.data_path in stale_paths)
@@ -1341,8 +1510,7 @@ def bake(ob, *, scene=None, context=None) -> Result:
             kb.slider_min = -1.0
             kb.slider_max = 1.0
             kb.mute = False
-            anim.write_fcurve(key, path, 0, frames, dF[:, j, a] / sc,
-                              group=FCURVE_GROUP, default_action_name=act.name)
+            anim.write_fcurve(key, path, 0, frames, dF[:, j, a] / sc, group=FCURVE_GROUP, default_action_name=act.name)
             prog.step()
         key[SCALES_PROP] = scales
         prog.step()
@@ -1369,12 +1537,24 @@ def bake(ob, *, scene=None, context=None) -> Result:
         msg += f"; {extended}"
     if np.any(gains != 1.0):
         msg += f"; gain {s.gain:g}" + (", per-marker gains" if np.ptp(gains) > 0 else "")
-    return Result(msg, warnings, {"keys": list(wanted), "frames": frames, "dF": dF, "scales": scale,
-                                  "held": held, "gains": gains, "action": act,
-                                  "key_scales": {k: scales[k] for k in wanted}})
+    return Result(
+        msg,
+        warnings,
+        {
+            "keys": list(wanted),
+            "frames": frames,
+            "dF": dF,
+            "scales": scale,
+            "held": held,
+            "gains": gains,
+            "action": act,
+            "key_scales": {k: scales[k] for k in wanted},
+        },
+    )
 
 
 # ---------------------------------------------------------------- takes
+
 
 def _fcurve_abs_max(fc) -> float:
     n = len(fc.keyframe_points)
@@ -1454,7 +1634,7 @@ def _ensure_take(ob, key, take):
         adt = key.animation_data
         cur = adt.action if adt is not None else None
         if _is_take_action(cur) and TAKE_PROP not in cur and not any(t.action == cur for t in s.takes):
-            act = cur          # a file baked before takes existed: its action becomes this take's
+            act = cur  # a file baked before takes existed: its action becomes this take's
         else:
             act = bpy.data.actions.new(f"FaceLBS.{take}")
         act[ROLE] = ROLE_KEY_ACTION
@@ -1495,7 +1675,7 @@ def _push_user_action(ob, key) -> str:
     start, _end = ua.frame_range
     strip = track.strips.new(ua.name, int(math.floor(start)), ua)
     if strip.frame_start != strip.action_frame_start:
-        strip.frame_start_ui = strip.action_frame_start    # keep the action on its own frames
+        strip.frame_start_ui = strip.action_frame_start  # keep the action on its own frames
     if us is not None:
         strip.action_slot = us
     strip.blend_type = adt.action_blend_type
@@ -1515,7 +1695,7 @@ def _restore_user_action(ob, key):
     if ua is None or adt is None:
         return
     if adt.action is not None and not _is_take_action(adt.action):
-        return        # the user assigned an action of their own since: both stay as they are
+        return  # the user assigned an action of their own since: both stay as they are
     track = adt.nla_tracks.get(s.user_track)
     if track is not None and len(track.strips) and all(st.action == ua for st in track.strips):
         adt.nla_tracks.remove(track)
@@ -1584,8 +1764,7 @@ def remove_take(ob, take) -> Result:
         used = _keys_used(key, bags)
         scales = dict(key[SCALES_PROP].to_dict()) if SCALES_PROP in key else {}
         ref = key.reference_key
-        doomed = [kb for kb in key.key_blocks if kb.name.startswith(KEY_PREFIX) and kb != ref
-                  and kb.name not in used]
+        doomed = [kb for kb in key.key_blocks if kb.name.startswith(KEY_PREFIX) and kb != ref and kb.name not in used]
         for kb in doomed:
             scales.pop(kb.name, None)
             ob.shape_key_remove(kb)
@@ -1609,6 +1788,7 @@ def remove_take(ob, take) -> Result:
 
 # ---------------------------------------------------------------- clear
 
+
 def clear(ob, *, scene=None) -> Result:
     """Remove what FaceLBS made on ``ob``; the user's keys, groups, modifiers and animation stay."""
     _check_face(ob)
@@ -1626,8 +1806,7 @@ def clear(ob, *, scene=None) -> Result:
         n_curves += anim.remove_fcurves(key, _is_own_fcurve)
         adt = key.animation_data
         act = adt.action if adt is not None else None
-        if (act is not None and act.get(ROLE) == ROLE_KEY_ACTION and _action_is_empty(act)
-                and _only_user_is(act, key)):
+        if act is not None and act.get(ROLE) == ROLE_KEY_ACTION and _action_is_empty(act) and _only_user_is(act, key):
             adt.action = None
             bpy.data.actions.remove(act)
         if adt is not None and adt.action is None and not adt.drivers and not adt.nla_tracks:
@@ -1653,5 +1832,7 @@ def clear(ob, *, scene=None) -> Result:
     ob.property_unset("facelbs")
     ob.data.update()
     head = ", the head motion" if n_head else ""
-    return Result(f"Cleared FaceLBS from {ob.name!r}: {n_keys} shape keys, {n_curves} curves, "
-                  f"{n_groups} vertex groups, {n_empties} empties{head}")
+    return Result(
+        f"Cleared FaceLBS from {ob.name!r}: {n_keys} shape keys, {n_curves} curves, "
+        f"{n_groups} vertex groups, {n_empties} empties{head}"
+    )

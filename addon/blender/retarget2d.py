@@ -44,8 +44,18 @@ from ..core.track import Track
 from . import pipeline
 
 __all__ = [
-    "DEPTH_MODES", "VIEW_AXES", "SOURCES", "BVHRayCaster", "Lift2DResult", "face_mesh",
-    "existing_feature_points", "place_feature_points", "lift", "lift_details", "settings", "lift_for_import",
+    "DEPTH_MODES",
+    "VIEW_AXES",
+    "SOURCES",
+    "BVHRayCaster",
+    "Lift2DResult",
+    "face_mesh",
+    "existing_feature_points",
+    "place_feature_points",
+    "lift",
+    "lift_details",
+    "settings",
+    "lift_for_import",
 ]
 
 DEPTH_MODES = project2d.DEPTH_MODES
@@ -63,6 +73,7 @@ _SHOWN = 6
 
 
 # ---------------------------------------------------------------- mesh and rays
+
 
 def face_mesh(ob):
     """(rest vertices (N, 3) float64, triangles (T, 3) int64), face-local: what the feature points sit on."""
@@ -116,6 +127,7 @@ class BVHRayCaster:
 
 
 # ---------------------------------------------------------------- feature points
+
 
 def existing_feature_points(ob) -> dict:
     """Feature-point name -> face-local position (3,) of the face's feature-point empties, as they are now."""
@@ -178,8 +190,9 @@ def _on_surface(uv, basis, verts, caster, vis, local):
     return out, missed
 
 
-def _layout_positions(verts, view_axis, up_axis, targets, want, neutral_2d, known_idx, known_fp, basis,
-                      skip=frozenset()):
+def _layout_positions(
+    verts, view_axis, up_axis, targets, want, neutral_2d, known_idx, known_fp, basis, skip=frozenset()
+):
     """Positions of the layout-named feature points ``want`` (indices) and the layout used, or (None, None).
 
     Each of sample.LAYOUTS is placed on the mesh; the one whose positions (with the
@@ -212,8 +225,19 @@ def _layout_positions(verts, view_axis, up_axis, targets, want, neutral_2d, know
     return best[2], best[1]
 
 
-def place_feature_points(ob, names, neutral_2d, *, targets=None, view_axis="-Y", up_axis=None,
-                         existing=None, mesh=None, caster=None, guessed=()):
+def place_feature_points(
+    ob,
+    names,
+    neutral_2d,
+    *,
+    targets=None,
+    view_axis="-Y",
+    up_axis=None,
+    existing=None,
+    mesh=None,
+    caster=None,
+    guessed=(),
+):
     """Face-local feature point (M, 3) of each marker, and where each came from (SOURCES), and the layout used.
 
     neutral_2d (M, 2): the markers' pixels at the neutral frame, y up, all finite.
@@ -249,8 +273,9 @@ def place_feature_points(ob, names, neutral_2d, *, targets=None, view_axis="-Y",
     known = [j for j in range(m) if src[j] and j not in guessed]
     want = [j for j in range(m) if not src[j] and targets[j] in sample.FACE_MARKERS_33]
     if want:
-        pos, layout = _layout_positions(verts, view_axis, up_axis, targets, want, n2, known, fp[known], basis,
-                                        skip=guessed)
+        pos, layout = _layout_positions(
+            verts, view_axis, up_axis, targets, want, n2, known, fp[known], basis, skip=guessed
+        )
         if pos is not None:
             fp[want] = pos
             for j in want:
@@ -278,6 +303,7 @@ def place_feature_points(ob, names, neutral_2d, *, targets=None, view_axis="-Y",
 
 # ---------------------------------------------------------------- the lift
 
+
 @dataclass
 class Lift2DResult:
     """What lift_details did: positions (F, M, 3) face-local (NaN for gaps), the feature points (M, 3)
@@ -296,8 +322,7 @@ class Lift2DResult:
 def _err_at(err: FaceLBSError, path) -> FaceLBSError:
     if err.path is not None or not path:
         return err
-    return FaceLBSError(err.message, path=path, line=err.line, column=err.column, frame=err.frame,
-                        marker=err.marker)
+    return FaceLBSError(err.message, path=path, line=err.line, column=err.column, frame=err.frame, marker=err.marker)
 
 
 def _resolve_stable(stable, names, targets, notes):
@@ -314,21 +339,38 @@ def _resolve_stable(stable, names, targets, notes):
         elif n not in out:
             out.append(n)
     if unknown:
-        notes.append(f"stable markers not in the take, ignored: {', '.join(unknown[:_SHOWN])}"
-                     + (" ..." if len(unknown) > _SHOWN else ""))
+        notes.append(
+            f"stable markers not in the take, ignored: {', '.join(unknown[:_SHOWN])}"
+            + (" ..." if len(unknown) > _SHOWN else "")
+        )
     return out
 
 
 def _count_sources(src) -> str:
-    words = {SOURCE_FEATURE_POINT: "from the face's feature points", SOURCE_LAYOUT: "placed by the face layout",
-             SOURCE_FIT: "fitted from the others' neutral pixels",
-             SOURCE_BOX: "placed by fitting the markers' box to the front of the mesh"}
+    words = {
+        SOURCE_FEATURE_POINT: "from the face's feature points",
+        SOURCE_LAYOUT: "placed by the face layout",
+        SOURCE_FIT: "fitted from the others' neutral pixels",
+        SOURCE_BOX: "placed by fitting the markers' box to the front of the mesh",
+    }
     parts = [f"{src.count(k)} {words[k]}" for k in SOURCES if src.count(k)]
     return ", ".join(parts)
 
 
-def lift_details(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_axis="-Y", up_axis=None,
-                 y_down=False, stable=None, mapping=None, feature_points=None, ray_cast=None) -> Lift2DResult:
+def lift_details(
+    ob,
+    track: Track,
+    neutral_index: int,
+    *,
+    depth="SURFACE",
+    view_axis="-Y",
+    up_axis=None,
+    y_down=False,
+    stable=None,
+    mapping=None,
+    feature_points=None,
+    ray_cast=None,
+) -> Lift2DResult:
     """lift() with everything it found (see Lift2DResult)."""
     src_path = track.source or None
     if track.dims != 2:
@@ -336,7 +378,7 @@ def lift_details(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_
     mode = str(depth).upper()
     if mode not in DEPTH_MODES:
         raise FaceLBSError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
-    project2d.front_basis(view_axis, up_axis)       # a bad axis is refused before anything else
+    project2d.front_basis(view_axis, up_axis)  # a bad axis is refused before anything else
     n, m = track.n_frames, track.n_markers
     nf = int(neutral_index)
     if not 0 <= nf < n:
@@ -357,11 +399,12 @@ def lift_details(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_
     seen = np.isfinite(p[..., 0])
     use = [j for j in range(m) if seen[:, j].any()]
     if len(use) < m:
-        notes.append(f"{m - len(use)} markers have no samples in the take and are not lifted: "
-                     + ", ".join(names[j] for j in range(m) if j not in use)[:200])
+        notes.append(
+            f"{m - len(use)} markers have no samples in the take and are not lifted: "
+            + ", ".join(names[j] for j in range(m) if j not in use)[:200]
+        )
     if len(use) < 2:
-        raise FaceLBSError("a 2D track needs at least 2 markers with samples to map it onto the face",
-                           path=src_path)
+        raise FaceLBSError("a 2D track needs at least 2 markers with samples to map it onto the face", path=src_path)
     # A marker missing at the neutral frame gets its neutral pixel from the samples around it
     # (as the import does for 3D); the frame itself stays a gap.
     patched = [j for j in use if not seen[nf, j]]
@@ -382,8 +425,17 @@ def lift_details(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_
 
     sub = [names[j] for j in use]
     fp, src, layout = place_feature_points(
-        ob, sub, p[nf, use], targets=[targets[j] for j in use], view_axis=view_axis, up_axis=up_axis,
-        existing=feature_points, mesh=(verts, tris), caster=caster, guessed=[use.index(j) for j in patched])
+        ob,
+        sub,
+        p[nf, use],
+        targets=[targets[j] for j in use],
+        view_axis=view_axis,
+        up_axis=up_axis,
+        existing=feature_points,
+        mesh=(verts, tris),
+        caster=caster,
+        guessed=[use.index(j) for j in patched],
+    )
     stable_names = _resolve_stable(stable, sub, [targets[j] for j in use], notes)
     unsure = [names[j] for j in patched if names[j] in stable_names]
     if unsure:
@@ -397,31 +449,67 @@ def lift_details(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_
     weights = np.array([0.0 if j in patched else 1.0 for j in use])
     if weights.sum() < 2:
         weights = None
-    tr2 = Track(names=sub, positions=p[:, use], rate=track.rate, first_frame=track.first_frame,
-                units=track.units, source=track.source, rate_from_file=track.rate_from_file, warnings=[],
-                format=track.format)
+    tr2 = Track(
+        names=sub,
+        positions=p[:, use],
+        rate=track.rate,
+        first_frame=track.first_frame,
+        units=track.units,
+        source=track.source,
+        rate_from_file=track.rate_from_file,
+        warnings=[],
+        format=track.format,
+    )
     try:
         out, info = project2d.lift_track(
-            tr2, fp, nf, view_axis=view_axis, up_axis=up_axis, y_down=False, depth=mode,
-            mesh=(verts, tris) if mode == "SURFACE" else None, stable=stable_names or None,
-            ray_cast=caster, map_weights=weights)
+            tr2,
+            fp,
+            nf,
+            view_axis=view_axis,
+            up_axis=up_axis,
+            y_down=False,
+            depth=mode,
+            mesh=(verts, tris) if mode == "SURFACE" else None,
+            stable=stable_names or None,
+            ray_cast=caster,
+            map_weights=weights,
+        )
     except FaceLBSError as err:
         raise _err_at(err, src_path) from None
     pos = np.full((n, m, 3), np.nan)
     pos[:, use] = out.positions
     for j in patched:
         pos[nf, j] = np.nan
-    notes.append("2D feature points: " + _count_sources(src)
-                 + (f" ({layout} layout)" if layout else ""))
+    notes.append("2D feature points: " + _count_sources(src) + (f" ({layout} layout)" if layout else ""))
     if stable_names:
         notes.append(f"2D head motion removed on {len(stable_names)} stable markers: {', '.join(stable_names)}")
     notes += out.warnings
-    return Lift2DResult(positions=pos, feature_points=fp, sources=src, layout=layout, info=info,
-                        lifted=sub, stable=stable_names, notes=notes)
+    return Lift2DResult(
+        positions=pos,
+        feature_points=fp,
+        sources=src,
+        layout=layout,
+        info=info,
+        lifted=sub,
+        stable=stable_names,
+        notes=notes,
+    )
 
 
-def lift(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_axis="-Y", up_axis=None, y_down=False,
-         stable=None, mapping=None, feature_points=None, ray_cast=None):
+def lift(
+    ob,
+    track: Track,
+    neutral_index: int,
+    *,
+    depth="SURFACE",
+    view_axis="-Y",
+    up_axis=None,
+    y_down=False,
+    stable=None,
+    mapping=None,
+    feature_points=None,
+    ray_cast=None,
+):
     """A 2D track (pixels) as face-local 3D marker positions on ``ob``: (positions (F, M, 3), notes).
 
     neutral_index: the track sample (from 0) where the face is at rest. depth:
@@ -438,12 +526,24 @@ def lift(ob, track: Track, neutral_index: int, *, depth="SURFACE", view_axis="-Y
     NaN samples stay NaN (so do markers with no samples); a marker missing at the
     neutral frame gets its neutral pixel interpolated from the samples around it.
     """
-    r = lift_details(ob, track, neutral_index, depth=depth, view_axis=view_axis, up_axis=up_axis, y_down=y_down,
-                     stable=stable, mapping=mapping, feature_points=feature_points, ray_cast=ray_cast)
+    r = lift_details(
+        ob,
+        track,
+        neutral_index,
+        depth=depth,
+        view_axis=view_axis,
+        up_axis=up_axis,
+        y_down=y_down,
+        stable=stable,
+        mapping=mapping,
+        feature_points=feature_points,
+        ray_cast=ray_cast,
+    )
     return r.positions, r.notes
 
 
 # ---------------------------------------------------------------- import settings
+
 
 def settings(ob) -> dict:
     """The 2D import options of ``ob`` (``ob.facelbs_mapping``; defaults where it is not registered)."""
@@ -451,14 +551,27 @@ def settings(ob) -> dict:
     if pg is None:
         return {"depth": "SURFACE", "view_axis": "-Y", "y_down": False, "mapping": {}, "stable": None}
     pairs = {p.marker: p.feature_point for p in pg.pairs if p.marker and p.feature_point}
-    return {"depth": pg.depth_2d, "view_axis": pg.view_axis, "y_down": bool(pg.y_down), "mapping": pairs,
-            "stable": pg.stable or None}
+    return {
+        "depth": pg.depth_2d,
+        "view_axis": pg.view_axis,
+        "y_down": bool(pg.y_down),
+        "mapping": pairs,
+        "stable": pg.stable or None,
+    }
 
 
 def lift_for_import(ob, track: Track, neutral_index: int) -> np.ndarray:
     """lift() with ``ob``'s options (settings), for the import: its notes go onto ``track.warnings``."""
     opt = settings(ob)
-    pos, notes = lift(ob, track, neutral_index, depth=opt["depth"], view_axis=opt["view_axis"],
-                      y_down=opt["y_down"], stable=opt["stable"], mapping=opt["mapping"] or None)
+    pos, notes = lift(
+        ob,
+        track,
+        neutral_index,
+        depth=opt["depth"],
+        view_axis=opt["view_axis"],
+        y_down=opt["y_down"],
+        stable=opt["stable"],
+        mapping=opt["mapping"] or None,
+    )
     track.warnings = list(track.warnings) + notes
     return pos

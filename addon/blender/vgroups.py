@@ -22,6 +22,7 @@ def _attribute_convert_to_group():
     # directly, with bpy.ops as the fallback should the internal module move.
     try:
         from _bpy import ops as _ops
+
         call = _ops.call
     except (ImportError, AttributeError):
         bpy.ops.geometry.attribute_convert(mode="VERTEX_GROUP")
@@ -98,7 +99,7 @@ def read_groups(ob, names) -> np.ndarray:
             keys.append(k)
         buf = np.empty(3 * nv, dtype=np.float32)
         for s in range(0, len(present), 3):
-            chunk = present[s:s + 3]
+            chunk = present[s : s + 3]
             for a, k in enumerate(keys):
                 k.vertex_group = chunk[a][1] if a < len(chunk) else ""
                 k.mute = a >= len(chunk)

@@ -35,20 +35,26 @@ COLOR_ITEMS = (
 LAYOUT_NONE = "NONE"
 LAYOUT_ITEMS = ((LAYOUT_NONE, "None", "Name the markers M01, M02, ... in reading order"),) + tuple(
     (p, p, f"Name the markers by the shipped preset {p!r} (its 33-marker face layout)")
-    for p in core_mapping.list_presets())
+    for p in core_mapping.list_presets()
+)
 
 # Seconds of work per TIMER event: short enough that the UI stays responsive.
 STEP_SECONDS = 0.05
-CLIP_OBJECT = ""          # the clip's camera tracking object (what the Movie Clip Editor shows first)
+CLIP_OBJECT = ""  # the clip's camera tracking object (what the Movie Clip Editor shows first)
 
 
-def extraction_options(*, color="AUTO", min_radius=2.0, max_radius=0.0, threshold=0.0, neutral_frame=0,
-                       layout=LAYOUT_NONE) -> dict:
+def extraction_options(
+    *, color="AUTO", min_radius=2.0, max_radius=0.0, threshold=0.0, neutral_frame=0, layout=LAYOUT_NONE
+) -> dict:
     """Operator values -> MarkerExtraction options (0 = automatic for max_radius and threshold)."""
-    return dict(color=color.lower(), min_radius=float(min_radius),
-                max_radius=float(max_radius) if max_radius > 0 else None,
-                threshold=float(threshold) if threshold > 0 else None,
-                neutral_frame=int(neutral_frame), layout=None if layout == LAYOUT_NONE else layout)
+    return dict(
+        color=color.lower(),
+        min_radius=float(min_radius),
+        max_radius=float(max_radius) if max_radius > 0 else None,
+        threshold=float(threshold) if threshold > 0 else None,
+        neutral_frame=int(neutral_frame),
+        layout=None if layout == LAYOUT_NONE else layout,
+    )
 
 
 def open_extraction(path, *, default_rate=None, **options) -> video.MarkerExtraction:
@@ -81,22 +87,30 @@ def apply_track(context, ob, track, *, write_clip=True, neutral_frame=0, set_sce
     from the scene's start frame; with write_clip the footage is loaded as a movie clip starting
     on that frame too, its tracks one per marker (clip.write_clip_tracks)."""
     scene = context.scene
-    result = pipeline.import_track_data(ob, track, align="AUTO", neutral_frame=neutral_frame, scene=scene,
-                                        context=context, set_scene_rate=set_scene_rate,
-                                        frame_start=scene.frame_start)
+    result = pipeline.import_track_data(
+        ob,
+        track,
+        align="AUTO",
+        neutral_frame=neutral_frame,
+        scene=scene,
+        context=context,
+        set_scene_rate=set_scene_rate,
+        frame_start=scene.frame_start,
+    )
     if not write_clip:
         return result
     try:
         mc = bpy.data.movieclips.load(track.source, check_existing=False)
     except RuntimeError as e:
         # The markers are on the face already; only the inspection copy is missing.
-        result.warnings.append(f"the markers are imported, but Blender cannot open {track.source} as a "
-                               f"movie clip: {e}")
+        result.warnings.append(f"the markers are imported, but Blender cannot open {track.source} as a movie clip: {e}")
         return result
     mc.frame_start = scene.frame_start
     clipmod.write_clip_tracks(mc, track, CLIP_OBJECT, frame_start=scene.frame_start)
-    result.message += (f"; movie clip {mc.name!r} holds the {track.n_markers} tracks (fix them in the "
-                       f"Movie Clip Editor, then Import Clip Tracks)")
+    result.message += (
+        f"; movie clip {mc.name!r} holds the {track.n_markers} tracks (fix them in the "
+        f"Movie Clip Editor, then Import Clip Tracks)"
+    )
     return result
 
 
@@ -108,29 +122,59 @@ class FACELBS_OT_extract_video(_FaceOperator, bpy.types.Operator):
     bl_label = "Extract from Video"
     bl_options = {"REGISTER", "UNDO"}
 
-    filepath: StringProperty(name="File Path", subtype="FILE_PATH", options={"SKIP_SAVE"},
-                             description="A video, or one image of a numbered image sequence")
+    filepath: StringProperty(
+        name="File Path",
+        subtype="FILE_PATH",
+        options={"SKIP_SAVE"},
+        description="A video, or one image of a numbered image sequence",
+    )
     filter_glob: StringProperty(default=VIDEO_GLOB, options={"HIDDEN"})
     color: EnumProperty(name="Dot Colour", items=COLOR_ITEMS, default="AUTO")
-    min_radius: FloatProperty(name="Min Radius", default=2.0, min=0.5, soft_max=50.0, subtype="PIXEL",
-                              description="Smallest dot radius, in pixels of the video")
-    max_radius: FloatProperty(name="Max Radius", default=0.0, min=0.0, soft_max=200.0, subtype="PIXEL",
-                              description="Largest dot radius in pixels (0: 2% of the frame's shorter side)")
-    threshold: FloatProperty(name="Threshold", default=0.0, min=0.0, max=255.0,
-                             description="How much a dot must stand out from the skin, 0-255 "
-                                         "(0: from the first frame's noise)")
-    neutral_frame: IntProperty(name="Neutral Frame", default=0, min=0,
-                               description="Index (from 0) of the video frame where the face is at rest; "
-                                           "its dots are the markers")
-    layout: EnumProperty(name="Layout", items=LAYOUT_ITEMS, default=LAYOUT_NONE,
-                         description="Name the markers after a marker layout")
-    write_clip: BoolProperty(name="Write Movie Clip", default=True,
-                             description="Also load the video as a movie clip with one track per marker, to "
-                                         "inspect and fix them in the Movie Clip Editor (then Import Clip "
-                                         "Tracks)")
-    set_scene_rate: BoolProperty(name="Set Scene Rate", default=False,
-                                 description="Set the scene's frame rate to the video's, so each video frame "
-                                             "is one scene frame (as the movie clip plays)")
+    min_radius: FloatProperty(
+        name="Min Radius",
+        default=2.0,
+        min=0.5,
+        soft_max=50.0,
+        subtype="PIXEL",
+        description="Smallest dot radius, in pixels of the video",
+    )
+    max_radius: FloatProperty(
+        name="Max Radius",
+        default=0.0,
+        min=0.0,
+        soft_max=200.0,
+        subtype="PIXEL",
+        description="Largest dot radius in pixels (0: 2% of the frame's shorter side)",
+    )
+    threshold: FloatProperty(
+        name="Threshold",
+        default=0.0,
+        min=0.0,
+        max=255.0,
+        description="How much a dot must stand out from the skin, 0-255 (0: from the first frame's noise)",
+    )
+    neutral_frame: IntProperty(
+        name="Neutral Frame",
+        default=0,
+        min=0,
+        description="Index (from 0) of the video frame where the face is at rest; its dots are the markers",
+    )
+    layout: EnumProperty(
+        name="Layout", items=LAYOUT_ITEMS, default=LAYOUT_NONE, description="Name the markers after a marker layout"
+    )
+    write_clip: BoolProperty(
+        name="Write Movie Clip",
+        default=True,
+        description="Also load the video as a movie clip with one track per marker, to "
+        "inspect and fix them in the Movie Clip Editor (then Import Clip "
+        "Tracks)",
+    )
+    set_scene_rate: BoolProperty(
+        name="Set Scene Rate",
+        default=False,
+        description="Set the scene's frame rate to the video's, so each video frame "
+        "is one scene frame (as the movie clip plays)",
+    )
 
     def invoke(self, context, event):
         if self.filepath:
@@ -142,20 +186,40 @@ class FACELBS_OT_extract_video(_FaceOperator, bpy.types.Operator):
         layout = self.layout
         layout.use_property_split = True
         layout.use_property_decorate = False
-        for name in ("color", "min_radius", "max_radius", "threshold", "neutral_frame", "layout",
-                     "write_clip", "set_scene_rate"):
+        for name in (
+            "color",
+            "min_radius",
+            "max_radius",
+            "threshold",
+            "neutral_frame",
+            "layout",
+            "write_clip",
+            "set_scene_rate",
+        ):
             layout.prop(self, name)
 
     def _options(self):
-        return dict(color=self.color, min_radius=self.min_radius, max_radius=self.max_radius,
-                    threshold=self.threshold, neutral_frame=self.neutral_frame, layout=self.layout)
+        return dict(
+            color=self.color,
+            min_radius=self.min_radius,
+            max_radius=self.max_radius,
+            threshold=self.threshold,
+            neutral_frame=self.neutral_frame,
+            layout=self.layout,
+        )
 
     def _finish(self, context, ob_name, track):
         ob = bpy.data.objects.get(ob_name)
         if ob is None or ob.type != "MESH":
             raise FaceLBSError(f"the face {ob_name!r} is gone")
-        result = apply_track(context, ob, track, write_clip=self.write_clip, neutral_frame=self.neutral_frame,
-                             set_scene_rate=self.set_scene_rate)
+        result = apply_track(
+            context,
+            ob,
+            track,
+            write_clip=self.write_clip,
+            neutral_frame=self.neutral_frame,
+            set_scene_rate=self.set_scene_rate,
+        )
         for w in result.warnings:
             self.report({"WARNING"}, w)
         self.report({"INFO"}, result.message)
@@ -185,8 +249,14 @@ class FACELBS_OT_extract_video(_FaceOperator, bpy.types.Operator):
         return {"RUNNING_MODAL"}
 
     def _status(self, context, fraction):
-        text = None if fraction is None else (f"Extracting markers from {os.path.basename(self._ex.path)}: "
-                                              f"{100 * fraction:.0f}%  (frame {self._ex.frames_read})   Esc: cancel")
+        text = (
+            None
+            if fraction is None
+            else (
+                f"Extracting markers from {os.path.basename(self._ex.path)}: "
+                f"{100 * fraction:.0f}%  (frame {self._ex.frames_read})   Esc: cancel"
+            )
+        )
         if context.area is not None:
             context.area.header_text_set(text)
         if context.workspace is not None:
@@ -194,7 +264,7 @@ class FACELBS_OT_extract_video(_FaceOperator, bpy.types.Operator):
 
     def _stop(self, context):
         self._ex.close()
-        if self._timer is None:         # stopped already
+        if self._timer is None:  # stopped already
             return
         wm = context.window_manager
         wm.event_timer_remove(self._timer)

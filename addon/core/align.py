@@ -61,21 +61,21 @@ _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 _NO_UNITS = ("", "unknown", "px", "none")
 
 # Score weights (the residual term is RMS distance / face size, ~0.001-0.05 for a good fit).
-_W_NAMES = 1.0     # a violated name constraint outweighs any residual difference
+_W_NAMES = 1.0  # a violated name constraint outweighs any residual difference
 _W_UP_PRIOR = 0.03  # contradicting the capture's stated up axis
-_W_FRONT = 0.01    # tie-break: markers on the back of the mesh
-_W_SCALE = 0.05    # per unit of |log(scale / expected scale)| beyond the tolerance below
-_SCALE_TOL, _SCALE_BOUND = 1.6, 2.5              # unknown units: spread-ratio guess, rough
+_W_FRONT = 0.01  # tie-break: markers on the back of the mesh
+_W_SCALE = 0.05  # per unit of |log(scale / expected scale)| beyond the tolerance below
+_SCALE_TOL, _SCALE_BOUND = 1.6, 2.5  # unknown units: spread-ratio guess, rough
 _SCALE_TOL_KNOWN, _SCALE_BOUND_KNOWN = 1.25, 2.0  # known units: performer and character faces differ
-_TRIM = 0.1        # fraction of worst markers ignored by the first, coarse iterations
-_OUTLIER = 0.05    # later a marker farther than this x face size off the surface is an outlier
-_STAGE_A = 10      # point-to-point iterations for every candidate
-_KEEP = 4          # candidates refined to convergence
+_TRIM = 0.1  # fraction of worst markers ignored by the first, coarse iterations
+_OUTLIER = 0.05  # later a marker farther than this x face size off the surface is an outlier
+_STAGE_A = 10  # point-to-point iterations for every candidate
+_KEEP = 4  # candidates refined to convergence
 _HOP_SHIFT = 0.06  # restarts: shift by this x face size along each mesh axis ...
 _HOP_SCALES = (1.0, 0.92, 1.08)  # ... and rescale by these
 _HOP_ROUNDS = 3
 _HOP_MARGIN = 0.02  # ... also from the best differently turned fit if it scores within this of the best
-_HOP_ITERS = 10    # iterations every restart gets before the best few go on
+_HOP_ITERS = 10  # iterations every restart gets before the best few go on
 _CONVERGED = 1e-8  # largest parameter step (radians, log-scale, face sizes) that counts as converged
 
 _AXIS = {"X": 0, "Y": 1, "Z": 2}
@@ -83,6 +83,7 @@ _DEFAULT_FRONT = {"Z": "-Y", "-Z": "Y", "Y": "Z", "-Y": "-Z", "X": "-Y", "-X": "
 
 
 # --------------------------------------------------------------------------- similarity
+
 
 @dataclass
 class Similarity:
@@ -98,11 +99,11 @@ class Similarity:
         self.t = np.asarray(self.t, dtype=np.float64).reshape(3)
 
     @classmethod
-    def identity(cls) -> "Similarity":
+    def identity(cls) -> Similarity:
         return cls(1.0, np.eye(3), np.zeros(3))
 
     @classmethod
-    def from_matrix(cls, m) -> "Similarity":
+    def from_matrix(cls, m) -> Similarity:
         """From a 4x4 (or 3x4) matrix of a uniform scale, rotation and translation."""
         m = np.asarray(m, dtype=np.float64)
         if m.shape not in ((4, 4), (3, 4)):
@@ -126,10 +127,10 @@ class Similarity:
         out[:3, 3] = self.t
         return out
 
-    def inverse(self) -> "Similarity":
+    def inverse(self) -> Similarity:
         return Similarity(1.0 / self.s, self.R.T, -(self.R.T @ self.t) / self.s)
 
-    def compose(self, other: "Similarity") -> "Similarity":
+    def compose(self, other: Similarity) -> Similarity:
         """self after other: x -> self.apply(other.apply(x)) (matrix self @ other)."""
         return Similarity(self.s * other.s, self.R @ other.R, self.s * self.R @ other.t + self.t)
 
@@ -147,6 +148,7 @@ def unit_scale(units) -> float | None:
 
 
 # --------------------------------------------------------------------------- axes and orientation
+
 
 def _axis_vector(spec, what) -> np.ndarray:
     s = str(spec).strip().upper().replace("NEG_", "-").replace("MINUS_", "-").replace("POS_", "")
@@ -201,8 +203,10 @@ def parse_orientation(spec, mesh_frame) -> np.ndarray:
         found = _ORIENT_RE.findall(s)
         roles = {("UP" if r == "UP" else "FORWARD"): a for a, r in found}
         if len(found) != 2 or set(roles) != {"UP", "FORWARD"} or _ORIENT_RE.sub("", s).strip("_"):
-            raise FaceLBSError(f"orientation {spec!r} is not like 'Y_UP_Z_FORWARD' "
-                               "(the capture's up axis and the axis its face looks along)")
+            raise FaceLBSError(
+                f"orientation {spec!r} is not like 'Y_UP_Z_FORWARD' "
+                "(the capture's up axis and the axis its face looks along)"
+            )
         cap = axis_frame(roles["UP"], roles["FORWARD"], "orientation ")
         return mesh_frame @ cap.T
     r = np.asarray(spec, dtype=np.float64)
@@ -227,10 +231,44 @@ def orientation_name(R, mesh_frame) -> str:
 
 # A leading L/R glued to one of these reads as a side: Leyebrow, Rcheek, Mouth_Lend.
 _FACE_WORDS = {
-    "eye", "eyes", "eyebrow", "eyebrows", "eyelid", "brow", "brows", "lid", "lash", "cheek", "cheeks",
-    "mouth", "lip", "lips", "nose", "nostril", "jaw", "chin", "forehead", "temple", "ear", "end",
-    "corner", "side", "smile", "in", "out", "inner", "outer", "inside", "outside", "upper", "lower",
-    "up", "down", "mid", "top", "bottom",
+    "eye",
+    "eyes",
+    "eyebrow",
+    "eyebrows",
+    "eyelid",
+    "brow",
+    "brows",
+    "lid",
+    "lash",
+    "cheek",
+    "cheeks",
+    "mouth",
+    "lip",
+    "lips",
+    "nose",
+    "nostril",
+    "jaw",
+    "chin",
+    "forehead",
+    "temple",
+    "ear",
+    "end",
+    "corner",
+    "side",
+    "smile",
+    "in",
+    "out",
+    "inner",
+    "outer",
+    "inside",
+    "outside",
+    "upper",
+    "lower",
+    "up",
+    "down",
+    "mid",
+    "top",
+    "bottom",
 }
 _SIDE_TOKENS = {"l": 1, "left": 1, "lt": 1, "lft": 1, "r": -1, "right": -1, "rt": -1, "rgt": -1}
 _NOT_SIDES = {"rear"}
@@ -274,8 +312,8 @@ def marker_region(name: str) -> str:
 
 @dataclass
 class _NameConstraints:
-    side: np.ndarray      # (M,) +1 / -1 / 0
-    upper: np.ndarray     # (M,) bool
+    side: np.ndarray  # (M,) +1 / -1 / 0
+    upper: np.ndarray  # (M,) bool
     lower: np.ndarray
     nose: np.ndarray
 
@@ -283,8 +321,12 @@ class _NameConstraints:
     def from_names(cls, names):
         side = np.array([marker_side(n) for n in names], dtype=np.int64)
         reg = [marker_region(n) for n in names]
-        return cls(side, np.array([r == "upper" for r in reg]), np.array([r == "lower" for r in reg]),
-                   np.array([r == "nose" for r in reg]))
+        return cls(
+            side,
+            np.array([r == "upper" for r in reg]),
+            np.array([r == "lower" for r in reg]),
+            np.array([r == "nose" for r in reg]),
+        )
 
     @property
     def any(self) -> bool:
@@ -309,8 +351,9 @@ class _NameConstraints:
             out[:, 0] = wrong if order is None else 0.5 * (wrong + order)
         if self.upper.any() and self.lower.any():
             hu, hl = ver[:, self.upper].mean(axis=1), ver[:, self.lower].mean(axis=1)
-            frac = 0.5 * ((ver[:, self.upper] <= hl[:, None]).mean(axis=1)
-                          + (ver[:, self.lower] >= hu[:, None]).mean(axis=1))
+            frac = 0.5 * (
+                (ver[:, self.upper] <= hl[:, None]).mean(axis=1) + (ver[:, self.lower] >= hu[:, None]).mean(axis=1)
+            )
             out[:, 1] = 0.5 * ((hu <= hl).astype(float) + frac)
         if self.nose.any():
             out[:, 2] = (dep[:, self.nose].mean(axis=1) <= dep.mean(axis=1)).astype(float)
@@ -318,6 +361,7 @@ class _NameConstraints:
 
 
 # --------------------------------------------------------------------------- result
+
 
 @dataclass
 class AlignResult:
@@ -363,11 +407,14 @@ class AlignResult:
             i = int(np.nanargmax(self.residuals))
             name = self.names[i] if self.names else f"#{i}"
             worst = f", worst {name} {100 * self.relative_residuals[i]:.2f}%"
-        return (f"aligned {len(r)} markers ({self.orientation_used}, scale {self.sim.s:.6g}): residual median "
-                f"{np.median(r) if len(r) else float('nan'):.2f}% of the face size{worst}")
+        return (
+            f"aligned {len(r)} markers ({self.orientation_used}, scale {self.sim.s:.6g}): residual median "
+            f"{np.median(r) if len(r) else float('nan'):.2f}% of the face size{worst}"
+        )
 
 
 # --------------------------------------------------------------------------- fitting
+
 
 def _rodrigues(w):
     """(C, 3, 3) rotations by the rotation vectors w (C, 3)."""
@@ -425,7 +472,7 @@ def _plane_step(p, s, R, t, c, n, w, s_lo, s_hi, lam=1e-3, mu=1e-9):
     Jn = np.concatenate([(np.sum(n * a, axis=2) - rn)[..., None], np.cross(a, n), n], axis=2)  # (C, M, 7)
     Jp = np.zeros((C, M, 3, 7))
     Jp[..., :, 0] = a - e
-    Jp[..., 0, 2], Jp[..., 0, 3] = a[..., 2], -a[..., 1]       # d(w x a)/dw = -[a]x
+    Jp[..., 0, 2], Jp[..., 0, 3] = a[..., 2], -a[..., 1]  # d(w x a)/dw = -[a]x
     Jp[..., 1, 1], Jp[..., 1, 3] = -a[..., 2], a[..., 0]
     Jp[..., 2, 1], Jp[..., 2, 2] = a[..., 1], -a[..., 0]
     Jp[..., :, 4:] = np.eye(3)
@@ -459,8 +506,22 @@ def _pca_frame(x):
     return e
 
 
-def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, mesh_units=None, mesh_up="Z",
-               mesh_front=None, orientation=None, max_iter=50, fit_scale=True, index=None) -> AlignResult:
+def auto_align(
+    neutral,
+    verts,
+    tris,
+    *,
+    names=None,
+    units=None,
+    up_axis=None,
+    mesh_units=None,
+    mesh_up="Z",
+    mesh_front=None,
+    orientation=None,
+    max_iter=50,
+    fit_scale=True,
+    index=None,
+) -> AlignResult:
     """Fit the neutral markers (M, 3) onto the mesh surface with a similarity; see the module docstring.
 
     names: marker names (enable the left/right, up/down and nose checks).
@@ -551,7 +612,7 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
         # Truncated least squares: an outlier costs at most _OUTLIER, but no marker is ignored
         # (trimming the worst ones lets a shrunk, slid fit drop exactly the telling markers, e.g. the nose tip).
         dt = np.minimum(d, _OUTLIER * fs[:, None])
-        rms = np.sqrt((dt ** 2).mean(axis=1))
+        rms = np.sqrt((dt**2).mean(axis=1))
         sc = rms / fs + _W_SCALE * np.maximum(0.0, np.abs(np.log(s / s0)) - math.log(s_tol))
         pen = np.zeros((len(q), 3))
         if use_names:
@@ -582,7 +643,7 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
         saved = (s.copy(), R.copy(), t.copy())
         active = np.arange(n_c)
         done = 0
-        for done in range(1, iters + 1):
+        for done in range(1, iters + 1):  # noqa: B007 (the count is returned)
             a = active
             q, c, tri, d = closest(s[a], R[a], t[a])
             fs = np.ptp(q, axis=1).max(axis=1)
@@ -591,8 +652,11 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
             w[w.sum(axis=1) < 4] = 1.0
             if idx.n_tris == 0:
                 s1, R1, t1 = _umeyama(p, c, w, s_lo, s_hi)
-                step = (np.abs(s1 / s[a] - 1) + np.abs(R1 - R[a]).max(axis=(1, 2))
-                        + np.abs(t1 - t[a]).max(axis=1) / (s[a] * rp))
+                step = (
+                    np.abs(s1 / s[a] - 1)
+                    + np.abs(R1 - R[a]).max(axis=(1, 2))
+                    + np.abs(t1 - t[a]).max(axis=1) / (s[a] * rp)
+                )
                 s[a], R[a], t[a] = s1, R1, t1
                 active = a[step >= _CONVERGED]
             else:
@@ -613,11 +677,13 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
                     k = ~worse
                     # The distance's gradient: towards the closest point, which off an edge or corner of the
                     # surface (a marker beyond the mesh border) is not the face normal.
-                    n = np.where((d[k] > 1e-9 * fs[k, None])[..., None],
-                                 (q[k] - c[k]) / np.maximum(d[k], 1e-300)[..., None], idx.normals[tri[k]])
+                    n = np.where(
+                        (d[k] > 1e-9 * fs[k, None])[..., None],
+                        (q[k] - c[k]) / np.maximum(d[k], 1e-300)[..., None],
+                        idx.normals[tri[k]],
+                    )
                     saved[0][ok], saved[1][ok], saved[2][ok] = s[ok], R[ok], t[ok]
-                    s1, R1, t1, step = _plane_step(p, s[ok], R[ok], t[ok], c[k], n, w[k], s_lo, s_hi,
-                                                   mu=damp[ok])
+                    s1, R1, t1, step = _plane_step(p, s[ok], R[ok], t[ok], c[k], n, w[k], s_lo, s_hi, mu=damp[ok])
                     s[ok], R[ok], t[ok] = s1, R1, t1
                     conv[ok[step < _CONVERGED]] = True
                 conv[a[worse & (damp[a] > 1e4)]] = True  # no step lowers the misfit: at the minimum (restored)
@@ -655,12 +721,13 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
         top = np.concatenate([order[:1], other[:1]])
         fs = np.ptp(q[top], axis=1).max(axis=1)
         g = q[top].mean(axis=1)
-        f = np.repeat(factors, len(offsets))[1:]          # [1:]: not the unshifted, unscaled fit itself
+        f = np.repeat(factors, len(offsets))[1:]  # [1:]: not the unshifted, unscaled fit itself
         off = np.tile(offsets, (len(factors), 1))[1:]
         s2 = (s[top][:, None] * f[None]).ravel()
         R2 = np.repeat(R[top], len(f), axis=0)
-        t2 = (f[None, :, None] * (t[top][:, None] - g[:, None]) + g[:, None]
-              + fs[:, None, None] * off[None]).reshape(-1, 3)
+        t2 = (f[None, :, None] * (t[top][:, None] - g[:, None]) + g[:, None] + fs[:, None, None] * off[None]).reshape(
+            -1, 3
+        )
         s2 = np.clip(s2, s_lo, s_hi)
         s2, R2, t2, k = refine(s2, R2, t2, min(_HOP_ITERS, max_iter))
         n_iter += k
@@ -673,8 +740,13 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
         sc2, *_ = score(q2, c2, tri2, d2, R2, s2)
         improved = sc2.min() < sc.min() - 1e-5
         s, R, t = np.concatenate([s, s2]), np.concatenate([R, R2]), np.concatenate([t, t2])
-        q, c, tri, d, sc = (np.concatenate([q, q2]), np.concatenate([c, c2]), np.concatenate([tri, tri2]),
-                            np.concatenate([d, d2]), np.concatenate([sc, sc2]))
+        q, c, tri, d, sc = (
+            np.concatenate([q, q2]),
+            np.concatenate([c, c2]),
+            np.concatenate([tri, tri2]),
+            np.concatenate([d, d2]),
+            np.concatenate([sc, sc2]),
+        )
         if not improved:
             break
     top = np.argsort(sc)[:_KEEP]
@@ -694,14 +766,31 @@ def auto_align(neutral, verts, tris, *, names=None, units=None, up_axis=None, me
         penalties = {"left_right": float(pen[b, 0]), "up_down": float(pen[b, 1]), "nose_front": float(pen[b, 2])}
         broken = [k for k, v in penalties.items() if v > 0]
         if broken:
-            warnings.append("the best fit still breaks the marker-name checks (" + ", ".join(broken) +
-                            "): is the capture mirrored (left-handed axes) or are the names not L/R of the "
-                            "performer? Set the orientation by hand")
+            warnings.append(
+                "the best fit still breaks the marker-name checks ("
+                + ", ".join(broken)
+                + "): is the capture mirrored (left-handed axes) or are the names not L/R of the "
+                "performer? Set the orientation by hand"
+            )
     rel = d[b] / fs[b]
     if np.median(rel) > 0.05:
-        warnings.append(f"the markers sit {100 * np.median(rel):.1f}% of the face size off the surface (median): "
-                        "the fit is poor; check the mesh, the units or set the orientation by hand")
-    return AlignResult(sim=sim, residuals=residuals, closest=closest_pts, tri=tri_all, aligned=sim.apply(p_all),
-                       orientation_used=orientation_name(sim.R, frame), score=float(sc[b]), candidates=C,
-                       face_size=float(fs[b]), rms=float(np.sqrt(np.mean(d[b] ** 2))), names=names,
-                       penalties=penalties, warnings=warnings, iterations=n_iter)
+        warnings.append(
+            f"the markers sit {100 * np.median(rel):.1f}% of the face size off the surface (median): "
+            "the fit is poor; check the mesh, the units or set the orientation by hand"
+        )
+    return AlignResult(
+        sim=sim,
+        residuals=residuals,
+        closest=closest_pts,
+        tri=tri_all,
+        aligned=sim.apply(p_all),
+        orientation_used=orientation_name(sim.R, frame),
+        score=float(sc[b]),
+        candidates=C,
+        face_size=float(fs[b]),
+        rms=float(np.sqrt(np.mean(d[b] ** 2))),
+        names=names,
+        penalties=penalties,
+        warnings=warnings,
+        iterations=n_iter,
+    )

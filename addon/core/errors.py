@@ -13,8 +13,7 @@ class FaceLBSError(Exception):
     ``take.csv, line 12, column 4 (Jaw_Y): 'abc' is not a number``.
     """
 
-    def __init__(self, message: str, *, path=None, line=None, column=None,
-                 frame=None, marker=None):
+    def __init__(self, message: str, *, path=None, line=None, column=None, frame=None, marker=None):
         self.message = message
         self.path = os.fspath(path) if path is not None else None
         self.line = line

@@ -25,8 +25,18 @@ from .errors import FaceLBSError
 from .processing import match_names
 
 __all__ = [
-    "FORMAT", "VERSION", "PRESETS_DIR", "load_mapping", "save_mapping", "apply_mapping", "auto_mapping",
-    "stable_markers", "list_presets", "preset_path", "load_preset", "mapping_of",
+    "FORMAT",
+    "VERSION",
+    "PRESETS_DIR",
+    "load_mapping",
+    "save_mapping",
+    "apply_mapping",
+    "auto_mapping",
+    "stable_markers",
+    "list_presets",
+    "preset_path",
+    "load_preset",
+    "mapping_of",
 ]
 
 FORMAT = "facelbs-mapping"
@@ -72,6 +82,7 @@ def _pairs_no_duplicates(path, text):
                 raise FaceLBSError(f"the key {k!r} appears twice", path=path, line=line, column=col)
             seen.add(k)
         return dict(pairs)
+
     return hook
 
 
@@ -87,27 +98,35 @@ def _names_list(value, what, path, text, key):
 def _validate(doc, path=None, text=None) -> dict:
     """The document checked and normalized (a new dict); FaceLBSError saying what and where otherwise."""
     if not isinstance(doc, dict):
-        raise FaceLBSError(f"a mapping file holds one JSON object, not a {type(doc).__name__}", path=path,
-                           line=1 if text is not None else None)
+        raise FaceLBSError(
+            f"a mapping file holds one JSON object, not a {type(doc).__name__}",
+            path=path,
+            line=1 if text is not None else None,
+        )
     unknown = [k for k in doc if k not in _KEYS]
     if unknown:
         import difflib
+
         near = difflib.get_close_matches(unknown[0], _KEYS, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else f"; known keys: {', '.join(_KEYS)}"
         raise _err(f"unknown key {unknown[0]!r}{hint}", path, text, unknown[0])
     for k in _REQUIRED:
         if k not in doc:
-            raise FaceLBSError(f"the key {k!r} is missing; a FaceLBS mapping has {', '.join(_REQUIRED)}",
-                               path=path)
+            raise FaceLBSError(f"the key {k!r} is missing; a FaceLBS mapping has {', '.join(_REQUIRED)}", path=path)
     if doc["format"] != FORMAT:
-        raise _err(f"'format' is {doc['format']!r}, not {FORMAT!r}: this is not a FaceLBS mapping file",
-                   path, text, "format")
+        raise _err(
+            f"'format' is {doc['format']!r}, not {FORMAT!r}: this is not a FaceLBS mapping file", path, text, "format"
+        )
     ver = doc["version"]
     if isinstance(ver, bool) or not isinstance(ver, int):
         raise _err(f"'version' must be a whole number, got {ver!r}", path, text, "version")
     if ver > VERSION:
-        raise _err(f"mapping format version {ver} is newer than this FaceLBS reads ({VERSION}); "
-                   "update the add-on", path, text, "version")
+        raise _err(
+            f"mapping format version {ver} is newer than this FaceLBS reads ({VERSION}); update the add-on",
+            path,
+            text,
+            "version",
+        )
     if ver < 1:
         raise _err(f"'version' must be 1 or more, got {ver}", path, text, "version")
     name = doc.get("name", "")
@@ -115,26 +134,42 @@ def _validate(doc, path=None, text=None) -> dict:
         raise _err(f"'name' must be text, got {name!r}", path, text, "name")
     m = doc["mapping"]
     if not isinstance(m, dict):
-        raise _err(f"'mapping' must be an object of marker -> feature point names, not a {type(m).__name__}",
-                   path, text, "mapping")
+        raise _err(
+            f"'mapping' must be an object of marker -> feature point names, not a {type(m).__name__}",
+            path,
+            text,
+            "mapping",
+        )
     targets = {}
     for marker, target in m.items():
         if not marker.strip():
             raise _err("a marker name in 'mapping' is empty", path, text, marker)
         if not isinstance(target, str) or not target.strip():
-            raise _err(f"the feature point name must be non-empty text, got {target!r}", path, text, marker,
-                       marker=marker)
+            raise _err(
+                f"the feature point name must be non-empty text, got {target!r}", path, text, marker, marker=marker
+            )
         if target in targets:
-            raise _err(f"markers {targets[target]!r} and {marker!r} both map to {target!r}; "
-                       "one feature point takes one marker", path, text, marker, marker=marker)
+            raise _err(
+                f"markers {targets[target]!r} and {marker!r} both map to {target!r}; "
+                "one feature point takes one marker",
+                path,
+                text,
+                marker,
+                marker=marker,
+            )
         targets[target] = marker
     out = {"format": FORMAT, "version": VERSION, "name": name, "mapping": dict(m)}
     if "layout" in doc:
         out["layout"] = _names_list(doc["layout"], "layout", path, text, "layout")
         outside = [t for t in targets if t not in set(out["layout"])]
         if outside:
-            raise _err(f"maps to {outside[0]!r}, which is not in the file's 'layout'", path, text,
-                       targets[outside[0]], marker=targets[outside[0]])
+            raise _err(
+                f"maps to {outside[0]!r}, which is not in the file's 'layout'",
+                path,
+                text,
+                targets[outside[0]],
+                marker=targets[outside[0]],
+            )
     if "stable" in doc:
         out["stable"] = _names_list(doc["stable"], "stable", path, text, "stable")
         pool = set(out.get("layout", targets))

@@ -25,15 +25,16 @@ import numpy as np
 
 from .errors import FaceLBSError
 
-_BRANCH = 8                       # ray casting: triangles per leaf and children per node of the sphere tree
-_TOP = 64                         # ... nodes at its top level (every ray is tested against all of them)
-_RAY_PAIRS = 1 << 17              # (ray, node) pairs handled at once (x _BRANCH after expanding)
-_PAIR_CHUNK = 1 << 20             # (point, triangle) pairs handled at once
-_PARALLEL_MIN = 256               # this many rays along one direction are cast through a 2D grid
+_BRANCH = 8  # ray casting: triangles per leaf and children per node of the sphere tree
+_TOP = 64  # ... nodes at its top level (every ray is tested against all of them)
+_RAY_PAIRS = 1 << 17  # (ray, node) pairs handled at once (x _BRANCH after expanding)
+_PAIR_CHUNK = 1 << 20  # (point, triangle) pairs handled at once
+_PARALLEL_MIN = 256  # this many rays along one direction are cast through a 2D grid
 _RADIUS_QUANTILES = (0.5, 0.8, 0.95, 0.99)  # triangle-radius buckets for the exactness pass
 
 
 # --------------------------------------------------------------------------- helpers
+
 
 def _as_points(a, what) -> np.ndarray:
     a = np.asarray(a, dtype=np.float64)
@@ -129,11 +130,11 @@ def _closest_on_triangles(p, a, ab, ac, abab, abac, acac):
     # Barycentric (v, w) of the answer in each Voronoi region, tested in Ericson's order
     # (a region's division is only used where its own test holds, and is then well defined).
     conds = [
-        (d1 <= 0) & (d2 <= 0),                       # vertex a
-        (d3 >= 0) & (d4 <= d3),                      # vertex b
-        (vc <= 0) & (d1 >= 0) & (d3 <= 0),           # edge ab
-        (d6 >= 0) & (d5 <= d6),                      # vertex c
-        (vb <= 0) & (d2 >= 0) & (d6 <= 0),           # edge ac
+        (d1 <= 0) & (d2 <= 0),  # vertex a
+        (d3 >= 0) & (d4 <= d3),  # vertex b
+        (vc <= 0) & (d1 >= 0) & (d3 <= 0),  # edge ab
+        (d6 >= 0) & (d5 <= d6),  # vertex c
+        (vb <= 0) & (d2 >= 0) & (d6 <= 0),  # edge ac
         (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0),  # edge bc
     ]
     zero, one = 0.0, 1.0
@@ -147,8 +148,9 @@ def _closest_on_triangles(p, a, ab, ac, abab, abac, acac):
         # Degenerate triangles (and 0/0 left by them): the closest point on the three edges.
         i = np.flatnonzero(bad)
         pa, pb, pc = a[i], a[i] + ab[i], a[i] + ac[i]
-        cands = np.stack([_closest_on_segments(p[i], pa, pb), _closest_on_segments(p[i], pb, pc),
-                          _closest_on_segments(p[i], pc, pa)])
+        cands = np.stack(
+            [_closest_on_segments(p[i], pa, pb), _closest_on_segments(p[i], pb, pc), _closest_on_segments(p[i], pc, pa)]
+        )
         d = ((cands - p[i][None]) ** 2).sum(axis=2)
         out[i] = cands[np.argmin(d, axis=0), np.arange(len(i))]
     return out
@@ -171,6 +173,7 @@ def _morton(points):
 
 
 # --------------------------------------------------------------------------- index
+
 
 class MeshIndex:
     """Search structures of one triangle mesh, built once and reused.
@@ -203,9 +206,18 @@ class MeshIndex:
             self._a, self._ab, self._ac = a, b - a, c - a
             self._abab, self._abac = _dot(b - a, b - a), _dot(b - a, c - a)
             self._acac = _dot(c - a, c - a)
-            self.radius = np.sqrt(np.max(np.stack([_dot(a - self.centroids, a - self.centroids),
-                                                   _dot(b - self.centroids, b - self.centroids),
-                                                   _dot(c - self.centroids, c - self.centroids)]), axis=0))
+            self.radius = np.sqrt(
+                np.max(
+                    np.stack(
+                        [
+                            _dot(a - self.centroids, a - self.centroids),
+                            _dot(b - self.centroids, b - self.centroids),
+                            _dot(c - self.centroids, c - self.centroids),
+                        ]
+                    ),
+                    axis=0,
+                )
+            )
             # Vertex -> incident triangles (CSR). Only vertices used by a triangle go in the tree,
             # so every nearest vertex has a non-empty one-ring.
             flat = t.ravel()
@@ -232,8 +244,9 @@ class MeshIndex:
 
     def _test_pairs(self, points, pi, ti):
         pp = points[pi]
-        q = _closest_on_triangles(pp, self._a[ti], self._ab[ti], self._ac[ti],
-                                  self._abab[ti], self._abac[ti], self._acac[ti])
+        q = _closest_on_triangles(
+            pp, self._a[ti], self._ab[ti], self._ac[ti], self._abab[ti], self._abac[ti], self._acac[ti]
+        )
         e = q - pp
         return q, _dot(e, e)
 
@@ -314,11 +327,11 @@ class MeshIndex:
             keep = gap <= best[pi] + self.radius[ti] + tol
             pi, ti = pi[keep], ti[keep]
             for s in range(0, len(pi), _PAIR_CHUNK):
-                q, d2 = self._test_pairs(p, pi[s:s + _PAIR_CHUNK], ti[s:s + _PAIR_CHUNK])
-                b2, arg = group_argmin(pi[s:s + _PAIR_CHUNK], d2, K)
+                q, d2 = self._test_pairs(p, pi[s : s + _PAIR_CHUNK], ti[s : s + _PAIR_CHUNK])
+                b2, arg = group_argmin(pi[s : s + _PAIR_CHUNK], d2, K)
                 better = b2 < best2
                 closest[better] = q[arg[better]]
-                tri[better] = ti[s:s + _PAIR_CHUNK][arg[better]]
+                tri[better] = ti[s : s + _PAIR_CHUNK][arg[better]]
                 best2 = np.where(better, b2, best2)
             best = np.sqrt(best2)
         return closest, tri, best2
@@ -370,7 +383,7 @@ class MeshIndex:
         u /= np.linalg.norm(u)
         basis = np.stack([u, np.cross(dvec, u)], axis=1)
         uv = self.verts @ basis
-        tuv = uv[self.tris]                                       # (T, 3, 2)
+        tuv = uv[self.tris]  # (T, 3, 2)
         lo, hi = tuv.min(axis=1), tuv.max(axis=1)
         origin = uv.min(axis=0)
         ext = np.maximum(uv.max(axis=0) - origin, 1e-300)
@@ -411,7 +424,7 @@ class MeshIndex:
         start, cnt = ptr[cell], ptr[cell + 1] - ptr[cell]
         step = max(1, _PAIR_CHUNK // max(1, int(cnt.max(initial=1))))
         for s in range(0, len(ri), step):
-            r_, st, ct = ri[s:s + step], start[s:s + step], cnt[s:s + step]
+            r_, st, ct = ri[s : s + step], start[s : s + step], cnt[s : s + step]
             total = int(ct.sum())
             if total == 0:
                 continue
@@ -455,9 +468,10 @@ class MeshIndex:
             # Depth-first over (ray, node) pairs; a node farther along the ray than the ray's best
             # hit so far is skipped, so a ray stops looking behind the surface it has already hit.
             step = max(1, _RAY_PAIRS // n_top)
-            stack = [(np.repeat(np.arange(s, min(K, s + step)), n_top),
-                      np.tile(np.arange(n_top), min(K, s + step) - s), top)
-                     for s in range(0, K, step)][::-1]
+            stack = [
+                (np.repeat(np.arange(s, min(K, s + step)), n_top), np.tile(np.arange(n_top), min(K, s + step) - s), top)
+                for s in range(0, K, step)
+            ][::-1]
             while stack:
                 ri, ni, lvl = stack.pop()
                 if len(ri) > _RAY_PAIRS:
@@ -523,6 +537,7 @@ def _moller_trumbore(o, d, a, e1, e2, scale, two_sided):
 
 # --------------------------------------------------------------------------- module API
 
+
 def closest_points(points, verts, tris, *, index=None, exact=True):
     """(closest (K, 3), tri (K,), dist (K,)): exact closest point on the mesh to each point.
 
@@ -564,7 +579,7 @@ def load_obj(path):
     path = os.fspath(path)
     verts, tris = [], []
     try:
-        fh = open(path, "r", encoding="utf-8", errors="replace")
+        fh = open(path, encoding="utf-8", errors="replace")
     except OSError as exc:
         raise FaceLBSError(f"cannot open the mesh file: {exc.strerror}", path=path) from None
     with fh:
@@ -584,12 +599,17 @@ def load_obj(path):
                     try:
                         i = int(cnr.split("/", 1)[0])
                     except ValueError:
-                        raise FaceLBSError(f"{cnr!r} is not a vertex index", path=path, line=lineno,
-                                           column=col) from None
+                        raise FaceLBSError(
+                            f"{cnr!r} is not a vertex index", path=path, line=lineno, column=col
+                        ) from None
                     i = i - 1 if i > 0 else len(verts) + i
                     if not 0 <= i < len(verts):
-                        raise FaceLBSError(f"vertex index {cnr.split('/', 1)[0]} is out of range "
-                                           f"({len(verts)} vertices so far)", path=path, line=lineno, column=col)
+                        raise FaceLBSError(
+                            f"vertex index {cnr.split('/', 1)[0]} is out of range ({len(verts)} vertices so far)",
+                            path=path,
+                            line=lineno,
+                            column=col,
+                        )
                     idx.append(i)
                 tris.extend((idx[0], idx[j], idx[j + 1]) for j in range(1, len(idx) - 1))
     if not verts:

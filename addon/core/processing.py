@@ -37,10 +37,26 @@ from .errors import FaceLBSError
 from .track import Track
 
 __all__ = [
-    "Gap", "GapReport", "gap_mask", "fill_gaps", "filter_jitter", "resample", "time_of",
-    "select_frames", "with_first_frame", "select_markers", "strip_prefixes", "strip_subject_prefixes",
-    "rename_markers", "match_names", "summarize", "format_summary", "process",
-    "FILL_METHODS", "FILTER_METHODS", "RESAMPLE_METHODS",
+    "Gap",
+    "GapReport",
+    "gap_mask",
+    "fill_gaps",
+    "filter_jitter",
+    "resample",
+    "time_of",
+    "select_frames",
+    "with_first_frame",
+    "select_markers",
+    "strip_prefixes",
+    "strip_subject_prefixes",
+    "rename_markers",
+    "match_names",
+    "summarize",
+    "format_summary",
+    "process",
+    "FILL_METHODS",
+    "FILTER_METHODS",
+    "RESAMPLE_METHODS",
 ]
 
 FILL_METHODS = ("cubic", "pchip", "linear")
@@ -59,11 +75,13 @@ _EPS = 1e-9
 
 # ---------------------------------------------------------------- helpers
 
+
 def _derive(track: Track, positions=None, **changes) -> Track:
     """A copy of ``track`` with new positions (copied if not given) and its own names/warnings lists."""
     pos = np.array(track.positions, dtype=np.float64, copy=True) if positions is None else positions
-    return dataclasses.replace(track, positions=pos, names=list(changes.pop("names", track.names)),
-                               warnings=list(track.warnings), **changes)
+    return dataclasses.replace(
+        track, positions=pos, names=list(changes.pop("names", track.names)), warnings=list(track.warnings), **changes
+    )
 
 
 def _runs(mask: np.ndarray):
@@ -81,7 +99,9 @@ def _frame(track: Track, index) -> int:
 def _check_rate(track: Track) -> float:
     r = float(track.rate)
     if not (math.isfinite(r) and r > 0):
-        raise FaceLBSError(f"the track's sample rate {track.rate!r} is not a positive number", path=track.source or None)
+        raise FaceLBSError(
+            f"the track's sample rate {track.rate!r} is not a positive number", path=track.source or None
+        )
     return r
 
 
@@ -111,6 +131,7 @@ def time_of(track: Track) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- gap filling
+
 
 @dataclass
 class Gap:
@@ -165,13 +186,17 @@ class GapReport:
         """The report as short sentences for the user (what fill_gaps adds to the warnings)."""
         out = []
         if self.filled:
-            out.append(f"filled {self.filled} missing samples in {len(self.filled_gaps)} gaps of at most "
-                       f"{self.max_gap} frames ({self.method} interpolation)")
+            out.append(
+                f"filled {self.filled} missing samples in {len(self.filled_gaps)} gaps of at most "
+                f"{self.max_gap} frames ({self.method} interpolation)"
+            )
         if self.unfilled:
             shown = "; ".join(str(g) for g in self.unfilled[:_SHOWN_GAPS])
             more = f"; and {len(self.unfilled) - _SHOWN_GAPS} more" if len(self.unfilled) > _SHOWN_GAPS else ""
-            out.append(f"{len(self.unfilled)} gaps left unfilled (at the ends of the take or longer than "
-                       f"{self.max_gap} frames), no positions invented there: {shown}{more}")
+            out.append(
+                f"{len(self.unfilled)} gaps left unfilled (at the ends of the take or longer than "
+                f"{self.max_gap} frames), no positions invented there: {shown}{more}"
+            )
         if self.mostly_missing:
             pct = ", ".join(f"{m} ({self.remaining_percent[m]:.0f}%)" for m in self.mostly_missing)
             out.append(f"markers missing more than half of the take: {pct}")
@@ -185,6 +210,7 @@ def _fill_segment(x: np.ndarray, valid: np.ndarray, targets: np.ndarray, method:
     if method == "linear" or len(t) < 3:
         return np.interp(targets, t, y)
     from scipy.interpolate import CubicSpline, PchipInterpolator
+
     f = CubicSpline(t, y) if method == "cubic" else PchipInterpolator(t, y)
     return f(targets)
 
@@ -259,14 +285,17 @@ def fill_gaps(track: Track, max_gap: int = 10, method: str = "cubic"):
 
 # ---------------------------------------------------------------- jitter filter
 
+
 def _butter_sos(rate: float, cutoff_hz: float, order: int):
     from scipy.signal import butter
+
     return butter(order, cutoff_hz, btype="low", fs=rate, output="sos")
 
 
 def _lowpass_runs(pos: np.ndarray, sos) -> int:
     """Zero-phase filter every valid run of every marker in place; returns how many runs were too short."""
     from scipy.signal import sosfiltfilt
+
     # scipy's default pad length for sosfiltfilt.
     ntaps = 2 * len(sos) + 1 - min(int((sos[:, 2] == 0).sum()), int((sos[:, 5] == 0).sum()))
     padlen = 3 * ntaps
@@ -276,8 +305,9 @@ def _lowpass_runs(pos: np.ndarray, sos) -> int:
     if len(complete) and n_frames >= _MIN_FILTER_RUN:
         # Markers without gaps: one call for all of them.
         block = pos[:, complete].reshape(n_frames, -1)
-        pos[:, complete] = sosfiltfilt(sos, block, axis=0,
-                                       padlen=min(padlen, n_frames - 1)).reshape(n_frames, len(complete), dims)
+        pos[:, complete] = sosfiltfilt(sos, block, axis=0, padlen=min(padlen, n_frames - 1)).reshape(
+            n_frames, len(complete), dims
+        )
     skipped = 0
     for j in np.flatnonzero(missing.any(axis=0)):
         starts, lengths = _runs(~missing[:, j])
@@ -285,7 +315,7 @@ def _lowpass_runs(pos: np.ndarray, sos) -> int:
             if n < _MIN_FILTER_RUN:
                 skipped += 1
                 continue
-            pos[s:s + n, j] = sosfiltfilt(sos, pos[s:s + n, j], axis=0, padlen=min(padlen, n - 1))
+            pos[s : s + n, j] = sosfiltfilt(sos, pos[s : s + n, j], axis=0, padlen=min(padlen, n - 1))
     return skipped
 
 
@@ -301,7 +331,7 @@ def _one_euro_pass(pos: np.ndarray, rate: float, min_cutoff: float, beta: float,
     out = np.full_like(pos, np.nan)
     x_hat = np.zeros(pos.shape[1:])
     dx_hat = np.zeros(pos.shape[1:])
-    live = np.zeros(pos.shape[1], dtype=bool)   # per marker: state holds the previous sample
+    live = np.zeros(pos.shape[1], dtype=bool)  # per marker: state holds the previous sample
     for i in range(pos.shape[0]):
         x = pos[i]
         ok = ~np.isnan(x).any(axis=1)
@@ -322,8 +352,15 @@ def _one_euro_pass(pos: np.ndarray, rate: float, min_cutoff: float, beta: float,
     return out
 
 
-def filter_jitter(track: Track, cutoff_hz: float, order: int = 2, method: str = "butterworth", *,
-                  beta: float = 0.0, d_cutoff: float = 1.0) -> Track:
+def filter_jitter(
+    track: Track,
+    cutoff_hz: float,
+    order: int = 2,
+    method: str = "butterworth",
+    *,
+    beta: float = 0.0,
+    d_cutoff: float = 1.0,
+) -> Track:
     """Remove high-frequency jitter without lag; gaps stay gaps.
 
     'butterworth': low-pass of ``order`` at ``cutoff_hz``, run forward and
@@ -349,8 +386,11 @@ def filter_jitter(track: Track, cutoff_hz: float, order: int = 2, method: str = 
         raise FaceLBSError(f"the jitter filter cutoff must be a number of Hz, not {cutoff_hz!r}") from None
     nyquist = rate / 2.0
     if not (math.isfinite(cutoff_hz) and 0.0 < cutoff_hz < nyquist):
-        raise FaceLBSError(f"the jitter filter cutoff {cutoff_hz:g} Hz must be above 0 and below half the "
-                           f"track's sample rate ({nyquist:g} Hz for {rate:g} Hz)", path=track.source or None)
+        raise FaceLBSError(
+            f"the jitter filter cutoff {cutoff_hz:g} Hz must be above 0 and below half the "
+            f"track's sample rate ({nyquist:g} Hz for {rate:g} Hz)",
+            path=track.source or None,
+        )
     out = _derive(track)
     if track.n_frames == 0 or track.n_markers == 0:
         return out
@@ -382,6 +422,7 @@ def filter_jitter(track: Track, cutoff_hz: float, order: int = 2, method: str = 
 
 
 # ---------------------------------------------------------------- resampling
+
 
 def resample(track: Track, rate: float, method: str = "linear") -> Track:
     """The track at a new sample rate, by interpolation at the new sample times.
@@ -415,7 +456,7 @@ def resample(track: Track, rate: float, method: str = "linear") -> Track:
     if src / rate > 2.0 and n_src >= _MIN_FILTER_RUN:
         _lowpass_runs(p, _butter_sos(src, rate / 2.0, 4))
         notes.append(f"low-passed at {rate / 2:g} Hz before downsampling (anti-aliasing)")
-    step = src / rate                               # source samples per new sample
+    step = src / rate  # source samples per new sample
     n_new = int(math.floor((n_src - 1) / step + _EPS)) + 1
     s = np.arange(n_new, dtype=np.float64) * step
     i0 = np.minimum(np.floor(s + _EPS).astype(np.int64), n_src - 1)
@@ -429,24 +470,29 @@ def resample(track: Track, rate: float, method: str = "linear") -> Track:
     new = np.where(exact[:, None, None], p[i0], lin)
     if method == "cubic":
         from scipy.interpolate import CubicSpline
+
         missing = np.isnan(p).any(axis=2)
         for j in range(track.n_markers):
             starts, lengths = _runs(~missing[:, j])
             for st, n in zip(starts.tolist(), lengths.tolist()):
                 if n < 4:
-                    continue        # too short for a cubic: the linear values stand
+                    continue  # too short for a cubic: the linear values stand
                 k = (s >= st - _EPS) & (s <= st + n - 1 + _EPS)
                 if k.any():
-                    new[k, j] = CubicSpline(np.arange(st, st + n, dtype=np.float64), p[st:st + n, j])(
-                        np.clip(s[k], st, st + n - 1))
+                    new[k, j] = CubicSpline(np.arange(st, st + n, dtype=np.float64), p[st : st + n, j])(
+                        np.clip(s[k], st, st + n - 1)
+                    )
     out = _derive(track, positions=new, rate=rate)
-    out.warnings.append(f"resampled from {src:g} Hz to {rate:g} Hz ({method}): {n_src} -> {n_new} samples"
-                        + (f"; {notes[0]}" if notes else "")
-                        + f"; frame numbers now count {rate:g} Hz frames from {track.first_frame}")
+    out.warnings.append(
+        f"resampled from {src:g} Hz to {rate:g} Hz ({method}): {n_src} -> {n_new} samples"
+        + (f"; {notes[0]}" if notes else "")
+        + f"; frame numbers now count {rate:g} Hz frames from {track.first_frame}"
+    )
     return out
 
 
 # ---------------------------------------------------------------- frames
+
 
 def select_frames(track: Track, start=None, end=None) -> Track:
     """Frames ``start``..``end`` (inclusive, the file's numbering), clamped to the take.
@@ -462,10 +508,10 @@ def select_frames(track: Track, start=None, end=None) -> Track:
     hi = last if end is None else min(int(end), last)
     if lo > hi:
         asked = f"{'start' if start is None else start}-{'end' if end is None else end}"
-        raise FaceLBSError(f"frame range {asked} selects no frames: the take has frames {first}-{last}",
-                           path=track.source or None)
-    out = _derive(track, positions=np.array(track.positions[lo - first:hi - first + 1], copy=True),
-                  first_frame=lo)
+        raise FaceLBSError(
+            f"frame range {asked} selects no frames: the take has frames {first}-{last}", path=track.source or None
+        )
+    out = _derive(track, positions=np.array(track.positions[lo - first : hi - first + 1], copy=True), first_frame=lo)
     if (lo, hi) != (first, last):
         out.warnings.append(f"kept frames {lo}-{hi} of {first}-{last}")
     return out
@@ -482,6 +528,7 @@ def with_first_frame(track: Track, first: int) -> Track:
 
 
 # ---------------------------------------------------------------- marker names
+
 
 def _suggest(name: str, names) -> str:
     """' (did you mean ...?)' from difflib, comparing case-insensitively and without prefixes."""
@@ -536,7 +583,7 @@ def strip_prefixes(names) -> list:
     level = [1] * len(parts)
 
     def label(i):
-        return ":".join(parts[i][-level[i]:])
+        return ":".join(parts[i][-level[i] :])
 
     while True:
         seen = {}
@@ -556,8 +603,10 @@ def strip_subject_prefixes(track: Track) -> Track:
     changed = [(a, b) for a, b in zip(track.names, new) if a != b]
     if changed:
         kept = sum(1 for a, b in zip(track.names, new) if ":" in b)
-        out.warnings.append(f"removed name prefixes from {len(changed)} markers (e.g. {changed[0][0]!r} -> "
-                            f"{changed[0][1]!r})" + (f"; {kept} kept a prefix to stay unique" if kept else ""))
+        out.warnings.append(
+            f"removed name prefixes from {len(changed)} markers (e.g. {changed[0][0]!r} -> "
+            f"{changed[0][1]!r})" + (f"; {kept} kept a prefix to stay unique" if kept else "")
+        )
     return out
 
 
@@ -604,9 +653,9 @@ def _keys(name: str):
     base = str(name).rsplit(":", 1)[-1]
     return (
         str(name),
-        _SEP.sub("", base).lower(),                 # case, prefix and separators ignored
-        (sides, "".join(words)),                    # side written anywhere: LBrow_Out ~ Brow_L_Out
-        (sides, tuple(sorted(words))),              # word order ignored: Lip_Upper_L ~ L_Upper_Lip
+        _SEP.sub("", base).lower(),  # case, prefix and separators ignored
+        (sides, "".join(words)),  # side written anywhere: LBrow_Out ~ Brow_L_Out
+        (sides, tuple(sorted(words))),  # word order ignored: Lip_Upper_L ~ L_Upper_Lip
     )
 
 
@@ -637,14 +686,21 @@ def match_names(source_names, target_names) -> dict:
             by_t.setdefault(tkeys[t][level], []).append(t)
         for k, ss in by_s.items():
             tt = by_t.get(k)
-            if (len(ss) == 1 and tt is not None and len(tt) == 1 and k not in ("", ((), ""), ((), ()))
-                    and ss[0] not in result and tt[0] not in used):
+            if (
+                len(ss) == 1
+                and tt is not None
+                and len(tt) == 1
+                and k not in ("", ((), ""), ((), ()))
+                and ss[0] not in result
+                and tt[0] not in used
+            ):
                 result[ss[0]] = tt[0]
                 used.add(tt[0])
     return {s: result[s] for s in src if s in result}
 
 
 # ---------------------------------------------------------------- summary and pipeline
+
 
 def summarize(track: Track, report: GapReport | None = None) -> dict:
     """Facts for the import summary (UI and CLI); ``report`` from fill_gaps adds what was filled."""
@@ -681,9 +737,11 @@ def summarize(track: Track, report: GapReport | None = None) -> dict:
 def format_summary(d: dict) -> str:
     """One line: '41 markers, 1499 frames (0-1498) at 60 Hz, 24.97 s, 3D, units cm, 0.4% gaps, 12 samples filled'."""
     rate_note = "" if d.get("rate_from_file", True) else " (assumed)"
-    s = (f"{d['markers']} markers, {d['frames']} frames ({d['first_frame']}-{d['last_frame']}) at "
-         f"{d['rate']:g} Hz{rate_note}, {d['duration']:.2f} s, {d['dims']}D, units {d['units']}, "
-         f"{d['gap_percent']:.1f}% gaps")
+    s = (
+        f"{d['markers']} markers, {d['frames']} frames ({d['first_frame']}-{d['last_frame']}) at "
+        f"{d['rate']:g} Hz{rate_note}, {d['duration']:.2f} s, {d['dims']}D, units {d['units']}, "
+        f"{d['gap_percent']:.1f}% gaps"
+    )
     if d.get("filled"):
         s += f", {d['filled']} samples filled"
     if d.get("unfilled_gaps"):
@@ -693,9 +751,21 @@ def format_summary(d: dict) -> str:
     return s
 
 
-def process(track: Track, *, fill_max_gap=None, fill_method="cubic", cutoff_hz=None,
-            filter_method="butterworth", rate=None, frame_range=None, markers=None,
-            strip_prefixes=False, filter_order=2, filter_beta=0.0, resample_method="linear"):
+def process(
+    track: Track,
+    *,
+    fill_max_gap=None,
+    fill_method="cubic",
+    cutoff_hz=None,
+    filter_method="butterworth",
+    rate=None,
+    frame_range=None,
+    markers=None,
+    strip_prefixes=False,
+    filter_order=2,
+    filter_beta=0.0,
+    resample_method="linear",
+):
     """The import pipeline; returns (new Track, summarize() dict with a 'steps' list).
 
     Order: strip prefixes (strip_prefixes=True) -> select markers (markers: a

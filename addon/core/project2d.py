@@ -38,9 +38,17 @@ from .sample import face_frame
 from .track import Track
 
 __all__ = [
-    "DEPTH_MODES", "Sim2D", "Sim2DSeries", "Lift2DInfo",
-    "front_basis", "flip_y", "fit_similarity_2d", "face_map_2d", "stabilize_2d",
-    "motion_3d_from_2d", "lift_track",
+    "DEPTH_MODES",
+    "Sim2D",
+    "Sim2DSeries",
+    "Lift2DInfo",
+    "front_basis",
+    "flip_y",
+    "fit_similarity_2d",
+    "face_map_2d",
+    "stabilize_2d",
+    "motion_3d_from_2d",
+    "lift_track",
 ]
 
 DEPTH_MODES = ("SURFACE", "ZERO")
@@ -129,14 +137,14 @@ class Sim2D:
         """Displacements: the linear part only."""
         return np.asarray(vectors, dtype=np.float64) @ self.matrix.T
 
-    def inverse(self) -> "Sim2D":
+    def inverse(self) -> Sim2D:
         Ai = np.linalg.inv(self.matrix)
         # F R^T F is a proper rotation again, so the inverse is a Sim2D with the same flip.
         Ri = self.R.T if not self.y_down else np.diag([1.0, -1.0]) @ self.R.T @ np.diag([1.0, -1.0])
         return Sim2D(1.0 / self.s, Ri, -(Ai @ self.t), self.y_down)
 
     @staticmethod
-    def identity() -> "Sim2D":
+    def identity() -> Sim2D:
         return Sim2D(1.0, np.eye(2), np.zeros(2))
 
 
@@ -249,8 +257,7 @@ def _plane(points3d, basis):
     return np.stack([p @ u, p @ v], -1), p @ w
 
 
-def face_map_2d(neutral_2d, feature_points, view_axis="-Y", *, up_axis=None, y_down=False,
-                weights=None) -> Sim2D:
+def face_map_2d(neutral_2d, feature_points, view_axis="-Y", *, up_axis=None, y_down=False, weights=None) -> Sim2D:
     """The similarity from the neutral frame's pixels (M, 2) onto the feature points' (u, v).
 
     feature_points (M, 3) are in mesh space, in the same marker order. Markers
@@ -270,7 +277,8 @@ def face_map_2d(neutral_2d, feature_points, view_axis="-Y", *, up_axis=None, y_d
 
 
 def _hold(ok):
-    """Index of the frame each frame takes its value from: itself if ok, else the last ok before (first ok for leading)."""
+    """Index of the frame each frame takes its value from: itself if ok, else the last ok before
+    (the first ok one for leading frames)."""
     n = len(ok)
     idx = np.where(ok, np.arange(n), -1)
     idx = np.maximum.accumulate(idx)
@@ -314,14 +322,15 @@ def stabilize_2d(positions2d, neutral_2d, stable_idx, *, min_markers=2):
         raise FaceLBSError(f"stable marker {int(idx[bad_ref][0])} has no neutral position")
     if F == 0:
         raise FaceLBSError("the take has no frames")
-    src = p[:, idx]                                   # (F, K, 2)
+    src = p[:, idx]  # (F, K, 2)
     seen = np.isfinite(src).all(2)
     w = seen.astype(np.float64)
     s, R, t, ok = _fit_batch(np.where(seen[..., None], src, 0.0), np.broadcast_to(ref, src.shape), w)
     ok &= seen.sum(1) >= int(min_markers)
     if not ok.any():
-        raise FaceLBSError(f"no frame shows {int(min_markers)} or more of the stable markers spread apart; "
-                           "cannot stabilize")
+        raise FaceLBSError(
+            f"no frame shows {int(min_markers)} or more of the stable markers spread apart; cannot stabilize"
+        )
     take = _hold(ok)
     series = Sim2DSeries(s=s[take], R=R[take], t=t[take], fitted=ok.copy(), held=~ok)
     out = series.apply(p)
@@ -353,22 +362,30 @@ class Lift2DInfo:
         out = []
         if self.occluded.any():
             js = np.flatnonzero(self.occluded)
-            out.append(f"{len(js)} feature points are hidden behind the mesh as seen from the front; they keep "
-                       f"their depth: " + ", ".join(label(j) for j in js[:6]) + (" ..." if len(js) > 6 else ""))
+            out.append(
+                f"{len(js)} feature points are hidden behind the mesh as seen from the front; they keep "
+                f"their depth: " + ", ".join(label(j) for j in js[:6]) + (" ..." if len(js) > 6 else "")
+            )
         if self.missed.any():
             per = self.missed.sum(0)
             js = np.flatnonzero(per)
-            out.append(f"{int(per.sum())} samples of {len(js)} markers fell outside the mesh as seen from the "
-                       f"front; they keep their feature point's depth: "
-                       + ", ".join(f"{label(j)} ({int(per[j])})" for j in js[:6]) + (" ..." if len(js) > 6 else ""))
+            out.append(
+                f"{int(per.sum())} samples of {len(js)} markers fell outside the mesh as seen from the "
+                f"front; they keep their feature point's depth: "
+                + ", ".join(f"{label(j)} ({int(per[j])})" for j in js[:6])
+                + (" ..." if len(js) > 6 else "")
+            )
         if self.stabilization is not None and self.stabilization.held.any():
-            out.append(f"{int(self.stabilization.held.sum())} frames had too few stable markers; they reuse the "
-                       "nearest good frame's head motion")
+            out.append(
+                f"{int(self.stabilization.held.sum())} frames had too few stable markers; they reuse the "
+                "nearest good frame's head motion"
+            )
         return out
 
 
 def _ray_cast(origins, directions, verts, tris, index=None):
     from .meshgeom import ray_cast
+
     return ray_cast(origins, directions, verts, tris, index=index)
 
 
@@ -405,9 +422,21 @@ def _surface_w(uv, basis, verts, tris, w_start, index=None, ray_cast=None):
     return out
 
 
-def motion_3d_from_2d(positions2d, neutral_2d, feature_points, sim: Sim2D, *, view_axis="-Y", up_axis=None,
-                      depth="ZERO", mesh=None, mesh_index=None, occlusion_tol=1e-4, return_info=False,
-                      ray_cast=None):
+def motion_3d_from_2d(
+    positions2d,
+    neutral_2d,
+    feature_points,
+    sim: Sim2D,
+    *,
+    view_axis="-Y",
+    up_axis=None,
+    depth="ZERO",
+    mesh=None,
+    mesh_index=None,
+    occlusion_tol=1e-4,
+    return_info=False,
+    ray_cast=None,
+):
     """3D marker positions (F, M, 3) in mesh space from a 2D take (F, M, 2) pixels.
 
     Per frame, each marker's displacement from neutral_2d, mapped through
@@ -442,8 +471,9 @@ def motion_3d_from_2d(positions2d, neutral_2d, feature_points, sim: Sim2D, *, vi
         raise FaceLBSError(f"{M} markers in the take, {len(n2)} neutral positions, {len(fp)} feature points")
     missing = np.flatnonzero(~np.isfinite(n2).all(1))
     if missing.size:
-        raise FaceLBSError("the marker has no neutral 2D position; fill the neutral frame first",
-                           marker=int(missing[0]))
+        raise FaceLBSError(
+            "the marker has no neutral 2D position; fill the neutral frame first", marker=int(missing[0])
+        )
     if not np.isfinite(fp).all():
         raise FaceLBSError("feature points must all be finite")
     mode = str(depth).upper()
@@ -455,7 +485,7 @@ def motion_3d_from_2d(positions2d, neutral_2d, feature_points, sim: Sim2D, *, vi
     basis = front_basis(view_axis, up_axis)
     u, v, w = basis
     fp_uv, fp_w = _plane(fp, basis)
-    duv = sim.apply_vectors(p - n2[None])                  # (F, M, 2); NaN stays NaN
+    duv = sim.apply_vectors(p - n2[None])  # (F, M, 2); NaN stays NaN
     uv = fp_uv[None] + duv
     gap = ~np.isfinite(uv).all(2)
     dw = np.zeros((F, M))
@@ -485,14 +515,32 @@ def motion_3d_from_2d(positions2d, neutral_2d, feature_points, sim: Sim2D, *, vi
     out = fp[None] + duv[..., :1] * u + duv[..., 1:] * v + dw[..., None] * w
     out[gap] = np.nan
     if return_info:
-        return out, Lift2DInfo(depth=mode, missed=missed, occluded=occluded,
-                               residuals=None if sim.residuals is None else np.array(sim.residuals))
+        return out, Lift2DInfo(
+            depth=mode,
+            missed=missed,
+            occluded=occluded,
+            residuals=None if sim.residuals is None else np.array(sim.residuals),
+        )
     return out
 
 
-def lift_track(track: Track, feature_points, neutral_index: int, *, view_axis="-Y", up_axis=None,
-               y_down=False, depth="ZERO", mesh=None, mesh_index=None, stable=None, min_stable=2,
-               occlusion_tol=1e-4, ray_cast=None, map_weights=None):
+def lift_track(
+    track: Track,
+    feature_points,
+    neutral_index: int,
+    *,
+    view_axis="-Y",
+    up_axis=None,
+    y_down=False,
+    depth="ZERO",
+    mesh=None,
+    mesh_index=None,
+    stable=None,
+    min_stable=2,
+    occlusion_tol=1e-4,
+    ray_cast=None,
+    map_weights=None,
+):
     """A 2D Track (pixels) as a 3D Track in mesh space, moving the feature points (M, 3).
 
     neutral_index: the track index (0-based) of the neutral frame; every marker
@@ -507,8 +555,9 @@ def lift_track(track: Track, feature_points, neutral_index: int, *, view_axis="-
         raise FaceLBSError(f"lifting to 3D needs a 2D track; this one is {track.dims}D", path=track.source or None)
     n = track.n_frames
     if not 0 <= int(neutral_index) < n:
-        raise FaceLBSError(f"neutral frame index {neutral_index} is outside the take (0..{n - 1})",
-                           path=track.source or None)
+        raise FaceLBSError(
+            f"neutral frame index {neutral_index} is outside the take (0..{n - 1})", path=track.source or None
+        )
     p = np.array(track.positions, dtype=np.float64)
     if y_down:
         # Stabilization and the face map see y up; the flip's offset is absorbed by the maps.
@@ -517,31 +566,59 @@ def lift_track(track: Track, feature_points, neutral_index: int, *, view_axis="-
     neutral = p[nf]
     unseen = np.flatnonzero(~np.isfinite(neutral).all(1))
     if unseen.size:
-        raise FaceLBSError("the marker is missing at the neutral frame; fill its gaps or pick another frame",
-                           path=track.source or None, frame=track.first_frame + nf,
-                           marker=track.names[int(unseen[0])])
+        raise FaceLBSError(
+            "the marker is missing at the neutral frame; fill its gaps or pick another frame",
+            path=track.source or None,
+            frame=track.first_frame + nf,
+            marker=track.names[int(unseen[0])],
+        )
     series = stable_res = None
     if stable is not None:
         idx = []
         for s in stable:
             if isinstance(s, str):
                 if s not in track.names:
-                    raise FaceLBSError("the stable marker is not in the track", path=track.source or None,
-                                       marker=s)
+                    raise FaceLBSError("the stable marker is not in the track", path=track.source or None, marker=s)
                 idx.append(track.names.index(s))
             else:
                 idx.append(int(s))
         p, series, stable_res = stabilize_2d(p, neutral, idx, min_markers=min_stable)
         neutral = p[nf]
     sim = face_map_2d(neutral, feature_points, view_axis, up_axis=up_axis, weights=map_weights)
-    pos, info = motion_3d_from_2d(p, neutral, feature_points, sim, view_axis=view_axis, up_axis=up_axis,
-                                  depth=depth, mesh=mesh, mesh_index=mesh_index, occlusion_tol=occlusion_tol,
-                                  return_info=True, ray_cast=ray_cast)
+    pos, info = motion_3d_from_2d(
+        p,
+        neutral,
+        feature_points,
+        sim,
+        view_axis=view_axis,
+        up_axis=up_axis,
+        depth=depth,
+        mesh=mesh,
+        mesh_index=mesh_index,
+        occlusion_tol=occlusion_tol,
+        return_info=True,
+        ray_cast=ray_cast,
+    )
     info.stabilization = series
     info.stable_residuals = stable_res
-    warnings = list(track.warnings) + [f"2D track lifted to 3D on the face's front plane ({view_axis}), depth "
-                                       f"{info.depth}; face map rms {sim.rms:.4g}"] + info.notes(track.names)
-    out = Track(names=list(track.names), positions=pos, rate=track.rate, first_frame=track.first_frame,
-                units="unknown", up_axis=None, source=track.source, rate_from_file=track.rate_from_file,
-                warnings=warnings, format=track.format)
+    warnings = (
+        list(track.warnings)
+        + [
+            f"2D track lifted to 3D on the face's front plane ({view_axis}), depth "
+            f"{info.depth}; face map rms {sim.rms:.4g}"
+        ]
+        + info.notes(track.names)
+    )
+    out = Track(
+        names=list(track.names),
+        positions=pos,
+        rate=track.rate,
+        first_frame=track.first_frame,
+        units="unknown",
+        up_axis=None,
+        source=track.source,
+        rate_from_file=track.rate_from_file,
+        warnings=warnings,
+        format=track.format,
+    )
     return out, info

@@ -79,8 +79,9 @@ def marker_gain_array(marker_gains, m, names=None) -> np.ndarray:
     return g
 
 
-def local_scale_ratios(capture_neutral, mesh_points, sim_scale, *, k_neighbours=4, names=None,
-                       clamp=LOCAL_SCALE_RANGE, notes=None) -> np.ndarray:
+def local_scale_ratios(
+    capture_neutral, mesh_points, sim_scale, *, k_neighbours=4, names=None, clamp=LOCAL_SCALE_RANGE, notes=None
+) -> np.ndarray:
     """(M,) how much bigger the character is around each feature point than the actor (after the similarity).
 
     For marker j, its k nearest other markers on the actor's neutral are its
@@ -94,8 +95,10 @@ def local_scale_ratios(capture_neutral, mesh_points, sim_scale, *, k_neighbours=
     cap = np.asarray(capture_neutral, dtype=np.float64)
     mesh = np.asarray(mesh_points, dtype=np.float64)
     if cap.ndim != 2 or cap.shape[1] != 3 or mesh.shape != cap.shape:
-        raise FaceLBSError(f"local scaling needs the capture neutral and the feature points as two (markers, 3) "
-                           f"arrays, got {cap.shape} and {mesh.shape}")
+        raise FaceLBSError(
+            f"local scaling needs the capture neutral and the feature points as two (markers, 3) "
+            f"arrays, got {cap.shape} and {mesh.shape}"
+        )
     m = len(cap)
     s = float(sim_scale)
     if isinstance(k_neighbours, bool) or not isinstance(k_neighbours, (int, np.integer)) or k_neighbours < 1:
@@ -121,18 +124,26 @@ def local_scale_ratios(capture_neutral, mesh_points, sim_scale, *, k_neighbours=
     ratios[idx] = r
     missing = np.flatnonzero(~ok)
     if len(missing):
-        _note(notes, f"local scaling: no ratio for {_list(missing, names)} (missing on the actor or the "
-                     f"character); they keep scale 1")
+        _note(
+            notes,
+            f"local scaling: no ratio for {_list(missing, names)} (missing on the actor or the "
+            f"character); they keep scale 1",
+        )
     if flat.any():
-        _note(notes, f"local scaling: {_list(idx[flat], names)} sit on top of their neighbours on the actor; "
-                     f"they keep scale 1")
+        _note(
+            notes,
+            f"local scaling: {_list(idx[flat], names)} sit on top of their neighbours on the actor; they keep scale 1",
+        )
     out = (ratios < lo) | (ratios > hi)
     if out.any():
         j = np.flatnonzero(out)
         txt = ", ".join(f"{_label(i, names)} ({ratios[i]:.3g})" for i in j[:_SHOWN])
         more = f" and {len(j) - _SHOWN} more" if len(j) > _SHOWN else ""
-        _note(notes, f"local scaling: ratios clamped to {lo:g}..{hi:g} for {txt}{more}: check that the "
-                     f"feature points sit where the markers are on the actor")
+        _note(
+            notes,
+            f"local scaling: ratios clamped to {lo:g}..{hi:g} for {txt}{more}: check that the "
+            f"feature points sit where the markers are on the actor",
+        )
         ratios = np.clip(ratios, lo, hi)
     return ratios
 
@@ -142,9 +153,20 @@ def _list(js, names) -> str:
     return shown + (f" and {len(js) - _SHOWN} more" if len(js) > _SHOWN else "")
 
 
-def retarget_offsets(dF_capture, sim_scale, sim_rotation, *, gain=1.0, marker_gains=None, names=None,
-                     local_scale=False, capture_neutral=None, mesh_points=None, k_neighbours=4,
-                     notes=None) -> np.ndarray:
+def retarget_offsets(
+    dF_capture,
+    sim_scale,
+    sim_rotation,
+    *,
+    gain=1.0,
+    marker_gains=None,
+    names=None,
+    local_scale=False,
+    capture_neutral=None,
+    mesh_points=None,
+    k_neighbours=4,
+    notes=None,
+) -> np.ndarray:
     """Marker offsets in mesh space: dF_mesh = gain * g_j * r_j * s * R @ dF_j.
 
     dF_capture: (F, M, 3) (or (M, 3)) offsets from the neutral in capture space (NaN stays NaN).
@@ -173,8 +195,11 @@ def retarget_offsets(dF_capture, sim_scale, sim_rotation, *, gain=1.0, marker_ga
         if capture_neutral is None or mesh_points is None:
             raise FaceLBSError("local scaling needs the capture neutral pose and the feature points on the mesh")
         if np.shape(capture_neutral)[:1] != (m,) or np.shape(mesh_points)[:1] != (m,):
-            raise FaceLBSError(f"local scaling needs {m} neutral markers and {m} feature points, got "
-                               f"{np.shape(capture_neutral)} and {np.shape(mesh_points)}")
-        per = per * local_scale_ratios(capture_neutral, mesh_points, s, k_neighbours=k_neighbours,
-                                       names=names, notes=notes)
+            raise FaceLBSError(
+                f"local scaling needs {m} neutral markers and {m} feature points, got "
+                f"{np.shape(capture_neutral)} and {np.shape(mesh_points)}"
+            )
+        per = per * local_scale_ratios(
+            capture_neutral, mesh_points, s, k_neighbours=k_neighbours, names=names, notes=notes
+        )
     return np.einsum("ab,...mb->...ma", r, d) * per[:, None]

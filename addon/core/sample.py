@@ -20,16 +20,39 @@ from .errors import FaceLBSError
 from .track import Track
 
 FACE_MARKERS_33 = (
-    "ForeHead_L", "ForeHead_M", "ForeHead_R",
-    "Brow_M", "Brow_L_In", "Brow_L_Mid", "Brow_L_Out", "Brow_R_In", "Brow_R_Mid", "Brow_R_Out",
-    "Eye_L_Lower", "Eye_R_Lower",
-    "Nose_Bridge", "Nose_Tip", "Nose_L", "Nose_R",
-    "Cheek_L_Upper", "Cheek_L_Lower", "Cheek_R_Upper", "Cheek_R_Lower",
-    "Mouth_Corner_L", "Mouth_Corner_R",
-    "Lip_Upper_M", "Lip_Upper_L", "Lip_Upper_R",
-    "Lip_Lower_M", "Lip_Lower_L", "Lip_Lower_R",
-    "Jaw_L", "Jaw_R",
-    "Chin_M", "Chin_L", "Chin_R",
+    "ForeHead_L",
+    "ForeHead_M",
+    "ForeHead_R",
+    "Brow_M",
+    "Brow_L_In",
+    "Brow_L_Mid",
+    "Brow_L_Out",
+    "Brow_R_In",
+    "Brow_R_Mid",
+    "Brow_R_Out",
+    "Eye_L_Lower",
+    "Eye_R_Lower",
+    "Nose_Bridge",
+    "Nose_Tip",
+    "Nose_L",
+    "Nose_R",
+    "Cheek_L_Upper",
+    "Cheek_L_Lower",
+    "Cheek_R_Upper",
+    "Cheek_R_Lower",
+    "Mouth_Corner_L",
+    "Mouth_Corner_R",
+    "Lip_Upper_M",
+    "Lip_Upper_L",
+    "Lip_Upper_R",
+    "Lip_Lower_M",
+    "Lip_Lower_L",
+    "Lip_Lower_R",
+    "Jaw_L",
+    "Jaw_R",
+    "Chin_M",
+    "Chin_L",
+    "Chin_R",
 )
 
 
@@ -51,31 +74,49 @@ _HALF_LAYOUTS = {
     # Human proportions: eyes a little above half height, mouth at a quarter
     # (checked on the MediaPipe canonical face and the ICT-FaceKit head).
     "HUMAN": {
-        "ForeHead_L": (0.42, 0.86), "ForeHead_M": (0.00, 0.88),
-        "Brow_M": (0.00, 0.74), "Brow_L_In": (0.16, 0.73), "Brow_L_Mid": (0.36, 0.76),
+        "ForeHead_L": (0.42, 0.86),
+        "ForeHead_M": (0.00, 0.88),
+        "Brow_M": (0.00, 0.74),
+        "Brow_L_In": (0.16, 0.73),
+        "Brow_L_Mid": (0.36, 0.76),
         "Brow_L_Out": (0.56, 0.73),
         "Eye_L_Lower": (0.36, 0.51),
-        "Nose_Bridge": (0.00, 0.63), "Nose_Tip": (0.00, 0.44), "Nose_L": (0.13, 0.40),
-        "Cheek_L_Upper": (0.52, 0.46), "Cheek_L_Lower": (0.48, 0.31),
+        "Nose_Bridge": (0.00, 0.63),
+        "Nose_Tip": (0.00, 0.44),
+        "Nose_L": (0.13, 0.40),
+        "Cheek_L_Upper": (0.52, 0.46),
+        "Cheek_L_Lower": (0.48, 0.31),
         "Mouth_Corner_L": (0.26, 0.25),
-        "Lip_Upper_M": (0.00, 0.29), "Lip_Upper_L": (0.13, 0.285),
-        "Lip_Lower_M": (0.00, 0.20), "Lip_Lower_L": (0.13, 0.21),
+        "Lip_Upper_M": (0.00, 0.29),
+        "Lip_Upper_L": (0.13, 0.285),
+        "Lip_Lower_M": (0.00, 0.20),
+        "Lip_Lower_L": (0.13, 0.21),
         "Jaw_L": (0.50, 0.13),
-        "Chin_M": (0.00, 0.05), "Chin_L": (0.20, 0.08),
+        "Chin_M": (0.00, 0.05),
+        "Chin_L": (0.20, 0.08),
     },
     # Blender's Suzanne: big eyes high up, the mouth slot at the bottom of the muzzle.
     "SUZANNE": {
-        "ForeHead_L": (0.44, 1.000), "ForeHead_M": (0.00, 1.020),
-        "Brow_M": (0.00, 0.840), "Brow_L_In": (0.22, 0.860), "Brow_L_Mid": (0.47, 0.894),
+        "ForeHead_L": (0.44, 1.000),
+        "ForeHead_M": (0.00, 1.020),
+        "Brow_M": (0.00, 0.840),
+        "Brow_L_In": (0.22, 0.860),
+        "Brow_L_Mid": (0.47, 0.894),
         "Brow_L_Out": (0.77, 0.849),
         "Eye_L_Lower": (0.42, 0.550),
-        "Nose_Bridge": (0.00, 0.653), "Nose_Tip": (0.00, 0.452), "Nose_L": (0.15, 0.401),
-        "Cheek_L_Upper": (0.68, 0.539), "Cheek_L_Lower": (0.45, 0.332),
+        "Nose_Bridge": (0.00, 0.653),
+        "Nose_Tip": (0.00, 0.452),
+        "Nose_L": (0.15, 0.401),
+        "Cheek_L_Upper": (0.68, 0.539),
+        "Cheek_L_Lower": (0.45, 0.332),
         "Mouth_Corner_L": (0.16, 0.097),
-        "Lip_Upper_M": (0.00, 0.148), "Lip_Upper_L": (0.12, 0.143),
-        "Lip_Lower_M": (0.00, 0.045), "Lip_Lower_L": (0.11, 0.051),
+        "Lip_Upper_M": (0.00, 0.148),
+        "Lip_Upper_L": (0.12, 0.143),
+        "Lip_Lower_M": (0.00, 0.045),
+        "Lip_Lower_L": (0.11, 0.051),
         "Jaw_L": (0.37, 0.137),
-        "Chin_M": (0.00, 0.005), "Chin_L": (0.24, 0.022),
+        "Chin_M": (0.00, 0.005),
+        "Chin_L": (0.24, 0.022),
     },
 }
 
@@ -95,11 +136,16 @@ AXES = {"X": 0, "Y": 1, "Z": 2}
 # Shape of the take as fractions of its length: (time, pose) keys, eased between.
 _EXPRESSIONS = ("smile", "surprise", "jaw_open")
 _KEYS = (
-    (0.000, None), (0.125, None),          # neutral hold
-    (0.200, "smile"), (0.325, "smile"),
-    (0.400, "surprise"), (0.525, "surprise"),
-    (0.600, "jaw_open"), (0.725, "jaw_open"),
-    (0.825, None), (1.000, None),          # back to neutral
+    (0.000, None),
+    (0.125, None),  # neutral hold
+    (0.200, "smile"),
+    (0.325, "smile"),
+    (0.400, "surprise"),
+    (0.525, "surprise"),
+    (0.600, "jaw_open"),
+    (0.725, "jaw_open"),
+    (0.825, None),
+    (1.000, None),  # back to neutral
 )
 
 
@@ -140,7 +186,7 @@ def _visible(local: np.ndarray, cells: int = 48) -> np.ndarray:
     near = front.copy()
     for di in (-1, 0, 1):
         for dj in (-1, 0, 1):
-            near[1:-1, 1:-1] = np.maximum(near[1:-1, 1:-1], front[1 + di:cells + 2 + di, 1 + dj:cells + 2 + dj])
+            near[1:-1, 1:-1] = np.maximum(near[1:-1, 1:-1], front[1 + di : cells + 2 + di, 1 + dj : cells + 2 + dj])
     return local[:, 2] >= near[ij[:, 0], ij[:, 1]] - 2.0 * h
 
 
@@ -203,37 +249,67 @@ def _expression_fields(left, up, front, size) -> dict:
             d[idx[name]] = size * (side(name) * lat * left + vert * up + dep * front)
         return d
 
-    smile = field({
-        "Mouth_Corner_L": (0.050, 0.060, -0.020), "Mouth_Corner_R": (0.050, 0.060, -0.020),
-        "Lip_Upper_L": (0.020, 0.020, 0.0), "Lip_Upper_R": (0.020, 0.020, 0.0),
-        "Lip_Upper_M": (0.0, 0.008, 0.0),
-        "Lip_Lower_L": (0.018, 0.010, 0.0), "Lip_Lower_R": (0.018, 0.010, 0.0),
-        "Cheek_L_Lower": (0.012, 0.040, 0.010), "Cheek_R_Lower": (0.012, 0.040, 0.010),
-        "Cheek_L_Upper": (0.006, 0.025, 0.008), "Cheek_R_Upper": (0.006, 0.025, 0.008),
-        "Eye_L_Lower": (0.0, 0.010, 0.0), "Eye_R_Lower": (0.0, 0.010, 0.0),
-        "Nose_L": (0.008, 0.006, 0.0), "Nose_R": (0.008, 0.006, 0.0),
-    })
-    surprise = field({
-        "Brow_L_In": (0.0, 0.050, 0.004), "Brow_R_In": (0.0, 0.050, 0.004),
-        "Brow_L_Mid": (0.0, 0.062, 0.004), "Brow_R_Mid": (0.0, 0.062, 0.004),
-        "Brow_L_Out": (0.0, 0.050, 0.0), "Brow_R_Out": (0.0, 0.050, 0.0),
-        "Brow_M": (0.0, 0.035, 0.0),
-        # The forehead markers stay: with the nose bridge they are this layout's stabilization set
-        # (presets/optitrack_face_33.json), rigid with the skull in every expression.
-        "Jaw_L": (0.0, -0.030, -0.008), "Jaw_R": (0.0, -0.030, -0.008),
-        "Chin_M": (0.0, -0.040, -0.010), "Chin_L": (0.0, -0.038, -0.010), "Chin_R": (0.0, -0.038, -0.010),
-        "Lip_Lower_M": (0.0, -0.035, 0.0), "Lip_Lower_L": (0.0, -0.032, 0.0), "Lip_Lower_R": (0.0, -0.032, 0.0),
-        "Mouth_Corner_L": (-0.010, -0.012, 0.0), "Mouth_Corner_R": (-0.010, -0.012, 0.0),
-    })
-    jaw_open = field({
-        "Chin_M": (0.0, -0.100, -0.025), "Chin_L": (0.0, -0.094, -0.024), "Chin_R": (0.0, -0.094, -0.024),
-        "Jaw_L": (0.0, -0.072, -0.018), "Jaw_R": (0.0, -0.072, -0.018),
-        "Lip_Lower_M": (0.0, -0.092, -0.012), "Lip_Lower_L": (0.0, -0.085, -0.012),
-        "Lip_Lower_R": (0.0, -0.085, -0.012),
-        "Mouth_Corner_L": (-0.012, -0.042, -0.006), "Mouth_Corner_R": (-0.012, -0.042, -0.006),
-        "Cheek_L_Lower": (0.0, -0.025, 0.0), "Cheek_R_Lower": (0.0, -0.025, 0.0),
-        "Lip_Upper_M": (0.0, 0.010, 0.0), "Lip_Upper_L": (0.0, 0.008, 0.0), "Lip_Upper_R": (0.0, 0.008, 0.0),
-    })
+    smile = field(
+        {
+            "Mouth_Corner_L": (0.050, 0.060, -0.020),
+            "Mouth_Corner_R": (0.050, 0.060, -0.020),
+            "Lip_Upper_L": (0.020, 0.020, 0.0),
+            "Lip_Upper_R": (0.020, 0.020, 0.0),
+            "Lip_Upper_M": (0.0, 0.008, 0.0),
+            "Lip_Lower_L": (0.018, 0.010, 0.0),
+            "Lip_Lower_R": (0.018, 0.010, 0.0),
+            "Cheek_L_Lower": (0.012, 0.040, 0.010),
+            "Cheek_R_Lower": (0.012, 0.040, 0.010),
+            "Cheek_L_Upper": (0.006, 0.025, 0.008),
+            "Cheek_R_Upper": (0.006, 0.025, 0.008),
+            "Eye_L_Lower": (0.0, 0.010, 0.0),
+            "Eye_R_Lower": (0.0, 0.010, 0.0),
+            "Nose_L": (0.008, 0.006, 0.0),
+            "Nose_R": (0.008, 0.006, 0.0),
+        }
+    )
+    surprise = field(
+        {
+            "Brow_L_In": (0.0, 0.050, 0.004),
+            "Brow_R_In": (0.0, 0.050, 0.004),
+            "Brow_L_Mid": (0.0, 0.062, 0.004),
+            "Brow_R_Mid": (0.0, 0.062, 0.004),
+            "Brow_L_Out": (0.0, 0.050, 0.0),
+            "Brow_R_Out": (0.0, 0.050, 0.0),
+            "Brow_M": (0.0, 0.035, 0.0),
+            # The forehead markers stay: with the nose bridge they are this layout's stabilization set
+            # (presets/optitrack_face_33.json), rigid with the skull in every expression.
+            "Jaw_L": (0.0, -0.030, -0.008),
+            "Jaw_R": (0.0, -0.030, -0.008),
+            "Chin_M": (0.0, -0.040, -0.010),
+            "Chin_L": (0.0, -0.038, -0.010),
+            "Chin_R": (0.0, -0.038, -0.010),
+            "Lip_Lower_M": (0.0, -0.035, 0.0),
+            "Lip_Lower_L": (0.0, -0.032, 0.0),
+            "Lip_Lower_R": (0.0, -0.032, 0.0),
+            "Mouth_Corner_L": (-0.010, -0.012, 0.0),
+            "Mouth_Corner_R": (-0.010, -0.012, 0.0),
+        }
+    )
+    jaw_open = field(
+        {
+            "Chin_M": (0.0, -0.100, -0.025),
+            "Chin_L": (0.0, -0.094, -0.024),
+            "Chin_R": (0.0, -0.094, -0.024),
+            "Jaw_L": (0.0, -0.072, -0.018),
+            "Jaw_R": (0.0, -0.072, -0.018),
+            "Lip_Lower_M": (0.0, -0.092, -0.012),
+            "Lip_Lower_L": (0.0, -0.085, -0.012),
+            "Lip_Lower_R": (0.0, -0.085, -0.012),
+            "Mouth_Corner_L": (-0.012, -0.042, -0.006),
+            "Mouth_Corner_R": (-0.012, -0.042, -0.006),
+            "Cheek_L_Lower": (0.0, -0.025, 0.0),
+            "Cheek_R_Lower": (0.0, -0.025, 0.0),
+            "Lip_Upper_M": (0.0, 0.010, 0.0),
+            "Lip_Upper_L": (0.0, 0.008, 0.0),
+            "Lip_Upper_R": (0.0, 0.008, 0.0),
+        }
+    )
     return {"smile": smile, "surprise": surprise, "jaw_open": jaw_open}
 
 
@@ -274,9 +350,20 @@ def _rotations(axis: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * K + (1 - c) * (K @ K)
 
 
-def sample_performance(neutral, rate=24.0, seconds=8.0, seed=0, jitter=0.0005, gap=None,
-                       head_motion=False, front_axis="-Y", up_axis="Z", first_frame=0,
-                       head_turn=4.0, head_nod=2.5) -> Track:
+def sample_performance(
+    neutral,
+    rate=24.0,
+    seconds=8.0,
+    seed=0,
+    jitter=0.0005,
+    gap=None,
+    head_motion=False,
+    front_axis="-Y",
+    up_axis="Z",
+    first_frame=0,
+    head_turn=4.0,
+    head_nod=2.5,
+) -> Track:
     """The sample take on FACE_MARKERS_33 placed at ``neutral`` (33, 3).
 
     Neutral hold, smile, surprise, jaw open, back to neutral, eased between;
@@ -322,9 +409,16 @@ def sample_performance(neutral, rate=24.0, seconds=8.0, seed=0, jitter=0.0005, g
             j = int(marker)
         if not 0 <= j < m:
             raise FaceLBSError(f"gap marker {marker!r} is not one of the {m} sample markers")
-        pos[max(0, int(start)):max(0, int(start) + int(length)), j] = np.nan
-    return Track(names=list(FACE_MARKERS_33), positions=pos, rate=float(rate), first_frame=int(first_frame),
-                 units="unknown", up_axis=str(up_axis).lstrip("+-").upper(), source="FaceLBS sample performance")
+        pos[max(0, int(start)) : max(0, int(start) + int(length)), j] = np.nan
+    return Track(
+        names=list(FACE_MARKERS_33),
+        positions=pos,
+        rate=float(rate),
+        first_frame=int(first_frame),
+        units="unknown",
+        up_axis=str(up_axis).lstrip("+-").upper(),
+        source="FaceLBS sample performance",
+    )
 
 
 def _cell(x: float) -> str:

@@ -36,8 +36,15 @@ from .errors import FaceLBSError
 from .processing import _runs
 
 __all__ = [
-    "Stabilization", "neutral_pose", "rigid_fit", "choose_stable_markers", "stabilize", "head_motion",
-    "similarity_matrix", "STABLE_HINTS", "NON_RIGID_NAMES",
+    "Stabilization",
+    "neutral_pose",
+    "rigid_fit",
+    "choose_stable_markers",
+    "stabilize",
+    "head_motion",
+    "similarity_matrix",
+    "STABLE_HINTS",
+    "NON_RIGID_NAMES",
 ]
 
 # Name hints: markers on the skull (tie-break bonus) and markers that never belong in the stable set.
@@ -73,6 +80,7 @@ _SHOWN = 5
 
 
 # ---------------------------------------------------------------- helpers
+
 
 def _positions(positions, dims=None) -> np.ndarray:
     p = np.asarray(positions, dtype=np.float64)
@@ -113,8 +121,10 @@ def _span_text(frames, first_frame=0) -> str:
     breaks = np.flatnonzero(np.diff(idx) != 1)
     starts = np.concatenate(([idx[0]], idx[breaks + 1]))
     ends = np.concatenate((idx[breaks], [idx[-1]]))
-    parts = [f"{a + first_frame}" if a == b else f"{a + first_frame}-{b + first_frame}"
-             for a, b in zip(starts.tolist(), ends.tolist())]
+    parts = [
+        f"{a + first_frame}" if a == b else f"{a + first_frame}-{b + first_frame}"
+        for a, b in zip(starts.tolist(), ends.tolist())
+    ]
     more = f", and {len(parts) - _SHOWN} more" if len(parts) > _SHOWN else ""
     return ("frame " if len(idx) == 1 else "frames ") + ", ".join(parts[:_SHOWN]) + more
 
@@ -213,6 +223,7 @@ def similarity_matrix(similarity) -> np.ndarray:
 
 # ---------------------------------------------------------------- neutral pose
 
+
 def _whole(v) -> int:
     if isinstance(v, (bool, str, bytes)) or float(v) != int(v):
         raise ValueError(v)
@@ -243,30 +254,33 @@ def neutral_pose(positions, neutral, names=None, first_frame=0) -> np.ndarray:
         start, end = _frame_range(neutral)
     except (TypeError, ValueError):
         raise FaceLBSError(f"the neutral pose must be a frame or a (start, end) range, not {neutral!r}") from None
-    what = (f"frame {start + first_frame}" if start == end
-            else f"frames {start + first_frame}-{end + first_frame}")
+    what = f"frame {start + first_frame}" if start == end else f"frames {start + first_frame}-{end + first_frame}"
     if n_frames == 0:
         raise FaceLBSError("the take has no frames to take a neutral pose from")
     if start > end:
         raise FaceLBSError(f"the neutral range {what} is empty: its start is after its end")
     if start < 0 or end >= n_frames:
-        raise FaceLBSError(f"the neutral {what} is outside the take "
-                           f"(frames {first_frame}-{first_frame + n_frames - 1})")
-    block = p[start:end + 1]
-    seen = np.isfinite(block).all(axis=2)                      # a sample with any axis missing is a gap
+        raise FaceLBSError(
+            f"the neutral {what} is outside the take (frames {first_frame}-{first_frame + n_frames - 1})"
+        )
+    block = p[start : end + 1]
+    seen = np.isfinite(block).all(axis=2)  # a sample with any axis missing is a gap
     never = np.flatnonzero(~seen.any(axis=0))
     if len(never):
         shown = ", ".join(_label(j, names) for j in never[:_SHOWN])
         more = f" and {len(never) - _SHOWN} more" if len(never) > _SHOWN else ""
         s = "s" if len(never) > 1 else ""
-        raise FaceLBSError(f"marker{s} {shown}{more} {'are' if s else 'is'} missing at every neutral {what}: "
-                           f"pick a neutral pose where {'they were' if s else 'it was'} seen",
-                           marker=_label(never[0], names))
+        raise FaceLBSError(
+            f"marker{s} {shown}{more} {'are' if s else 'is'} missing at every neutral {what}: "
+            f"pick a neutral pose where {'they were' if s else 'it was'} seen",
+            marker=_label(never[0], names),
+        )
     count = seen.sum(axis=0)
     return np.where(seen[..., None], block, 0.0).sum(axis=0) / count[:, None]
 
 
 # ---------------------------------------------------------------- rigid fit
+
 
 def rigid_fit(src, dst, weights=None, with_scale=False):
     """(R, t, s) with dst ~ s * R @ src + t in the (weighted) least-squares sense (Kabsch / Umeyama).
@@ -298,6 +312,7 @@ def rigid_fit(src, dst, weights=None, with_scale=False):
 
 # ---------------------------------------------------------------- stable markers
 
+
 def _distance_variation(p: np.ndarray, neutral: np.ndarray):
     """(M, M) NaN-aware std over frames of each pair's distance (inf for pairs never seen together).
 
@@ -314,7 +329,7 @@ def _distance_variation(p: np.ndarray, neutral: np.ndarray):
     cnt = np.zeros((m, m))
     step = max(1, _BLOCK_VALUES // max(1, m * m))
     for lo in range(0, n_frames, step):
-        q = p[lo:lo + step]
+        q = p[lo : lo + step]
         seen = np.isfinite(q).all(axis=2)
         # Centred per frame, so |a - b|^2 = |a|^2 + |b|^2 - 2 a.b loses nothing to a far-away origin.
         q = np.where(seen[..., None], q, 0.0)
@@ -352,8 +367,9 @@ def choose_stable_markers(positions, neutral_positions, names=None, min_count=4,
     n_frames, m = p.shape[:2]
     min_count, max_count = int(min_count), int(max_count)
     if min_count < 3 or max_count < min_count:
-        raise FaceLBSError(f"stable marker counts must satisfy 3 <= min_count <= max_count, "
-                           f"got {min_count} and {max_count}")
+        raise FaceLBSError(
+            f"stable marker counts must satisfy 3 <= min_count <= max_count, got {min_count} and {max_count}"
+        )
     size = _face_size(ref)
     if not size > 0:
         raise FaceLBSError("the neutral pose has fewer than 2 distinct markers: no face to stabilize")
@@ -369,8 +385,9 @@ def choose_stable_markers(positions, neutral_positions, names=None, min_count=4,
         cand &= seen >= _MIN_VISIBLE
     if cand.sum() < 3:
         excl = " that are not on the jaw, mouth, lips, chin or cheeks" if names is not None else ""
-        raise FaceLBSError(f"stabilizing needs at least 3 markers{excl} seen at the neutral pose; "
-                           f"there are {int(cand.sum())}")
+        raise FaceLBSError(
+            f"stabilizing needs at least 3 markers{excl} seen at the neutral pose; there are {int(cand.sum())}"
+        )
 
     var = _distance_variation(p, ref)
     var = np.maximum(var / size, _VARIATION_FLOOR)
@@ -393,8 +410,9 @@ def choose_stable_markers(positions, neutral_positions, names=None, min_count=4,
         fine = spread >= _CHOOSE_SPREAD
         if not fine.any():
             if len(chosen) < 3:
-                raise FaceLBSError("the markers that could hold the face still all lie on a line: "
-                                   "pick the stable markers by hand")
+                raise FaceLBSError(
+                    "the markers that could hold the face still all lie on a line: pick the stable markers by hand"
+                )
             break
         score = np.where(fine & np.isfinite(mean_var), mean_var * bonus[rest], np.inf)
         best = int(np.argmin(score))
@@ -411,6 +429,7 @@ def choose_stable_markers(positions, neutral_positions, names=None, min_count=4,
 
 
 # ---------------------------------------------------------------- stabilization
+
 
 @dataclass
 class Stabilization:
@@ -460,9 +479,14 @@ class Stabilization:
 
 def _hat(w: np.ndarray) -> np.ndarray:
     z = np.zeros(w.shape[:-1])
-    return np.stack([np.stack([z, -w[..., 2], w[..., 1]], -1),
-                     np.stack([w[..., 2], z, -w[..., 0]], -1),
-                     np.stack([-w[..., 1], w[..., 0], z], -1)], -2)
+    return np.stack(
+        [
+            np.stack([z, -w[..., 2], w[..., 1]], -1),
+            np.stack([w[..., 2], z, -w[..., 0]], -1),
+            np.stack([-w[..., 1], w[..., 0], z], -1),
+        ],
+        -2,
+    )
 
 
 def _se3_v(w: np.ndarray) -> np.ndarray:
@@ -490,23 +514,24 @@ def _fill_bad_frames(rot, t, good, max_gap):
     starts, lengths = _runs(~good)
     for s, k in zip(starts.tolist(), lengths.tolist()):
         if s > 0 and s + k < n and k <= max_gap:
-            interp[s:s + k] = True
+            interp[s : s + k] = True
             lo.extend([s - 1] * k)
             hi.extend([s + k] * k)
             tau.extend((np.arange(1, k + 1) / (k + 1)).tolist())
         else:
-            src = s - 1 if s > 0 else s + k           # hold the last good transform (the first at the start)
-            rot[s:s + k] = rot[src]
-            t[s:s + k] = t[src]
+            src = s - 1 if s > 0 else s + k  # hold the last good transform (the first at the start)
+            rot[s : s + k] = rot[src]
+            t[s : s + k] = t[src]
     if interp.any():
         from scipy.spatial.transform import Rotation
+
         lo, hi, tau = np.array(lo), np.array(hi), np.array(tau)[:, None]
         # Head poses H = T^-1 (neutral -> capture); D = H_hi H_lo^-1 = T_hi^-1 T_lo is the motion across the gap.
         r_d = np.swapaxes(rot[hi], 1, 2) @ rot[lo]
         t_d = np.einsum("fba,fb->fa", rot[hi], t[lo] - t[hi])
         w = Rotation.from_matrix(r_d).as_rotvec()
         u = np.linalg.solve(_se3_v(w), t_d[..., None])[..., 0]
-        r_s = Rotation.from_rotvec(tau * w).as_matrix()          # exp(tau log D)
+        r_s = Rotation.from_rotvec(tau * w).as_matrix()  # exp(tau log D)
         t_s = np.einsum("fab,fb->fa", _se3_v(tau * w), tau * u)
         # T = (exp(tau log D) H_lo)^-1 = T_lo exp(tau log D)^-1
         f = np.flatnonzero(interp)
@@ -530,8 +555,9 @@ def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, f
     p, ref, names = _take_and_neutral(positions, neutral_positions, names)
     n_frames, m = p.shape[:2]
     if isinstance(max_gap, bool) or not isinstance(max_gap, (int, np.integer)) or max_gap < 0:
-        raise FaceLBSError(f"the longest stabilization gap to interpolate must be a whole number of frames >= 0, "
-                           f"not {max_gap!r}")
+        raise FaceLBSError(
+            f"the longest stabilization gap to interpolate must be a whole number of frames >= 0, not {max_gap!r}"
+        )
     try:
         stable = [int(k) for k in stable]
     except (TypeError, ValueError):
@@ -556,13 +582,15 @@ def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, f
     vis = np.isfinite(sp).all(axis=2)
     rot, t, _, good = _fit_batch(sp, nref, vis.astype(np.float64), False, _STAB_SPREAD)
     if not good.any():
-        raise FaceLBSError("no frame of the take has 3 stable markers seen off a line: "
-                           "pick other stable markers or fill their gaps first")
+        raise FaceLBSError(
+            "no frame of the take has 3 stable markers seen off a line: "
+            "pick other stable markers or fill their gaps first"
+        )
     interp = _fill_bad_frames(rot, t, good, int(max_gap))
     flagged = ~good
 
     out = np.einsum("fab,fmb->fma", rot, p) + t[:, None]
-    d2 = np.sum((out[:, stable] - nref[None]) ** 2, axis=2)      # NaN where not seen
+    d2 = np.sum((out[:, stable] - nref[None]) ** 2, axis=2)  # NaN where not seen
     n_vis = vis.sum(axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         residual = np.sqrt(np.where(vis, d2, 0.0).sum(axis=1) / n_vis)
@@ -580,8 +608,10 @@ def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, f
             parts.append(f"interpolated in {_span_text(np.flatnonzero(interp), first_frame)}")
         if held.any():
             parts.append(f"held at the nearest earlier good pose in {_span_text(np.flatnonzero(held), first_frame)}")
-        notes.append(f"{int(flagged.sum())} frames had fewer than 3 stable markers seen (off a line): "
-                     f"head transform {'; '.join(parts)}")
+        notes.append(
+            f"{int(flagged.sum())} frames had fewer than 3 stable markers seen (off a line): "
+            f"head transform {'; '.join(parts)}"
+        )
     if len(stable) >= 4:
         # A stable marker that slides on the skull changes its distance to all the others, a good one
         # only to that one: judged on distances, not on fit residuals (a bad marker drags the fit).
@@ -593,11 +623,23 @@ def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, f
         loose = [(k, v) for k, v in zip(stable, own) if np.isfinite(v) and v > limit]
         if loose:
             txt = ", ".join(f"{_label(k, names)} ({v:.3g})" for k, v in loose)
-            notes.append(f"stable markers moving against the others (std of their distances to the rest): "
-                         f"{txt}; consider leaving them out of the stable set")
-    return Stabilization(rotations=rot, translations=t, positions=out, residual=residual,
-                         marker_residual=marker_residual, n_visible=n_vis, flagged=flagged,
-                         interpolated=interp, stable=list(stable), neutral=ref.copy(), warnings=notes)
+            notes.append(
+                f"stable markers moving against the others (std of their distances to the rest): "
+                f"{txt}; consider leaving them out of the stable set"
+            )
+    return Stabilization(
+        rotations=rot,
+        translations=t,
+        positions=out,
+        residual=residual,
+        marker_residual=marker_residual,
+        n_visible=n_vis,
+        flagged=flagged,
+        interpolated=interp,
+        stable=list(stable),
+        neutral=ref.copy(),
+        warnings=notes,
+    )
 
 
 def head_motion(stab: Stabilization, to_mesh=None) -> np.ndarray:

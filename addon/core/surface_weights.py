@@ -30,10 +30,10 @@ import numpy as np
 
 from .errors import FaceLBSError
 
-NEIGHBOURS = 6        # support radius: distance to the k-th nearest other marker
-POWER = 2.0           # inverse-distance exponent: weight ~ 1 - c d^2 near the own marker
-TAU = 0.5             # full weight where some marker is within TAU of its radius
-_LIMIT_FACTOR = 2.5   # first Dijkstra limit: this times the Euclidean k-th neighbour distance
+NEIGHBOURS = 6  # support radius: distance to the k-th nearest other marker
+POWER = 2.0  # inverse-distance exponent: weight ~ 1 - c d^2 near the own marker
+TAU = 0.5  # full weight where some marker is within TAU of its radius
+_LIMIT_FACTOR = 2.5  # first Dijkstra limit: this times the Euclidean k-th neighbour distance
 
 
 def _as_index_array(a, cols, n, what):
@@ -100,8 +100,9 @@ def nearest_source(graph, sources):
 
     sources = np.asarray(sources, dtype=np.int64)
     n = graph.shape[0]
-    dist, _pred, src = csgraph.dijkstra(graph, directed=False, indices=np.unique(sources),
-                                        min_only=True, return_predecessors=True)
+    dist, _pred, src = csgraph.dijkstra(
+        graph, directed=False, indices=np.unique(sources), min_only=True, return_predecessors=True
+    )
     pos = np.full(n, -1, dtype=np.int64)
     pos[sources] = np.arange(len(sources))
     label = np.where(src >= 0, pos[np.maximum(src, 0)], -1)
@@ -159,8 +160,9 @@ def marker_distances(verts, graph, sources, method="GEODESIC", neighbours=NEIGHB
         k_eu = np.sort(eu, axis=1)[:, min(neighbours, len(idx)) - 1] if len(idx) > 1 else np.full(1, np.inf)
         for col, j in enumerate(idx):
             lim = _LIMIT_FACTOR * k_eu[col]
-            d = csgraph.dijkstra(graph, directed=False, indices=int(sources[j]),
-                                 limit=lim if np.isfinite(lim) else np.inf)
+            d = csgraph.dijkstra(
+                graph, directed=False, indices=int(sources[j]), limit=lim if np.isfinite(lim) else np.inf
+            )
             reached = np.count_nonzero(np.isfinite(d[src])) - 1
             want = min(neighbours, int(same[col].sum()) - 1)
             if reached < want:
@@ -187,7 +189,7 @@ def smooth_weights(dist, radius, sources, power=POWER, tau=TAU) -> np.ndarray:
     zero = finite & (dist <= 0.0)
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.where(finite, dist / radius[None, :], np.inf)
-        r = np.where(finite & ~np.isfinite(radius)[None, :], 0.0, r)   # a lone marker covers its part
+        r = np.where(finite & ~np.isfinite(radius)[None, :], 0.0, r)  # a lone marker covers its part
         psi = np.where((r < 1.0) & ~zero, (1.0 - r) / np.where(zero, 1.0, dist) ** power, 0.0)
     total = psi.sum(axis=1, keepdims=True)
     w = np.divide(psi, total, out=np.zeros_like(psi), where=total > 0)

@@ -53,8 +53,10 @@ class Track:
         return float(np.isnan(self.positions[..., 0]).mean())
 
     def summary(self) -> str:
-        return (f"{self.n_markers} markers, {self.n_frames} frames at {self.rate:g} Hz, "
-                f"{self.dims}D, units {self.units}, {100 * self.gap_fraction:.1f}% gaps")
+        return (
+            f"{self.n_markers} markers, {self.n_frames} frames at {self.rate:g} Hz, "
+            f"{self.dims}D, units {self.units}, {100 * self.gap_fraction:.1f}% gaps"
+        )
 
 
 def load_track(path, *, default_rate=None, **options) -> Track:
@@ -67,4 +69,5 @@ def load_track(path, *, default_rate=None, **options) -> Track:
     (TrackFormatError for bad content) saying what and where.
     """
     from .readers import read_track  # the readers import Track from this module
+
     return read_track(path, default_rate=default_rate, **options)

@@ -81,9 +81,21 @@ from .readers.video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, image_magic, vide
 from .track import Track
 
 __all__ = [
-    "FORMAT", "COLORS", "ExtractionCancelled", "DetectSettings", "Detections", "detect_markers",
-    "MarkerExtraction", "extract_track", "track_detections", "reading_order", "layout_points",
-    "match_layout", "image_sequence", "IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS",
+    "FORMAT",
+    "COLORS",
+    "ExtractionCancelled",
+    "DetectSettings",
+    "Detections",
+    "detect_markers",
+    "MarkerExtraction",
+    "extract_track",
+    "track_detections",
+    "reading_order",
+    "layout_points",
+    "match_layout",
+    "image_sequence",
+    "IMAGE_EXTENSIONS",
+    "VIDEO_EXTENSIONS",
 ]
 
 FORMAT = "video"
@@ -91,8 +103,14 @@ FORMAT = "video"
 # Named dot colours (r, g, b) as face paint and marker stickers look on camera; only the
 # hue and saturation count (chroma = each channel over the brightest), not the brightness.
 COLORS = {
-    "white": (255, 255, 255), "red": (220, 40, 40), "green": (50, 200, 60), "blue": (40, 100, 230),
-    "yellow": (240, 220, 40), "cyan": (40, 210, 230), "magenta": (220, 50, 200), "orange": (250, 140, 30),
+    "white": (255, 255, 255),
+    "red": (220, 40, 40),
+    "green": (50, 200, 60),
+    "blue": (40, 100, 230),
+    "yellow": (240, 220, 40),
+    "cyan": (40, 210, 230),
+    "magenta": (220, 50, 200),
+    "orange": (250, 140, 30),
 }
 _MODES = ("auto", "bright", "dark")
 
@@ -117,12 +135,13 @@ class ExtractionCancelled(FaceLBSError):
 def _cv2():
     try:
         import cv2
-    except ImportError as e:      # the extension bundles OpenCV; a bare checkout may lack it
+    except ImportError as e:  # the extension bundles OpenCV; a bare checkout may lack it
         raise FaceLBSError(f"reading markers from video needs OpenCV (cv2), which cannot be imported: {e}") from None
     return cv2
 
 
 # ---------------------------------------------------------------- settings
+
 
 @dataclass(frozen=True)
 class DetectSettings:
@@ -146,8 +165,9 @@ class DetectSettings:
     min_roundness: float = 0.45
 
     @staticmethod
-    def make(color="auto", min_radius=2.0, max_radius=None, threshold=None, roi=None, scale="auto",
-             min_roundness=0.45) -> "DetectSettings":
+    def make(
+        color="auto", min_radius=2.0, max_radius=None, threshold=None, roi=None, scale="auto", min_roundness=0.45
+    ) -> DetectSettings:
         mode, target = _parse_color(color)
         min_radius = _positive(min_radius, "min_radius")
         if max_radius is not None:
@@ -189,8 +209,9 @@ def _parse_color(color):
         if c in COLORS:
             rgb = COLORS[c]
         else:
-            raise OptionError(f"color must be one of {', '.join(_MODES + tuple(COLORS))} or an (r, g, b) "
-                              f"tuple, got {color!r}")
+            raise OptionError(
+                f"color must be one of {', '.join(_MODES + tuple(COLORS))} or an (r, g, b) tuple, got {color!r}"
+            )
     else:
         try:
             rgb = tuple(float(x) for x in color)
@@ -219,6 +240,7 @@ def default_max_radius(width, height) -> float:
 
 
 # ---------------------------------------------------------------- detection
+
 
 @dataclass
 class Detections:
@@ -261,16 +283,19 @@ class _Detector:
         if settings.roi is not None:
             rx, ry, rw, rh = settings.roi
             if rx >= self.W or ry >= self.H:
-                raise FaceLBSError(f"the region of interest {settings.roi} starts outside the "
-                                   f"{self.W}x{self.H} frame", path=path)
+                raise FaceLBSError(
+                    f"the region of interest {settings.roi} starts outside the {self.W}x{self.H} frame", path=path
+                )
             x0, y0, x1, y1 = rx, ry, min(self.W, rx + rw), min(self.H, ry + rh)
         # Whole search pixels only, so a search pixel is exactly s x s frame pixels.
         self.det_w, self.det_h = max(1, (x1 - x0) // s), max(1, (y1 - y0) // s)
         self.x0, self.y0 = x0, y0
         self.x1, self.y1 = x0 + self.det_w * s, y0 + self.det_h * s
         if self.x1 > self.W or self.y1 > self.H or self.det_w < 4 or self.det_h < 4:
-            raise FaceLBSError(f"the region of interest {settings.roi} leaves too little of the "
-                               f"{self.W}x{self.H} frame to search", path=path)
+            raise FaceLBSError(
+                f"the region of interest {settings.roi} leaves too little of the {self.W}x{self.H} frame to search",
+                path=path,
+            )
         r_det = self.max_r / s
         cell = 4
         while cell < r_det and cell < 64:
@@ -299,11 +324,15 @@ class _Detector:
 
     def _search_image(self, frame):
         cv2 = self.cv2
-        crop = frame[self.y0:self.y1, self.x0:self.x1]
+        crop = frame[self.y0 : self.y1, self.x0 : self.x1]
         if self.s == 1:
             return crop if crop.flags["C_CONTIGUOUS"] else np.ascontiguousarray(crop)
-        return cv2.resize(crop, (self.det_w, self.det_h), dst=self._buf("small", (self.det_h, self.det_w, 3)),
-                          interpolation=cv2.INTER_AREA)
+        return cv2.resize(
+            crop,
+            (self.det_w, self.det_h),
+            dst=self._buf("small", (self.det_h, self.det_w, 3)),
+            interpolation=cv2.INTER_AREA,
+        )
 
     def _background(self, small):
         """The skin around every search pixel, from a median over coarse cells (a dot is at
@@ -315,16 +344,20 @@ class _Detector:
             h, w = c.shape[:2]
             if h < 10 or w < 10:
                 break
-            c = cv2.resize(c, (w // 2, h // 2), dst=self._buf(f"half{k}", (h // 2, w // 2, 3)),
-                           interpolation=cv2.INTER_AREA)
-        bg = cv2.medianBlur(c, 5)            # small; handed on with the markerness (the edge check)
+            c = cv2.resize(
+                c, (w // 2, h // 2), dst=self._buf(f"half{k}", (h // 2, w // 2, 3)), interpolation=cv2.INTER_AREA
+            )
+        bg = cv2.medianBlur(c, 5)  # small; handed on with the markerness (the edge check)
         b, g, r = cv2.split(bg)
         bv = cv2.max(cv2.max(b, g), r)
         chroma = cv2.divide(bg, cv2.merge([bv, bv, bv]), scale=255.0)
         size = (self.det_w, self.det_h)
         hw = (self.det_h, self.det_w)
-        return (cv2.resize(chroma, size, dst=self._buf("chroma", hw + (3,)), interpolation=cv2.INTER_LINEAR),
-                cv2.resize(bv, size, dst=self._buf("bv", hw), interpolation=cv2.INTER_LINEAR), bg)
+        return (
+            cv2.resize(chroma, size, dst=self._buf("chroma", hw + (3,)), interpolation=cv2.INTER_LINEAR),
+            cv2.resize(bv, size, dst=self._buf("bv", hw), interpolation=cv2.INTER_LINEAR),
+            bg,
+        )
 
     def markerness(self, small):
         """uint8 image: how much each search pixel looks like a dot (0 = skin).
@@ -445,8 +478,14 @@ class _Detector:
         half = cv2.dilate(m, self.peak_kernel, dst=self._buf("half", hw), borderType=cv2.BORDER_REPLICATE)
         np.right_shift(half, 1, out=half)
         mask = cv2.min(above, cv2.compare(m, half, cv2.CMP_GT, dst=half), dst=above)
-        info = {"peak": int(m.max()) if m.size else 0, "threshold": self.threshold,
-                "blobs": 0, "size_ok": 0, "round_ok": 0, "not_edge": 0}
+        info = {
+            "peak": int(m.max()) if m.size else 0,
+            "threshold": self.threshold,
+            "blobs": 0,
+            "size_ok": 0,
+            "round_ok": 0,
+            "not_edge": 0,
+        }
         empty = _empty_detections()
         x0, y0, bw, bh = self._boxes(mask)
         info["blobs"] = len(x0)
@@ -460,8 +499,13 @@ class _Detector:
         det, area, colour, uneven = self._measure(frame, mask, boxes)
         size_ok = (area >= self.min_area) & (area <= self.max_area) & (area >= 0.3 * boxes[:, 2] * boxes[:, 3])
         info["size_ok"] = int(size_ok.sum())
-        ok = (size_ok & (det.radius >= _RADIUS_SLACK[0] * self.min_r) & (det.radius <= _RADIUS_SLACK[1] * self.max_r)
-              & (det.roundness >= self.st.min_roundness) & (det.contrast >= 0.5 * self.threshold))
+        ok = (
+            size_ok
+            & (det.radius >= _RADIUS_SLACK[0] * self.min_r)
+            & (det.radius <= _RADIUS_SLACK[1] * self.max_r)
+            & (det.roundness >= self.st.min_roundness)
+            & (det.contrast >= 0.5 * self.threshold)
+        )
         info["round_ok"] = int(ok.sum())
         ok &= ~uneven
         if ok.any():
@@ -487,8 +531,12 @@ class _Detector:
         starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
         x0 = np.minimum.reduceat(pts[:, 0], starts)
         y0 = np.minimum.reduceat(pts[:, 1], starts)
-        return (x0, y0, np.maximum.reduceat(pts[:, 0], starts) - x0 + 1,
-                np.maximum.reduceat(pts[:, 1], starts) - y0 + 1)
+        return (
+            x0,
+            y0,
+            np.maximum.reduceat(pts[:, 0], starts) - x0 + 1,
+            np.maximum.reduceat(pts[:, 1], starts) - y0 + 1,
+        )
 
     def _measure(self, frame, mask, boxes):
         """Full-resolution centroids of blobs (intensity-weighted moments) and their search-pixel areas.
@@ -501,9 +549,9 @@ class _Detector:
         s = self.s
         K = len(boxes)
         bx, by, bw, bh = boxes.T
-        pad = s + 1                       # the rim below the threshold, and a pixel more
-        ring = 2                          # background pixels around that
-        margin = -(-(pad + ring) // s)    # search pixels around the box: rim plus background
+        pad = s + 1  # the rim below the threshold, and a pixel more
+        ring = 2  # background pixels around that
+        margin = -(-(pad + ring) // s)  # search pixels around the box: rim plus background
         Sd = int(max(bw.max(), bh.max()) + 2 * margin)
         Sd = min(Sd, self.det_w, self.det_h)
         S = Sd * s
@@ -511,8 +559,8 @@ class _Detector:
         px = np.clip(bx + bw // 2 - Sd // 2, 0, self.det_w - Sd)
         py = np.clip(by + bh // 2 - Sd // 2, 0, self.det_h - Sd)
         ox, oy = self.x0 + px * s, self.y0 + py * s
-        pix = np.stack([frame[y:y + S, x:x + S] for y, x in zip(oy.tolist(), ox.tolist())])
-        mk = np.stack([mask[y:y + Sd, x:x + Sd] for y, x in zip(py.tolist(), px.tolist())]).astype(bool)
+        pix = np.stack([frame[y : y + S, x : x + S] for y, x in zip(oy.tolist(), ox.tolist())])
+        mk = np.stack([mask[y : y + Sd, x : x + Sd] for y, x in zip(py.tolist(), px.tolist())]).astype(bool)
         ar_d = np.arange(Sd)
         in_c = (ar_d[None, :] >= (bx - px)[:, None]) & (ar_d[None, :] < (bx - px + bw)[:, None])
         in_r = (ar_d[None, :] >= (by - py)[:, None]) & (ar_d[None, :] < (by - py + bh)[:, None])
@@ -530,8 +578,9 @@ class _Detector:
         ar_f = np.arange(S)
         lo_c, hi_c = (bx - px) * s - pad - ring, (bx - px + bw) * s + pad + ring
         lo_r, hi_r = (by - py) * s - pad - ring, (by - py + bh) * s + pad + ring
-        band = (((ar_f[None, :] >= lo_r[:, None]) & (ar_f[None, :] < hi_r[:, None]))[:, :, None]
-                & ((ar_f[None, :] >= lo_c[:, None]) & (ar_f[None, :] < hi_c[:, None]))[:, None, :])
+        band = ((ar_f[None, :] >= lo_r[:, None]) & (ar_f[None, :] < hi_r[:, None]))[:, :, None] & (
+            (ar_f[None, :] >= lo_c[:, None]) & (ar_f[None, :] < hi_c[:, None])
+        )[:, None, :]
         bgm = band & ~grown & ~other
         f = pix.reshape(K, S * S, 3).astype(np.float32)
         nb = bgm.reshape(K, 1, S * S).sum(-1)
@@ -540,16 +589,16 @@ class _Detector:
         core = (own.reshape(K, 1, S * S).astype(np.float32) @ f)[:, 0] / no[:, None] - bg
         norm = np.sqrt((core * core).sum(-1))
         u = core / np.maximum(norm, 1e-6)[:, None]
-        wfull = (f @ u[:, :, None])[:, :, 0] - (bg * u).sum(-1)[:, None]      # (K, S*S)
+        wfull = (f @ u[:, :, None])[:, :, 0] - (bg * u).sum(-1)[:, None]  # (K, S*S)
         in_own = np.where(own.reshape(K, -1), wfull, -np.inf)
         peak = in_own.argmax(-1)
         contrast = np.maximum(in_own[np.arange(K), peak], 0.0)
-        colour = f[np.arange(K), peak].astype(np.float64)      # the blob's strongest pixel (BGR)
+        colour = f[np.arange(K), peak].astype(np.float64)  # the blob's strongest pixel (BGR)
         w = (wfull * grown.reshape(K, -1)).reshape(K, S, S)
         m0 = w.sum(axis=(1, 2), dtype=np.float64)
         safe = np.where(m0 > 0, m0, 1.0)
-        wx = w.sum(axis=1, dtype=np.float64)      # per column
-        wy = w.sum(axis=2, dtype=np.float64)      # per row
+        wx = w.sum(axis=1, dtype=np.float64)  # per column
+        wy = w.sum(axis=2, dtype=np.float64)  # per row
         ar = np.arange(S, dtype=np.float64)
         mx = wx @ ar / safe
         my = wy @ ar / safe
@@ -638,7 +687,7 @@ def image_sequence(path) -> list:
     except OSError:
         return [path]
     numbers = set()
-    pat = re.compile(re.escape(prefix) + r"(\d{%d})" % width + re.escape(ext) + "$")
+    pat = re.compile(re.escape(prefix) + rf"(\d{{{width}}})" + re.escape(ext) + "$")
     for n in names:
         mm = pat.match(n)
         if mm:
@@ -706,7 +755,7 @@ class _Prefetch:
         """(frame, work(frame) or None), or None at the end."""
         item = self._q.get()
         if item is _EndOfFrames:
-            self._q.put(_EndOfFrames)     # later calls see the end too
+            self._q.put(_EndOfFrames)  # later calls see the end too
             return None
         if isinstance(item, _Failure):
             raise item.exc
@@ -720,7 +769,7 @@ class _Prefetch:
         except queue.Empty:
             pass
         self._thread.join(timeout=5.0)
-        if not self._thread.is_alive():   # never release a capture a stuck decode still uses
+        if not self._thread.is_alive():  # never release a capture a stuck decode still uses
             self._close()
 
 
@@ -733,6 +782,7 @@ class _CapturedStderr:
         self._saved = None
         try:
             import tempfile
+
             self._tmp = tempfile.TemporaryFile()
             self._saved = os.dup(2)
             os.dup2(self._tmp.fileno(), 2)
@@ -767,13 +817,13 @@ def _container_codec(path) -> str:
     except OSError:
         return ""
     at = data.find(b"strh")
-    if at >= 0 and data[at + 8:at + 12] == b"vids":
-        code = data[at + 12:at + 16]           # chunk id, size, stream type, handler
+    if at >= 0 and data[at + 8 : at + 12] == b"vids":
+        code = data[at + 12 : at + 16]  # chunk id, size, stream type, handler
     else:
         at = data.find(b"stsd")
         if at < 0:
             return ""
-        code = data[at + 16:at + 20]       # box header, version/flags, entry count, entry size, format
+        code = data[at + 16 : at + 20]  # box header, version/flags, entry count, entry size, format
     text = code.decode("latin-1")
     return text.strip("\x00 ") if all(32 <= b < 127 for b in code) else ""
 
@@ -784,7 +834,7 @@ class _Source:
     def __init__(self, path, default_rate=None):
         cv2 = _cv2()
         self.path = os.fspath(path)
-        read_bytes(self.path, 1)          # missing file, folder, no permission: FaceLBSError
+        read_bytes(self.path, 1)  # missing file, folder, no permission: FaceLBSError
         self.warnings = []
         self.first_number = 1
         ext = os.path.splitext(self.path)[1].lower()
@@ -819,23 +869,27 @@ class _Source:
                 return None
             f = self._imread(cv2, self.files[self._k])
             if f.shape[:2] != (self.height, self.width):
-                raise TrackFormatError(f"image {os.path.basename(self.files[self._k])} is "
-                                       f"{f.shape[1]}x{f.shape[0]}, the sequence's first "
-                                       f"{self.width}x{self.height}", path=self.path, frame=self._k)
+                raise TrackFormatError(
+                    f"image {os.path.basename(self.files[self._k])} is "
+                    f"{f.shape[1]}x{f.shape[0]}, the sequence's first "
+                    f"{self.width}x{self.height}",
+                    path=self.path,
+                    frame=self._k,
+                )
             self._k += 1
             return f
+
         self._frames = _Prefetch(read, lambda: None)
 
     def _imread(self, cv2, file):
         try:
-            data = np.fromfile(file, dtype=np.uint8)     # np.fromfile: non-ASCII paths work on every OS
+            data = np.fromfile(file, dtype=np.uint8)  # np.fromfile: non-ASCII paths work on every OS
         except OSError as e:
             raise FaceLBSError(f"cannot read {file}: {e.strerror or e}", path=file) from None
         img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
         if img is None:
             what = describe_head(data[:64].tobytes()) if data.size else "an empty file"
-            raise TrackFormatError(f"{what} that OpenCV cannot decode (damaged, or a kind it does not read)",
-                                   path=file)
+            raise TrackFormatError(f"{what} that OpenCV cannot decode (damaged, or a kind it does not read)", path=file)
         return img
 
     # videos
@@ -861,8 +915,10 @@ class _Source:
             if "could not find decoder" in said or "unsupported codec" in said:
                 why = f"its codec{named} is not one OpenCV's FFmpeg can decode ({fix})"
             elif video_magic(head):
-                why = (f"the file is damaged or incomplete (a recording cut off?), or its codec{named} is not one "
-                       f"OpenCV's FFmpeg can decode ({fix} if it plays elsewhere)")
+                why = (
+                    f"the file is damaged or incomplete (a recording cut off?), or its codec{named} is not one "
+                    f"OpenCV's FFmpeg can decode ({fix} if it plays elsewhere)"
+                )
             else:
                 why = f"it is not a video file OpenCV's FFmpeg knows; it looks like {describe_head(head)}"
             raise TrackFormatError(f"OpenCV cannot read this video: {why}", path=self.path)
@@ -884,6 +940,7 @@ class _Source:
                 return pending.pop()
             ok, f = cap.read()
             return f if ok else None
+
         self._frames = _Prefetch(read, cap.release)
 
     def next_frame(self):
@@ -910,6 +967,7 @@ def _assign(pred, det, gate):
     detection farther than its gate, and the total squared distance is the least possible.
     """
     from scipy.optimize import linear_sum_assignment
+
     A, K = len(pred), len(det)
     out = np.full(A, -1, dtype=np.int64)
     if A == 0 or K == 0:
@@ -940,9 +998,9 @@ def _global_shift(pred, det, gate, lost):
     g2 = (gate * gate)[None, :]
     best, best_n = None, 0
     for i in range(0, len(cand), 64):
-        c = cand[i:i + 64]
-        moved = pred[None, :, :] + c[:, None, :]                                      # (C, A, 2)
-        d2 = ((moved[:, :, None, :] - det[None, None, :, :]) ** 2).sum(-1).min(-1)   # (C, A)
+        c = cand[i : i + 64]
+        moved = pred[None, :, :] + c[:, None, :]  # (C, A, 2)
+        d2 = ((moved[:, :, None, :] - det[None, None, :, :]) ** 2).sum(-1).min(-1)  # (C, A)
         n = (d2 <= g2).sum(1)
         j = int(np.argmax(n))
         if n[j] > best_n:
@@ -959,7 +1017,8 @@ def _neighbour_prediction(last, seen_pos, cur, nbrs):
     neighbour is usable). NaN where none is.
     """
     from .project2d import _fit_batch
-    dst = cur[nbrs]                                           # (N, k, 2)
+
+    dst = cur[nbrs]  # (N, k, 2)
     w = (np.isfinite(seen_pos).all(-1) & np.isfinite(dst).all(-1)).astype(np.float64)
     src0 = np.where(w[..., None] > 0, seen_pos, 0.0)
     dst0 = np.where(w[..., None] > 0, dst, 0.0)
@@ -979,8 +1038,7 @@ def _neighbour_prediction(last, seen_pos, cur, nbrs):
     return out
 
 
-def track_detections(frames, neutral=0, *, gate=None, gate_fraction=0.5, reacquire_fraction=1.0,
-                     neighbours=6):
+def track_detections(frames, neutral=0, *, gate=None, gate_fraction=0.5, reacquire_fraction=1.0, neighbours=6):
     """Follow the markers of frame ``neutral`` through a take of per-frame detections.
 
     frames: a list of (K_t, 2) arrays of dot centres (any pixel convention). Returns (F, N, 2)
@@ -1044,12 +1102,13 @@ def _track_run(frames, pos, order, neutral, g, g2, nbrs):
                 match[a] = m
             cur = np.where((match >= 0)[:, None], det[np.maximum(match, 0)], np.nan)
             # Every marker found, each well inside its gate: nothing to check (most frames).
-            sure = bool(active.all() and (match >= 0).all()
-                        and (np.linalg.norm(cur - (last + vel), axis=1) < 0.25 * g).all())
+            sure = bool(
+                active.all() and (match >= 0).all() and (np.linalg.norm(cur - (last + vel), axis=1) < 0.25 * g).all()
+            )
             if sure:
                 npred = cur
             elif nbrs.shape[1]:
-                seen_pos = pos[seen_at[:, None], nbrs]                   # (N, k, 2)
+                seen_pos = pos[seen_at[:, None], nbrs]  # (N, k, 2)
                 npred = _neighbour_prediction(last, seen_pos, cur, nbrs)
                 # Rigid-motion check: a match far from where the neighbours put the marker is
                 # another dot (the marker's own is hidden and something else showed up).
@@ -1086,6 +1145,7 @@ def _track_run(frames, pos, order, neutral, g, g2, nbrs):
 
 # ---------------------------------------------------------------- names
 
+
 def reading_order(xy) -> np.ndarray:
     """Indices of points (x right, y DOWN) in reading order: rows top to bottom, each left to right.
 
@@ -1121,19 +1181,23 @@ def layout_points(layout) -> tuple:
     and offset: x to the image's right (the actor's left), y up.
     """
     from . import sample
+
     if isinstance(layout, str):
         key = layout.strip()
         if key.upper() in sample.LAYOUTS:
             pts = sample.LAYOUTS[key.upper()]
             return list(pts), np.array([pts[n] for n in pts], dtype=np.float64)
         from . import mapping
+
         doc = mapping.load_preset(key)
         human = sample.LAYOUTS["HUMAN"]
         m = mapping.mapping_of(doc)
         missing = [t for t in m.values() if t not in human]
         if missing:
-            raise FaceLBSError(f"mapping preset {key!r} has no 2D positions for {missing[0]!r} (only the "
-                               f"33-marker face's are known): give layout as (name, (x, y)) pairs")
+            raise FaceLBSError(
+                f"mapping preset {key!r} has no 2D positions for {missing[0]!r} (only the "
+                f"33-marker face's are known): give layout as (name, (x, y)) pairs"
+            )
         names = list(m)
         return names, np.array([human[m[n]] for n in names], dtype=np.float64)
     items = list(layout.items()) if isinstance(layout, dict) else list(layout)
@@ -1169,7 +1233,9 @@ def match_layout(xy_up, layout_xy, *, iterations=30):
     the pairs, until the assignment stays.
     """
     from scipy.optimize import linear_sum_assignment
+
     from .project2d import fit_similarity_2d
+
     P = np.asarray(xy_up, dtype=np.float64)
     L = np.asarray(layout_xy, dtype=np.float64)
     K, M = len(P), len(L)
@@ -1177,13 +1243,14 @@ def match_layout(xy_up, layout_xy, *, iterations=30):
     def norm(a):
         c = a - np.median(a, axis=0)
         return c / max(float(np.median(np.sqrt((c * c).sum(1)))), 1e-12)
+
     Pn = norm(P)
     T = norm(L)
     pairs = None
     for it in range(iterations):
         dl = np.sqrt(((T[:, None] - T[None]) ** 2).sum(-1))
         np.fill_diagonal(dl, np.inf)
-        tol = (1.0 if it < 3 else 0.5) * dl.min(1)          # looser while the fit is rough
+        tol = (1.0 if it < 3 else 0.5) * dl.min(1)  # looser while the fit is rough
         d2 = ((T[:, None] - Pn[None]) ** 2).sum(-1)
         cost = np.full((M, K + M), 1e18)
         cost[:, :K] = np.where(d2 <= (tol * tol)[:, None], d2, 1e18)
@@ -1222,8 +1289,10 @@ def _names_for(neutral_up, neutral_cv, layout):
     out_order = [j for _, j in named] + rest
     out_names = [names[i] for i, _ in named] + [next(spare) for _ in rest]
     if rest:
-        warnings.append(f"{len(rest)} marker(s) on the neutral frame match no layout point: named "
-                        f"{', '.join(out_names[len(named):])}")
+        warnings.append(
+            f"{len(rest)} marker(s) on the neutral frame match no layout point: named "
+            f"{', '.join(out_names[len(named) :])}"
+        )
     unused = [names[i] for i in range(len(names)) if i not in {i for i, _ in named}]
     if unused:
         shown = ", ".join(unused[:8]) + (", ..." if len(unused) > 8 else "")
@@ -1232,6 +1301,7 @@ def _names_for(neutral_up, neutral_cv, layout):
 
 
 # ---------------------------------------------------------------- extraction
+
 
 @dataclass
 class _Options:
@@ -1247,7 +1317,7 @@ def _extract_options(neutral_frame=0, layout=None, gate=None, **detect) -> _Opti
     if gate is not None:
         gate = _positive(gate, "gate")
     if layout is not None:
-        layout_points(layout)          # checked now, not after the whole video
+        layout_points(layout)  # checked now, not after the whole video
     try:
         settings = DetectSettings.make(**detect)
     except TypeError as e:
@@ -1338,8 +1408,11 @@ class MarkerExtraction:
                     break
                 frame, prepared = item
                 if frame.shape[:2] != (self.height, self.width):
-                    raise TrackFormatError(f"frame is {frame.shape[1]}x{frame.shape[0]}, the first "
-                                           f"{self.width}x{self.height}", path=self.path, frame=len(self._dets))
+                    raise TrackFormatError(
+                        f"frame is {frame.shape[1]}x{frame.shape[0]}, the first {self.width}x{self.height}",
+                        path=self.path,
+                        frame=len(self._dets),
+                    )
                 k = len(self._dets)
                 det, info = self._detector.detect(frame, prepared=prepared, diagnose=True)
                 if k == self.options.neutral_frame:
@@ -1348,8 +1421,9 @@ class MarkerExtraction:
                 if max_seconds is not None and time.perf_counter() - t0 >= max_seconds:
                     break
         except cv2.error as e:
-            raise TrackFormatError(f"OpenCV failed on the frame: {str(e).strip().splitlines()[-1]}",
-                                   path=self.path, frame=len(self._dets)) from None
+            raise TrackFormatError(
+                f"OpenCV failed on the frame: {str(e).strip().splitlines()[-1]}", path=self.path, frame=len(self._dets)
+            ) from None
         finally:
             cv2.setNumThreads(threads)
         return not self._done
@@ -1365,8 +1439,9 @@ class MarkerExtraction:
         F = len(dets)
         src = self._source
         if opt.neutral_frame >= F:
-            raise FaceLBSError(f"the neutral frame index {opt.neutral_frame} is past the end of the take "
-                               f"({F} frames)", path=self.path)
+            raise FaceLBSError(
+                f"the neutral frame index {opt.neutral_frame} is past the end of the take ({F} frames)", path=self.path
+            )
         ref = dets[opt.neutral_frame]
         if len(ref) == 0:
             raise FaceLBSError(self._no_markers_message(), path=self.path, frame=opt.neutral_frame)
@@ -1374,24 +1449,35 @@ class MarkerExtraction:
         order, names, warnings = _names_for(_to_track_xy(ref.xy, self.height), ref.xy, opt.layout)
         xy_cv = xy_cv[:, order]
         pos = np.stack([xy_cv[..., 0] + 0.5, self.height - (xy_cv[..., 1] + 0.5)], axis=-1)
-        notes = [f"markers found in the video: positions are pixels of the {self.width}x{self.height} frame, "
-                 f"y up from the bottom edge (Blender's movie-clip convention)",
-                 f"{len(names)} markers on the neutral frame (index {opt.neutral_frame}); dot threshold "
-                 f"{self._detector.threshold:.0f}"]
+        notes = [
+            f"markers found in the video: positions are pixels of the {self.width}x{self.height} frame, "
+            f"y up from the bottom edge (Blender's movie-clip convention)",
+            f"{len(names)} markers on the neutral frame (index {opt.neutral_frame}); dot threshold "
+            f"{self._detector.threshold:.0f}",
+        ]
         notes += src.warnings + warnings
         gaps = np.isnan(pos[..., 0])
         if gaps.any():
             per = gaps.sum(0)
             worst = np.argsort(-per, kind="stable")[:5]
-            notes.append(f"{100 * gaps.mean():.1f}% gaps (blinks, occlusions, dots not found); most in "
-                         + ", ".join(f"{names[j]} ({int(per[j])} frame{'s' if per[j] != 1 else ''})"
-                                   for j in worst if per[j]))
+            notes.append(
+                f"{100 * gaps.mean():.1f}% gaps (blinks, occlusions, dots not found); most in "
+                + ", ".join(f"{names[j]} ({int(per[j])} frame{'s' if per[j] != 1 else ''})" for j in worst if per[j])
+            )
         if src.kind == "video" and src.n_frames and abs(src.n_frames - F) > 1:
             notes.append(f"the video holds {F} frames, its header said {src.n_frames}")
         self._result = Track(
-            names=list(names), positions=pos, rate=float(src.rate),
-            first_frame=int(src.first_number), units="px", up_axis="Y", source=self.path,
-            rate_from_file=bool(src.rate_from_file), warnings=notes, format=FORMAT)
+            names=list(names),
+            positions=pos,
+            rate=float(src.rate),
+            first_frame=int(src.first_number),
+            units="px",
+            up_axis="Y",
+            source=self.path,
+            rate_from_file=bool(src.rate_from_file),
+            warnings=notes,
+            format=FORMAT,
+        )
         return self._result
 
     def _no_markers_message(self) -> str:
@@ -1399,8 +1485,10 @@ class MarkerExtraction:
         st = self.options.settings
         d = self._detector
         what = {"auto": "bright or coloured", "bright": "bright", "dark": "dark", "color": "coloured"}[st.mode]
-        msg = (f"no marker dots found on the neutral frame ({what} dots of radius "
-               f"{d.min_r:g}-{d.max_r:g} px, threshold {d.threshold:.0f}")
+        msg = (
+            f"no marker dots found on the neutral frame ({what} dots of radius "
+            f"{d.min_r:g}-{d.max_r:g} px, threshold {d.threshold:.0f}"
+        )
         peak = info.get("peak")
         if peak is not None:
             msg += f"; the strongest spot reaches {peak}"
@@ -1430,9 +1518,22 @@ class MarkerExtraction:
         return False
 
 
-def extract_track(path, *, progress=None, default_rate=None, neutral_frame=0, layout=None, gate=None,
-                  color="auto", min_radius=2.0, max_radius=None, threshold=None, roi=None, scale="auto",
-                  min_roundness=0.45) -> Track:
+def extract_track(
+    path,
+    *,
+    progress=None,
+    default_rate=None,
+    neutral_frame=0,
+    layout=None,
+    gate=None,
+    color="auto",
+    min_radius=2.0,
+    max_radius=None,
+    threshold=None,
+    roi=None,
+    scale="auto",
+    min_roundness=0.45,
+) -> Track:
     """The face markers of a video or image sequence as a 2D Track (pixels, y up; see the module notes).
 
     progress: called with the fraction done (0..1) every few frames; returning False cancels
@@ -1452,9 +1553,20 @@ def extract_track(path, *, progress=None, default_rate=None, neutral_frame=0, la
     Raises FaceLBSError (TrackFormatError) for a file that cannot be read or decoded and
     for a neutral frame without dots (saying what to adjust).
     """
-    with MarkerExtraction(path, default_rate=default_rate, neutral_frame=neutral_frame, layout=layout,
-                          gate=gate, color=color, min_radius=min_radius, max_radius=max_radius,
-                          threshold=threshold, roi=roi, scale=scale, min_roundness=min_roundness) as ex:
+    with MarkerExtraction(
+        path,
+        default_rate=default_rate,
+        neutral_frame=neutral_frame,
+        layout=layout,
+        gate=gate,
+        color=color,
+        min_radius=min_radius,
+        max_radius=max_radius,
+        threshold=threshold,
+        roi=roi,
+        scale=scale,
+        min_roundness=min_roundness,
+    ) as ex:
         while ex.step(16):
             if progress is not None and progress(ex.fraction) is False:
                 raise ExtractionCancelled("cancelled", path=path)

@@ -48,10 +48,10 @@ def _nearest(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
     step = max(1, _CHUNK // max(1, len(targets)))
     t2 = np.einsum("ij,ij->i", targets, targets)
     for s in range(0, len(points), step):
-        p = points[s:s + step]
+        p = points[s : s + step]
         # |p - t|^2 = |p|^2 - 2 p.t + |t|^2; |p|^2 is constant per row.
         d = t2[None, :] - 2.0 * (p @ targets.T)
-        out[s:s + step] = np.argmin(d, axis=1)
+        out[s : s + step] = np.argmin(d, axis=1)
     return out
 
 
@@ -65,7 +65,7 @@ def nearest_vertices(verts, points, mask=None) -> np.ndarray:
     # Few points, many vertices: loop over the points' axis implicitly by
     # transposing the problem (each point against all candidate vertices).
     sub = verts[cand]
-    d = (np.einsum("ij,ij->i", sub, sub)[None, :] - 2.0 * (points @ sub.T))
+    d = np.einsum("ij,ij->i", sub, sub)[None, :] - 2.0 * (points @ sub.T)
     return cand[np.argmin(d, axis=1)]
 
 
@@ -173,8 +173,9 @@ def _need_connectivity(what, edges, tris):
         raise FaceLBSError(f"{what} needs the mesh connectivity (edges or triangles); none was given")
 
 
-def build_clusters(verts, feature_points, falloff="PAPER_AXIS", method="EUCLIDEAN",
-                   mask=None, edges=None, tris=None) -> ClusterWeights:
+def build_clusters(
+    verts, feature_points, falloff="PAPER_AXIS", method="EUCLIDEAN", mask=None, edges=None, tris=None
+) -> ClusterWeights:
     """Snap feature points to their nearest vertices, cluster, and weight.
 
     The centroids are mesh vertices, so the paper's "the centroid itself gets
@@ -211,8 +212,9 @@ def build_clusters(verts, feature_points, falloff="PAPER_AXIS", method="EUCLIDEA
         labels = np.where(top > 0, best, -1).astype(np.int64)
         labels[cidx] = np.arange(m)
         top = full[np.arange(len(verts)), np.maximum(labels, 0)] * (labels >= 0)
-        return ClusterWeights(labels=labels, weights=top[:, None], centroid_index=cidx, falloff=falloff,
-                              full=full, method=method)
+        return ClusterWeights(
+            labels=labels, weights=top[:, None], centroid_index=cidx, falloff=falloff, full=full, method=method
+        )
     if method == "GEODESIC":
         dist, labels = sw.nearest_source(graph, cidx)
         if mask is not None:

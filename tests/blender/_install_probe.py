@@ -25,8 +25,13 @@ FPS = 24
 
 
 def ext_site_packages():
-    return os.path.join(bpy.utils.user_resource('EXTENSIONS'), ".local", "lib",
-                        "python{}.{}".format(*sys.version_info[:2]), "site-packages")
+    return os.path.join(
+        bpy.utils.user_resource("EXTENSIONS"),
+        ".local",
+        "lib",
+        "python{}.{}".format(*sys.version_info[:2]),
+        "site-packages",
+    )
 
 
 def operator_info():
@@ -46,16 +51,16 @@ def module_info():
     mod = sys.modules.get(MODULE)
     return {
         "module_file": getattr(mod, "__file__", None),
-        "user_extensions": bpy.utils.user_resource('EXTENSIONS'),
+        "user_extensions": bpy.utils.user_resource("EXTENSIONS"),
         "repo_addon_imported": "addon" in sys.modules,
         "operators": operator_info(),
     }
 
 
 def install(zip_path, out):
-    result = bpy.ops.extensions.package_install_files(
-        filepath=zip_path, repo='user_default', enable_on_install=True)
+    result = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
     import addon_utils
+
     data = {
         "result": sorted(result),
         "enabled": list(addon_utils.check(MODULE)),
@@ -69,6 +74,7 @@ def install(zip_path, out):
 
 def make_mesh():
     import bmesh
+
     for ob in list(bpy.data.objects):
         bpy.data.objects.remove(ob)
     me = bpy.data.meshes.new("Face")
@@ -85,6 +91,7 @@ def make_mesh():
 
 def read_co(mesh):
     import numpy as np
+
     co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
     mesh.vertices.foreach_get("co", co)
     return co.reshape(-1, 3)
@@ -94,6 +101,7 @@ def _kdtree_ok():
     # The bundled scipy's compiled parts load against Blender's numpy.
     import numpy as np
     from scipy.spatial import cKDTree
+
     d, i = cKDTree(np.eye(3)).query([[0.9, 0.0, 0.0]])
     return bool(i == 0 and abs(d - 0.1) < 1e-12)
 
@@ -128,8 +136,8 @@ def run(workdir, out):
             fh.write(f"{f},{(f - 1) / FPS:.6f},{vals}\n")
 
     results = {}
-    results["import_track"] = sorted(bpy.ops.facelbs.import_track(filepath=csv_path, align='NONE'))
-    results["build_clusters"] = sorted(bpy.ops.facelbs.build_clusters(falloff='PAPER_AXIS'))
+    results["import_track"] = sorted(bpy.ops.facelbs.import_track(filepath=csv_path, align="NONE"))
+    results["build_clusters"] = sorted(bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS"))
     results["bake"] = sorted(bpy.ops.facelbs.bake())
 
     # The written CSV (6 decimals) is what the add-on saw: use it for expectations.

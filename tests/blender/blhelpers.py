@@ -32,8 +32,9 @@ def make_face(scene, name="Face", n=12, faces=True, verts=None, location=(0.0, 0
     v = grid_verts(n) if verts is None else np.asarray(verts, dtype=np.float64)
     f = []
     if faces and verts is None:
-        f = [(r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c)
-             for r in range(n - 1) for c in range(n - 1)]
+        f = [
+            (r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c) for r in range(n - 1) for c in range(n - 1)
+        ]
     me = bpy.data.meshes.new(name)
     me.from_pydata([tuple(p) for p in v], [], f)
     me.update()

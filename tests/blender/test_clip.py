@@ -11,13 +11,14 @@ import pytest
 bpy = pytest.importorskip("bpy")
 cv2 = pytest.importorskip("cv2")
 
+from blhelpers import activate, make_face  # noqa: E402
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 from mathutils import Vector  # noqa: E402
 
-from addon.blender import anim, clip as clipmod, pipeline  # noqa: E402
+from addon.blender import anim, pipeline  # noqa: E402
+from addon.blender import clip as clipmod
 from addon.core.errors import FaceLBSError  # noqa: E402
 from addon.core.track import Track  # noqa: E402
-from blhelpers import activate, make_face  # noqa: E402
 
 W, H = 160, 120
 N_FRAMES = 8
@@ -113,11 +114,12 @@ def tracked_clip(c, uv):
 
 # ---------------------------------------------------------------- clip -> Track
 
+
 def test_footage_is_a_real_image_sequence_clip(clip, footage):
     assert clip.source == "SEQUENCE"
     assert tuple(clip.size) == (W, H)
     assert clip.frame_duration == N_FRAMES
-    assert clip.fps == 0.0          # image sequences carry no rate
+    assert clip.fps == 0.0  # image sequences carry no rate
 
 
 def test_track_from_clip_pixels_gaps_rate_names(scene, clip, footage):
@@ -151,16 +153,16 @@ def test_pixels_are_y_up_on_the_footage(scene, clip, footage):
             if np.isnan(x):
                 continue
             assert img[int(H - y), int(x)] > 200, (k, NAMES[j])
-            assert img[int(y), int(x)] < 30, (k, NAMES[j])     # y read as down would miss
-    assert (img > 200).mean() < 0.05                            # mostly black frame
+            assert img[int(y), int(x)] < 30, (k, NAMES[j])  # y read as down would miss
+    assert (img > 200).mean() < 0.05  # mostly black frame
 
 
 def test_frame_start_maps_clip_frames_to_scene_frames(scene, clip):
-    clip.frame_start = 11          # clip frame 1 plays on scene frame 11
+    clip.frame_start = 11  # clip frame 1 plays on scene frame 11
     add_track(camera(clip), "A", {3: (0.25, 0.5), 5: (0.75, 0.5)})
     add_track(camera(clip), "B", {4: (0.5, 0.125)})
     tr = clipmod.track_from_clip(clip)
-    assert tr.first_frame == 13    # clip frame 3 -> scene frame 13 -> index 0
+    assert tr.first_frame == 13  # clip frame 3 -> scene frame 13 -> index 0
     assert tr.n_frames == 3
     np.testing.assert_array_equal(tr.positions[:, 0], [[40, 60], [np.nan, np.nan], [120, 60]])
     np.testing.assert_array_equal(tr.positions[:, 1], [[np.nan, np.nan], [80, 15], [np.nan, np.nan]])
@@ -168,7 +170,7 @@ def test_frame_start_maps_clip_frames_to_scene_frames(scene, clip):
 
 def test_track_offset_is_part_of_the_position(scene, clip):
     t = add_track(camera(clip), "A", {1: (0.25, 0.5), 2: (0.5, 0.5)})
-    t.offset = (0.0625, -0.125)    # the tracked point sits off the pattern centre
+    t.offset = (0.0625, -0.125)  # the tracked point sits off the pattern centre
     tr = clipmod.track_from_clip(clip)
     np.testing.assert_array_equal(tr.positions[:, 0], [[50, 45], [90, 45]])
 
@@ -233,18 +235,20 @@ def test_movie_file_gives_its_rate(scene, movie, footage):
 
 # ---------------------------------------------------------------- Track -> clip
 
+
 def holey_track(first_frame=5, rate=30.0):
     """4 markers x 10 frames with leading, inner, trailing and total gaps; rows 0 and 9 empty."""
     rng = np.random.default_rng(3)
     p = np.column_stack([rng.uniform(-5, W + 5, 40), rng.uniform(-5, H + 5, 40)]).reshape(10, 4, 2)
-    p[0] = p[9] = np.nan           # no marker at all on the take's first and last rows
-    p[3:6, 1] = np.nan             # inner gap
-    p[:3, 2] = np.nan              # leading gap (from row 0)
-    p[7:, 2] = np.nan              # trailing gap
-    p[:, 3] = np.nan               # a marker never seen
-    p[4, 0, 1] = np.nan            # one coordinate missing is a gap too
-    return Track(names=["Brow", "Lip", "Chin", "Ear"], positions=p, rate=rate, first_frame=first_frame,
-                 units="px", up_axis="Y")
+    p[0] = p[9] = np.nan  # no marker at all on the take's first and last rows
+    p[3:6, 1] = np.nan  # inner gap
+    p[:3, 2] = np.nan  # leading gap (from row 0)
+    p[7:, 2] = np.nan  # trailing gap
+    p[:, 3] = np.nan  # a marker never seen
+    p[4, 0, 1] = np.nan  # one coordinate missing is a gap too
+    return Track(
+        names=["Brow", "Lip", "Chin", "Ear"], positions=p, rate=rate, first_frame=first_frame, units="px", up_axis="Y"
+    )
 
 
 def test_write_clip_tracks_round_trip(scene, clip):
@@ -261,8 +265,7 @@ def test_write_clip_tracks_round_trip(scene, clip):
     want = (src.positions / SIZE).astype(np.float32).astype(np.float64) * SIZE
     want[gaps] = np.nan
     np.testing.assert_array_equal(back.positions, want)
-    np.testing.assert_allclose(back.positions, np.where(gaps[..., None], np.nan, src.positions),
-                               rtol=1e-6, atol=1e-5)
+    np.testing.assert_allclose(back.positions, np.where(gaps[..., None], np.nan, src.positions), rtol=1e-6, atol=1e-5)
 
     # Exact from then on: Blender's float32 values go through unchanged.
     clipmod.write_clip_tracks(clip, back, "Again")
@@ -273,14 +276,14 @@ def test_write_clip_tracks_round_trip(scene, clip):
 
 def test_written_gaps_show_as_gaps_in_blender(scene, clip):
     clip.frame_start = 3
-    src = holey_track(first_frame=5)   # row i -> clip frame 3 + i
+    src = holey_track(first_frame=5)  # row i -> clip frame 3 + i
     clipmod.write_clip_tracks(clip, src)
     tracks = camera(clip).tracks
     ok = np.isfinite(src.positions).all(axis=2)
     for j, name in enumerate(src.names):
         t = tracks[name]
         for i in range(10):
-            m = t.markers.find_frame(3 + i, exact=False)   # what the Movie Clip Editor shows
+            m = t.markers.find_frame(3 + i, exact=False)  # what the Movie Clip Editor shows
             assert m.mute == (not ok[i, j]), (name, i)
             if ok[i, j]:
                 assert m.frame == 3 + i
@@ -303,8 +306,14 @@ def test_write_refuses_to_overwrite_unless_replace(scene, clip):
     src = holey_track(first_frame=1)
     clipmod.write_clip_tracks(clip, src)
     before = clipmod.track_from_clip(clip).positions.copy()
-    short = Track(names=["Lip"], positions=np.array([[[10.0, 30.0]], [[40.0, 60.0]]]), rate=30.0,
-                  first_frame=4, units="px", up_axis="Y")
+    short = Track(
+        names=["Lip"],
+        positions=np.array([[[10.0, 30.0]], [[40.0, 60.0]]]),
+        rate=30.0,
+        first_frame=4,
+        units="px",
+        up_axis="Y",
+    )
     with pytest.raises(FaceLBSError, match="already has tracks 'Lip'"):
         clipmod.write_clip_tracks(clip, short)
     np.testing.assert_array_equal(clipmod.track_from_clip(clip).positions, before)
@@ -312,22 +321,25 @@ def test_write_refuses_to_overwrite_unless_replace(scene, clip):
     clipmod.write_clip_tracks(clip, short, replace=True)
     lip = camera(clip).tracks["Lip"]
     assert [m.frame for m in lip.markers] == [4, 5]
-    assert len(camera(clip).tracks) == 4              # rewritten in place, no Lip.001
+    assert len(camera(clip).tracks) == 4  # rewritten in place, no Lip.001
     tr = clipmod.track_from_clip(clip, selected_only=False)
-    np.testing.assert_array_equal(tr.positions[3:5, 1], [[10, 30], [40, 60]])   # exact in float32
-    assert np.isnan(np.delete(tr.positions[:, 1], [3, 4], axis=0)).all()          # the old take is gone
+    np.testing.assert_array_equal(tr.positions[3:5, 1], [[10, 30], [40, 60]])  # exact in float32
+    assert np.isnan(np.delete(tr.positions[:, 1], [3, 4], axis=0)).all()  # the old take is gone
     np.testing.assert_array_equal(tr.positions[:, [0, 2, 3]], before[:, [0, 2, 3]])
 
 
-@pytest.mark.parametrize("change, match", [
-    (dict(positions=np.zeros((3, 1, 3))), "only 2D tracks"),
-    (dict(units="m"), "needs pixels"),
-    (dict(names=["A", "A"], positions=np.zeros((3, 2, 2))), "appears twice"),
-    (dict(names=["x" * 64]), "longer than 63 bytes"),
-    (dict(names=[""]), "empty name"),
-    (dict(first_frame=-1), r"clip frames -1-1, outside"),
-    (dict(positions=np.zeros((0, 1, 2))), "no samples"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (dict(positions=np.zeros((3, 1, 3))), "only 2D tracks"),
+        (dict(units="m"), "needs pixels"),
+        (dict(names=["A", "A"], positions=np.zeros((3, 2, 2))), "appears twice"),
+        (dict(names=["x" * 64]), "longer than 63 bytes"),
+        (dict(names=[""]), "empty name"),
+        (dict(first_frame=-1), r"clip frames -1-1, outside"),
+        (dict(positions=np.zeros((0, 1, 2))), "no samples"),
+    ],
+)
 def test_write_rejects_bad_tracks(scene, clip, change, match):
     args = dict(names=["A"], positions=np.zeros((3, 1, 2)), rate=30.0, first_frame=1, units="px", up_axis="Y")
     args.update(change)
@@ -340,7 +352,7 @@ def test_write_makes_the_tracking_object_or_refuses_its_name(scene, clip):
     tr = Track(names=["A"], positions=np.full((2, 1, 2), 40.0), rate=30.0, first_frame=1, units="px", up_axis="Y")
     with pytest.raises(FaceLBSError, match="cannot be a tracking object name"):
         clipmod.write_clip_tracks(clip, tr, "x" * 70)
-    assert [o.name for o in clip.tracking.objects] == ["Camera"]     # nothing left behind
+    assert [o.name for o in clip.tracking.objects] == ["Camera"]  # nothing left behind
     clipmod.write_clip_tracks(clip, tr, "Face")
     assert [o.name for o in clip.tracking.objects] == ["Camera", "Face"]
     assert not clip.tracking.objects["Face"].is_camera and len(camera(clip).tracks) == 0
@@ -356,6 +368,7 @@ def test_write_refuses_another_rate_than_the_movie(scene, movie):
 
 
 # ---------------------------------------------------------------- operator
+
 
 @pytest.fixture
 def clip_op(registered):
@@ -379,7 +392,7 @@ def test_operator_class():
 def test_operator_polls_for_a_face_and_a_clip(scene, footage, clip_op):
     assert not clip_op.poll()
     activate(make_face(scene))
-    assert not clip_op.poll()          # no movie clip yet
+    assert not clip_op.poll()  # no movie clip yet
     bpy.data.movieclips.load(str(footage["first"]))
     assert clip_op.poll()
 
@@ -409,7 +422,7 @@ def test_operator_imports_clip_tracks_onto_the_face(scene, clip, footage, clip_o
     assert s.take == clip.name
     empties = pipeline.marker_empties(ob)
     assert sorted(empties) == sorted(NAMES)
-    scene_frames = 21 + np.arange(N_FRAMES, dtype=np.float64)   # clip frame 1 is scene frame 21
+    scene_frames = 21 + np.arange(N_FRAMES, dtype=np.float64)  # clip frame 1 is scene frame 21
     for j, name in enumerate(NAMES):
         ok = np.isfinite(expected[:, j, 0])
         e = empties[name]

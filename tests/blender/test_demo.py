@@ -85,9 +85,12 @@ def _tail(text, n=40):
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo_out")
-    proc = subprocess.run([sys.executable, str(DEMO), "--out", str(out),
-                           "--video-frames", "%d-%d" % VIDEO_FRAMES],
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    proc = subprocess.run(
+        [sys.executable, str(DEMO), "--out", str(out), "--video-frames", "{}-{}".format(*VIDEO_FRAMES)],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
     assert proc.returncode == 0, f"demo failed (exit {proc.returncode}):\n{_tail(proc.stdout)}\n{_tail(proc.stderr)}"
     return out, proc.stdout
 
@@ -101,9 +104,20 @@ def played(demo):
     script = out / "check_demo.py"
     script.write_text(_CHECK)
     res_path = out / "check.json"
-    proc = subprocess.run([sys.executable, str(script), str(out / "demo.blend"), str(res_path),
-                           json.dumps(frames), str(out / "demo_contact.png"), str(out / "demo.mp4")],
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(script),
+            str(out / "demo.blend"),
+            str(res_path),
+            json.dumps(frames),
+            str(out / "demo_contact.png"),
+            str(out / "demo.mp4"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
     assert proc.returncode == 0, f"check failed:\n{_tail(proc.stdout)}\n{_tail(proc.stderr)}"
     res = json.loads(res_path.read_text())
     res["coords"] = {k: np.array(v) for k, v in res["coords"].items()}
@@ -176,7 +190,7 @@ def test_demo_plays_the_expressions(played):
     smile = played["coords"]["smile"]
     for m in ("Mouth_Corner_L", "Mouth_Corner_R"):
         moved = smile[vertex(m)] - rest[vertex(m)]
-        assert moved[2] > 0.03 * size           # up
+        assert moved[2] > 0.03 * size  # up
         # The feature point's vertex follows its marker (fitted and stabilized: not exact).
         np.testing.assert_allclose(moved, truth[keys["smile"], idx(m)] - neutral[idx(m)], atol=0.01 * size)
     assert smile[vertex("Mouth_Corner_L"), 0] - rest[vertex("Mouth_Corner_L"), 0] > 0.02 * size
@@ -211,4 +225,4 @@ def test_demo_movie_and_contact_sheet(played):
     assert n == VIDEO_FRAMES[1] - VIDEO_FRAMES[0] + 1 and size == [480, 480] and fps == RATE
     w, h = played["contact_size"]
     assert (w, h) == (3 * 400, 2 * 400)
-    assert played["contact_std"] > 0.05   # a picture, not a blank
+    assert played["contact_std"] > 0.05  # a picture, not a blank

@@ -19,9 +19,10 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import make_suzanne, mesh_coords  # noqa: E402
+
 from addon.blender import pipeline  # noqa: E402
 from addon.core import sample  # noqa: E402
-from blhelpers import make_suzanne, mesh_coords  # noqa: E402
 
 RATE, SECONDS = 24.0, 1.0
 N_FRAMES = int(RATE * SECONDS)
@@ -34,16 +35,16 @@ def read_glb(path):
     assert data[:4] == b"glTF" and int.from_bytes(data[4:8], "little") == 2
     n_json = int.from_bytes(data[12:16], "little")
     assert data[16:20] == b"JSON"
-    doc = json.loads(data[20:20 + n_json])
+    doc = json.loads(data[20 : 20 + n_json])
     at = 20 + n_json
-    n_bin = int.from_bytes(data[at:at + 4], "little")
-    assert data[at + 4:at + 8] == b"BIN\x00"
-    return doc, data[at + 8:at + 8 + n_bin]
+    n_bin = int.from_bytes(data[at : at + 4], "little")
+    assert data[at + 4 : at + 8] == b"BIN\x00"
+    return doc, data[at + 8 : at + 8 + n_bin]
 
 
 def accessor(doc, blob, index) -> np.ndarray:
     acc = doc["accessors"][index]
-    assert acc["componentType"] == 5126          # float32
+    assert acc["componentType"] == 5126  # float32
     view = doc["bufferViews"][acc["bufferView"]]
     k = _COMPONENTS[acc["type"]]
     assert view.get("byteStride", 4 * k) == 4 * k
@@ -75,8 +76,9 @@ def face(tmp_path_factory, registered):
     neutral = sample.place_markers(verts, layout="SUZANNE")
     params = inspect.signature(pipeline.import_track).parameters
     head = "stabilize" in params and "head_motion" in params
-    take = sample.sample_performance(neutral, rate=RATE, seconds=SECONDS, seed=5, head_motion=head,
-                                     head_turn=20.0, head_nod=5.0)
+    take = sample.sample_performance(
+        neutral, rate=RATE, seconds=SECONDS, seed=5, head_motion=head, head_turn=20.0, head_nod=5.0
+    )
     sample.write_csv(take, tmp / "take.csv")
     opts = {"stabilize": True, "head_motion": "EMPTY"} if head else {}
     pipeline.import_track(ob, tmp / "take.csv", align="NONE", scene=sc, **opts)
@@ -96,9 +98,15 @@ def gltf(face):
     # which the bake moved into an NLA track), sampled per frame, the face's own transform included:
     # glTF has no constraints, so the head motion (the face's Child Of the HEAD empty) must arrive
     # as node rotation/translation.
-    res = bpy.ops.export_scene.gltf(filepath=str(path), export_format="GLB", use_selection=True,
-                                    export_morph=True, export_animations=True, export_morph_animation=True,
-                                    export_animation_mode="SCENE")
+    res = bpy.ops.export_scene.gltf(
+        filepath=str(path),
+        export_format="GLB",
+        use_selection=True,
+        export_morph=True,
+        export_animations=True,
+        export_morph_animation=True,
+        export_animation_mode="SCENE",
+    )
     assert "FINISHED" in res
     doc, blob = read_glb(path)
     return doc, blob
@@ -107,7 +115,7 @@ def gltf(face):
 def test_gltf_has_a_morph_target_per_shape_key(face, gltf):
     _, ob = face
     doc, _ = gltf
-    keys = [kb.name for kb in ob.data.shape_keys.key_blocks][1:]     # all but the reference key
+    keys = [kb.name for kb in ob.data.shape_keys.key_blocks][1:]  # all but the reference key
     assert "Pout" in keys and sum(k.startswith("FaceLBS.") for k in keys) == ob.facelbs.n_keys
     (node,) = [i for i, nd in enumerate(doc["nodes"]) if nd.get("name") == "Suzanne"]
     mesh = doc["meshes"][doc["nodes"][node]["mesh"]]
@@ -122,8 +130,12 @@ def test_gltf_animates_the_weights_frame_by_frame(face, gltf):
     _, ob = face
     doc, blob = gltf
     (node,) = [i for i, nd in enumerate(doc["nodes"]) if nd.get("name") == "Suzanne"]
-    chans = [(a, c) for a in doc["animations"] for c in a["channels"]
-             if c["target"]["path"] == "weights" and c["target"]["node"] == node]
+    chans = [
+        (a, c)
+        for a in doc["animations"]
+        for c in a["channels"]
+        if c["target"]["path"] == "weights" and c["target"]["node"] == node
+    ]
     assert len(chans) == 1
     anim, chan = chans[0]
     sampler = anim["samplers"][chan["sampler"]]
@@ -143,7 +155,7 @@ def test_gltf_animates_the_weights_frame_by_frame(face, gltf):
         blender = np.array([kbs[n].value for n in names])
         np.testing.assert_allclose(weights[f - 1], blender, atol=2e-5, err_msg=f"frame {f}")
         checked += int(np.abs(blender).max() > 0.5)
-    assert checked >= 3                                  # the poses really move the keys
+    assert checked >= 3  # the poses really move the keys
     assert weights[-1, names.index("Pout")] == pytest.approx(1.0)
     corner = names.index("FaceLBS.Mouth_Corner_L.Z")
     assert abs(weights[keys["smile"], corner]) > 0.5 > abs(weights[0, corner])
@@ -165,7 +177,7 @@ def test_gltf_carries_the_head_motion_as_node_rotation(face, gltf):
     assert len(rot) == 1
     sampler = anim["samplers"][rot[0]["sampler"]]
     times = accessor(doc, blob, sampler["input"])[:, 0]
-    quats = accessor(doc, blob, sampler["output"])          # x, y, z, w
+    quats = accessor(doc, blob, sampler["output"])  # x, y, z, w
     assert len(times) == N_FRAMES
     sc = bpy.context.scene
     turned = 0
@@ -193,9 +205,14 @@ def test_fbx_round_trip_keeps_the_shape_keys_and_their_animation(face, tmp_path)
     path = tmp_path / "face.fbx"
     # One animation stack sampled over the scene's frames (the defaults export per-NLA-strip and
     # per-action stacks only, and the face's object has neither: its keys' action is on the Key).
-    res = bpy.ops.export_scene.fbx(filepath=str(path), use_selection=True, object_types={"MESH"},
-                                   bake_anim=True, bake_anim_use_nla_strips=False,
-                                   bake_anim_use_all_actions=False)
+    res = bpy.ops.export_scene.fbx(
+        filepath=str(path),
+        use_selection=True,
+        object_types={"MESH"},
+        bake_anim=True,
+        bake_anim_use_nla_strips=False,
+        bake_anim_use_all_actions=False,
+    )
     assert "FINISHED" in res and path.stat().st_size > 100_000
 
     bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -41,8 +41,9 @@ def _tail(text, n=60):
 @pytest.fixture(scope="session")
 def ext_zip(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ext_dist")
-    proc = subprocess.run([sys.executable, str(BUILD), "--output-dir", str(out)],
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    proc = subprocess.run(
+        [sys.executable, str(BUILD), "--output-dir", str(out)], capture_output=True, text=True, timeout=TIMEOUT
+    )
     assert proc.returncode == 0, f"build failed:\n{proc.stdout}\n{_tail(proc.stderr)}"
     zip_path = Path(proc.stdout.strip().splitlines()[-1])
     assert zip_path == out / "facelbs-0.1.0.zip"
@@ -51,17 +52,28 @@ def ext_zip(tmp_path_factory) -> Path:
 
 
 def _probe_env(home: Path) -> dict:
-    env = {k: v for k, v in os.environ.items()
-           if k not in ("PYTHONPATH", "XDG_CONFIG_HOME") and not k.startswith("BLENDER_USER_")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("PYTHONPATH", "XDG_CONFIG_HOME") and not k.startswith("BLENDER_USER_")
+    }
     env["HOME"] = str(home)
     return env
 
 
 def _run_probe(mode: str, arg: Path, home: Path) -> dict:
     out = home / f"{mode}.json"
-    proc = subprocess.run([sys.executable, str(PROBE), mode, str(arg), str(out)],
-                          cwd=home, env=_probe_env(home), capture_output=True, text=True, timeout=TIMEOUT)
-    assert proc.returncode == 0, f"probe '{mode}' failed (exit {proc.returncode}):\n{_tail(proc.stdout)}\n{_tail(proc.stderr)}"
+    proc = subprocess.run(
+        [sys.executable, str(PROBE), mode, str(arg), str(out)],
+        cwd=home,
+        env=_probe_env(home),
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
+    assert proc.returncode == 0, (
+        f"probe '{mode}' failed (exit {proc.returncode}):\n{_tail(proc.stdout)}\n{_tail(proc.stderr)}"
+    )
     return json.loads(out.read_text())
 
 
@@ -96,16 +108,22 @@ def test_zip_layout_and_manifest(ext_zip):
     assert manifest["wheels"] == [f"./{w}" for w in wheels]
     # The repo manifest documents the default build; it must not drift from it.
     repo = tomllib.loads((ROOT / "blender_manifest.toml").read_text())
-    assert (repo["platforms"], repo["wheels"]) == (manifest["platforms"], manifest["wheels"]), \
+    assert (repo["platforms"], repo["wheels"]) == (manifest["platforms"], manifest["wheels"]), (
         "run scripts/build_extension.py --update-manifest"
-    assert {k: v for k, v in repo.items() if k not in ("platforms", "wheels")} == \
-        {k: v for k, v in manifest.items() if k not in ("platforms", "wheels")}
+    )
+    assert {k: v for k, v in repo.items() if k not in ("platforms", "wheels")} == {
+        k: v for k, v in manifest.items() if k not in ("platforms", "wheels")
+    }
 
 
 def test_zip_passes_blender_validate(ext_zip):
     cli, tags = _load_build_module().find_blender_ext()
-    proc = subprocess.run([sys.executable, str(cli), "validate", str(ext_zip), "--valid-tags", str(tags)],
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    proc = subprocess.run(
+        [sys.executable, str(cli), "validate", str(ext_zip), "--valid-tags", str(tags)],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
@@ -146,10 +164,10 @@ def test_pipeline_through_installed_copy(installed):
 
     rest = np.array(run["rest"])
     np.testing.assert_array_equal(np.array(run["rest_after"]), rest)  # the base mesh is not moved
-    track = np.array(run["track"])                      # (frames, markers, 3); file frame 1 = index 0
+    track = np.array(run["track"])  # (frames, markers, 3); file frame 1 = index 0
     dF = lbs.marker_offsets(track, 0)
     fp = run["fp_index"]
-    assert np.abs(dF[-1]).max() > 0.2                   # the take really moves
+    assert np.abs(dF[-1]).max() > 0.2  # the take really moves
 
     # Reference: the paper's deformation from the pure core on the same data.
     cw = weights.build_clusters(rest, track[0], falloff="PAPER_AXIS")

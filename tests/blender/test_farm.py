@@ -20,7 +20,7 @@ pytest.importorskip("bpy")
 
 ROOT = Path(__file__).resolve().parents[2]
 TIMEOUT = 300
-SIZE = 96           # render size (square): small, the comparison is exact anyway
+SIZE = 96  # render size (square): small, the comparison is exact anyway
 
 _BAKE = r"""
 import json, sys
@@ -155,7 +155,7 @@ _NOISE = ("EGL Error", "Not freed memory blocks", "total unfreed memory")
 def _result(proc):
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, f"exit {proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
-    return json.loads(lines[-1][len("RESULT "):])
+    return json.loads(lines[-1][len("RESULT ") :])
 
 
 @pytest.fixture(scope="module")
@@ -163,10 +163,20 @@ def farm(tmp_path_factory):
     out = tmp_path_factory.mktemp("farm")
     (out / "bake.py").write_text(_BAKE)
     (out / "farm.py").write_text(_FARM)
-    baked = _result(subprocess.run([sys.executable, str(out / "bake.py"), str(ROOT), str(out), str(SIZE)],
-                                   capture_output=True, text=True, timeout=TIMEOUT))
-    proc = subprocess.run([sys.executable, str(out / "farm.py"), str(out), json.dumps(baked["frames"])],
-                          capture_output=True, text=True, timeout=TIMEOUT)
+    baked = _result(
+        subprocess.run(
+            [sys.executable, str(out / "bake.py"), str(ROOT), str(out), str(SIZE)],
+            capture_output=True,
+            text=True,
+            timeout=TIMEOUT,
+        )
+    )
+    proc = subprocess.run(
+        [sys.executable, str(out / "farm.py"), str(out), json.dumps(baked["frames"])],
+        capture_output=True,
+        text=True,
+        timeout=TIMEOUT,
+    )
     return baked, _result(proc), proc
 
 
@@ -203,8 +213,12 @@ def test_the_farm_frames_are_not_the_rest_pose(farm):
 def test_the_farm_process_prints_no_errors(farm):
     _, _, proc = farm
     lines = (proc.stdout + "\n" + proc.stderr).splitlines()
-    bad = [ln for ln in lines if any(w in ln.lower() for w in ("error", "traceback", "warning", "not found"))
-           and not any(n in ln for n in _NOISE)]
+    bad = [
+        ln
+        for ln in lines
+        if any(w in ln.lower() for w in ("error", "traceback", "warning", "not found"))
+        and not any(n in ln for n in _NOISE)
+    ]
     assert bad == []
 
 

@@ -12,13 +12,21 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import (  # noqa: E402
+    activate,
+    dense_weights_from_groups,
+    evaluated_coords,
+    make_face,
+    mesh_coords,
+    synthetic_track,
+    write_wide_csv,
+)
+
 from addon.blender import anim, operators, panel, pipeline  # noqa: E402
 from addon.core import lbs, processing  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 from addon.core.readers.c3d import write_c3d  # noqa: E402
 from addon.core.track import Track, load_track  # noqa: E402
-from blhelpers import (activate, dense_weights_from_groups, evaluated_coords, make_face,  # noqa: E402
-                       mesh_coords, synthetic_track, write_wide_csv)
 
 
 def smooth_track(rest, n_markers=3, n_frames=101, rate=100.0, seed=0, amplitude=0.05):
@@ -34,7 +42,7 @@ def smooth_track(rest, n_markers=3, n_frames=101, rate=100.0, seed=0, amplitude=
 
 def run_import(path, **options):
     options.setdefault("align", "NONE")
-    options.setdefault("stabilize", False)      # synthetic markers have no rigid head to stabilize
+    options.setdefault("stabilize", False)  # synthetic markers have no rigid head to stabilize
     return bpy.ops.facelbs.import_track(filepath=str(path), **options)
 
 
@@ -55,13 +63,14 @@ def reference(ob, rest, names, dF):
 
 # ---------------------------------------------------------------- timing
 
+
 def test_default_resamples_to_the_scene_rate(scene, tmp_path):
     scene.render.fps = 24
     ob = make_face(scene)
-    names, pos = smooth_track(mesh_coords(ob), rate=100.0)          # 101 samples = 1 s
+    names, pos = smooth_track(mesh_coords(ob), rate=100.0)  # 101 samples = 1 s
     csv = write_wide_csv(tmp_path / "fast.csv", names, pos, rate=100.0)
     assert run_import(csv) == {"FINISHED"}
-    want = processing.resample(load_track(csv), 24.0)                # what the core gives
+    want = processing.resample(load_track(csv), 24.0)  # what the core gives
     assert want.n_frames == 25
     s = ob.facelbs
     assert (s.n_frames, s.rate, s.source_rate, s.source_frames, s.frame_step) == (25, 24.0, 100.0, 101, 1.0)
@@ -69,7 +78,7 @@ def test_default_resamples_to_the_scene_rate(scene, tmp_path):
     for j, m in enumerate(names):
         for a in range(3):
             f, v = keys(ob, m, a)
-            np.testing.assert_array_equal(f, 1 + np.arange(25))     # one key on every scene frame
+            np.testing.assert_array_equal(f, 1 + np.arange(25))  # one key on every scene frame
             np.testing.assert_allclose(v, want.positions[:, j, a], atol=1e-6)
     # Not just the first samples: 24 fps frame 7 is 100 Hz sample 29.17.
     assert abs(want.positions[7, 0, 0] - pos[7, 0, 0]) > 1e-4
@@ -89,14 +98,15 @@ def test_time_keeps_every_sample_placed_by_time(scene, tmp_path):
     k = np.arange(101)
     for j, m in enumerate(names):
         f, v = keys(ob, m, 1)
-        np.testing.assert_allclose(f, 5 + k * 24 / 100, atol=1e-5)   # frame_start + k * fps / rate
+        np.testing.assert_allclose(f, 5 + k * 24 / 100, atol=1e-5)  # frame_start + k * fps / rate
         np.testing.assert_allclose(v, pos[:, j, 1], atol=1e-6)
     assert (s.key_frame_start, s.key_frame_end) == (5.0, pytest.approx(29.0))
     assert scene.render.fps == 24
 
 
-@pytest.mark.parametrize("rate, fps, base", [(100.0, 100, 1.0), (30000 / 1001, 30, 1.001), (25.0, 25, 1.0)],
-                         ids=["100", "29.97", "25"])
+@pytest.mark.parametrize(
+    "rate, fps, base", [(100.0, 100, 1.0), (30000 / 1001, 30, 1.001), (25.0, 25, 1.0)], ids=["100", "29.97", "25"]
+)
 def test_set_scene_sets_the_scene_rate_and_keys_one_to_one(scene, tmp_path, rate, fps, base):
     ob = make_face(scene)
     names, pos = smooth_track(mesh_coords(ob), n_frames=40, rate=rate)
@@ -114,7 +124,7 @@ def test_set_scene_sets_the_scene_rate_and_keys_one_to_one(scene, tmp_path, rate
 
 def test_scene_rate_for():
     assert pipeline.scene_rate_for(24.0) == (24, 1.0)
-    assert pipeline.scene_rate_for(29.97) == (30, 1.001)           # printed NTSC rate
+    assert pipeline.scene_rate_for(29.97) == (30, 1.001)  # printed NTSC rate
     assert pipeline.scene_rate_for(24000 / 1001) == (24, 1.001)
     fps, base = pipeline.scene_rate_for(47.5)
     assert fps == 48 and fps / base == pytest.approx(47.5)
@@ -125,30 +135,29 @@ def test_frame_range_offset_and_neutral_frame_index_the_processed_take(scene, tm
     ob = make_face(scene)
     rest = mesh_coords(ob)
     names, pos = synthetic_track(rest, n_markers=4, n_frames=30, seed=3)
-    csv = write_wide_csv(tmp_path / "numbered.csv", names, pos, first_frame=100)   # file frames 100-129
-    assert run_import(csv, frame_range_start=105, frame_range_end=114, frame_offset=20,
-                      neutral_frame=2) == {"FINISHED"}
+    csv = write_wide_csv(tmp_path / "numbered.csv", names, pos, first_frame=100)  # file frames 100-129
+    assert run_import(csv, frame_range_start=105, frame_range_end=114, frame_offset=20, neutral_frame=2) == {"FINISHED"}
     s = ob.facelbs
     assert (s.n_frames, s.source_frames, s.neutral_frame) == (10, 30, 2)
     for j, m in enumerate(names):
         f, v = keys(ob, m, 2)
-        np.testing.assert_array_equal(f, 1 + 20 + np.arange(10))   # scene start + offset + k
+        np.testing.assert_array_equal(f, 1 + 20 + np.arange(10))  # scene start + offset + k
         np.testing.assert_allclose(v, pos[5:15, j, 2], atol=1e-6)
     assert "(105-114)" in s.summary
     # The neutral frame is sample 2 of the kept range: file frame 107.
     from addon.core import weights
+
     idx = weights.nearest_vertices(rest, pos[7])
     fp = pipeline.feature_points(ob)
     for j, m in enumerate(names):
         np.testing.assert_allclose(fp[m].location, rest[idx[j]], atol=1e-6)
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
-    np.testing.assert_allclose(evaluated_coords(ob, 23), rest, atol=1e-6)          # at rest on the neutral
+    np.testing.assert_allclose(evaluated_coords(ob, 23), rest, atol=1e-6)  # at rest on the neutral
     np.testing.assert_allclose(evaluated_coords(ob, 28), reference(ob, rest, names, pos[12] - pos[7]), atol=1e-5)
 
     # An open end (0) runs to the take's end; a negative offset starts before the scene.
-    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, frame_range=(120, None),
-                                frame_offset=-5)
+    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, frame_range=(120, None), frame_offset=-5)
     assert s.n_frames == 10 and s.key_frame_start == -4.0
     assert any("before the scene's start frame" in w for w in res.warnings)
 
@@ -157,8 +166,11 @@ def test_frame_range_and_neutral_frame_errors_are_clear(scene, tmp_path):
     ob = make_face(scene)
     names, pos = synthetic_track(mesh_coords(ob), n_frames=30)
     csv = write_wide_csv(tmp_path / "numbered.csv", names, pos, first_frame=100)
-    with pytest.raises(RuntimeError, match=r"numbered.csv: frame range 200-250 selects no frames: "
-                                           r"the take has frames 100-129"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"numbered.csv: frame range 200-250 selects no frames: "
+        r"the take has frames 100-129",
+    ):
         run_import(csv, frame_range_start=200, frame_range_end=250)
     # 10 samples kept: neutral frame 10 is past them although the file has 30.
     with pytest.raises(RuntimeError, match=r"neutral frame 10 is outside the take.*0\.\.9") as err:
@@ -172,7 +184,7 @@ def test_frame_range_and_neutral_frame_errors_are_clear(scene, tmp_path):
 def test_resampled_neutral_frame_counts_resampled_samples(scene, tmp_path):
     scene.render.fps = 24
     ob = make_face(scene)
-    names, pos = smooth_track(mesh_coords(ob), rate=100.0)      # 101 samples -> 25 at 24 fps
+    names, pos = smooth_track(mesh_coords(ob), rate=100.0)  # 101 samples -> 25 at 24 fps
     csv = write_wide_csv(tmp_path / "fast.csv", names, pos, rate=100.0)
     with pytest.raises(RuntimeError, match=r"neutral frame 30 is outside the take.*0\.\.24"):
         run_import(csv, neutral_frame=30)
@@ -180,6 +192,7 @@ def test_resampled_neutral_frame_counts_resampled_samples(scene, tmp_path):
 
 
 # ---------------------------------------------------------------- markers
+
 
 def test_marker_selection_keeps_the_named_markers_in_order(scene, tmp_path):
     ob = make_face(scene)
@@ -196,7 +209,7 @@ def test_marker_selection_keeps_the_named_markers_in_order(scene, tmp_path):
 
 def _subject_c3d(tmp_path, rest, n_frames=20):
     names, pos = synthetic_track(rest, n_markers=3, n_frames=n_frames, seed=8)
-    pos = pos + np.array([0.0, 2.0, 0.0])       # away from (0, 0, 0), which C3D reads as a gap
+    pos = pos + np.array([0.0, 2.0, 0.0])  # away from (0, 0, 0), which C3D reads as a gap
     labels = [f"Anna:{m}" for m in ("Jaw", "Brow", "Chin")]
     path = tmp_path / "anna.c3d"
     write_c3d(path, Track(names=labels, positions=pos, rate=30.0, first_frame=1, units="mm"))
@@ -206,7 +219,7 @@ def _subject_c3d(tmp_path, rest, n_frames=20):
 def test_strip_prefixes_on_a_c3d_with_subject_labels(scene, tmp_path):
     ob = make_face(scene)
     path, pos = _subject_c3d(tmp_path, mesh_coords(ob))
-    assert load_track(path).names[0] == "Anna:Jaw"        # the file keeps the prefix
+    assert load_track(path).names[0] == "Anna:Jaw"  # the file keeps the prefix
     assert run_import(path) == {"FINISHED"}
     s = ob.facelbs
     assert [m.name for m in s.markers] == ["Jaw", "Brow", "Chin"]
@@ -226,26 +239,27 @@ def test_units_override(scene, tmp_path):
     path, pos = _subject_c3d(tmp_path, mesh_coords(ob))
     assert run_import(path, units="CM") == {"FINISHED"}
     assert ob.facelbs.units == "cm" and "units cm" in ob.facelbs.summary
-    np.testing.assert_allclose(keys(ob, "Jaw", 0)[1], pos[:, 0, 0], atol=1e-5)   # a label: nothing scaled
+    np.testing.assert_allclose(keys(ob, "Jaw", 0)[1], pos[:, 0, 0], atol=1e-5)  # a label: nothing scaled
 
 
 # ---------------------------------------------------------------- gaps and jitter
+
 
 def test_fill_gaps_fills_short_gaps_only(scene, tmp_path):
     ob = make_face(scene)
     rest = mesh_coords(ob)
     names, pos = smooth_track(rest, n_frames=40, rate=30.0, seed=2)
     holey = pos.copy()
-    holey[10:13, 0] = np.nan          # 3 frames
-    holey[20:32, 1] = np.nan          # 12 frames: longer than the default 10
+    holey[10:13, 0] = np.nan  # 3 frames
+    holey[20:32, 1] = np.nan  # 12 frames: longer than the default 10
     csv = write_wide_csv(tmp_path / "holes.csv", names, holey)
     assert run_import(csv) == {"FINISHED"}
     want, report = processing.fill_gaps(load_track(csv), 10, "pchip")
     s = ob.facelbs
     f, v = keys(ob, names[0], 0)
-    np.testing.assert_array_equal(f, 1 + np.arange(40))          # the short gap is keyed now
+    np.testing.assert_array_equal(f, 1 + np.arange(40))  # the short gap is keyed now
     np.testing.assert_allclose(v, want.positions[:, 0, 0], atol=1e-6)
-    np.testing.assert_allclose(v[10:13], pos[10:13, 0, 0], atol=2e-3)   # close to the truth
+    np.testing.assert_allclose(v[10:13], pos[10:13, 0, 0], atol=2e-3)  # close to the truth
     assert (s.markers[0].filled, len(s.markers[0].gaps), s.markers[0].gap_fraction) == (3, 0, 0.0)
     f1, _ = keys(ob, names[1], 0)
     np.testing.assert_array_equal(f1, 1 + np.setdiff1d(np.arange(40), np.arange(20, 32)))
@@ -273,7 +287,7 @@ def test_filter_reduces_jitter(scene, tmp_path):
     def rms(x):
         return float(np.sqrt(np.mean((x - clean) ** 2)))
 
-    assert run_import(csv) == {"FINISHED"}                  # off by default
+    assert run_import(csv) == {"FINISHED"}  # off by default
     raw = key_positions(ob, names)
     np.testing.assert_allclose(raw, noisy, atol=1e-6)
     assert run_import(csv, filter_jitter=True, cutoff_hz=4.0) == {"FINISHED"}
@@ -290,6 +304,7 @@ def test_filter_reduces_jitter(scene, tmp_path):
 
 # ---------------------------------------------------------------- gaps in the bake
 
+
 def _gap_take(scene, tmp_path, ob):
     """3 markers, 40 frames at 30 Hz: marker 0 lost for 15 frames (10-24), marker 1 for 3 (30-32)."""
     rest = mesh_coords(ob)
@@ -301,7 +316,7 @@ def _gap_take(scene, tmp_path, ob):
     assert run_import(csv) == {"FINISHED"}
     filled, _ = processing.fill_gaps(load_track(csv), 10, "pchip")
     dF = filled.positions - filled.positions[0]
-    dF[np.isnan(dF)] = 0.0                                  # the long gap holds the neutral offset
+    dF[np.isnan(dF)] = 0.0  # the long gap holds the neutral offset
     return rest, names, pos, filled.positions, dF
 
 
@@ -320,8 +335,9 @@ def test_long_gap_bakes_to_rest_and_short_filled_gap_to_the_motion(scene, tmp_pa
     assert "1 markers held at rest" in res.message
     np.testing.assert_array_equal(res.info["dF"][10:25, 0], 0.0)
     for k in (5, 12, 20, 31, 36):
-        np.testing.assert_allclose(evaluated_coords(ob, 1 + k), reference(ob, rest, names, dF[k]), atol=1e-5,
-                                   err_msg=f"sample {k}")
+        np.testing.assert_allclose(
+            evaluated_coords(ob, 1 + k), reference(ob, rest, names, dF[k]), atol=1e-5, err_msg=f"sample {k}"
+        )
     # The check can fail: bridging the long gap (what the marker empty shows) is different ...
     bridged = dF.copy()
     bridged[20, 0] = np.array([np.interp(20, [9, 25], filled[[9, 25], 0, a]) for a in range(3)]) - filled[0, 0]
@@ -363,7 +379,7 @@ def test_gaps_survive_saving_and_follow_the_animators_keys(scene, tmp_path):
     edited[:, 0] = pos[:, 0]
     for a in range(3):
         edited[1::2, 2, a] = np.interp(np.arange(1, 40, 2), np.arange(0, 40, 2), filled[::2, 2, a])
-    edited[39, 2] = filled[38, 2]                          # held after the last key
+    edited[39, 2] = filled[38, 2]  # held after the last key
     dF2 = edited - edited[0]
     for k in (15, 20, 33):
         np.testing.assert_allclose(evaluated_coords(ob, 1 + k), reference(ob, rest, names, dF2[k]), atol=1e-5)
@@ -374,12 +390,13 @@ def test_neutral_frame_inside_a_gap_is_flagged_and_still_rests(scene, tmp_path):
     rest = mesh_coords(ob)
     names, pos = smooth_track(rest, n_frames=30, rate=30.0, seed=9)
     holey = pos.copy()
-    holey[:15, 0] = np.nan           # marker 0 is seen from sample 15 on only
+    holey[:15, 0] = np.nan  # marker 0 is seen from sample 15 on only
     csv = write_wide_csv(tmp_path / "late.csv", names, holey)
     res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, neutral_frame=3)
     assert any("missing at the neutral frame 3" in w and "M00" in w for w in res.warnings)
     # Its feature point sits where its curve is at the neutral frame (held from its first key).
     from addon.core import weights
+
     vi = weights.nearest_vertices(rest, pos[15, 0][None])[0]
     np.testing.assert_allclose(pipeline.feature_points(ob)["M00"].location, rest[vi], atol=1e-6)
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
@@ -395,8 +412,8 @@ def test_gap_mask_with_fractional_key_steps(scene, tmp_path):
     scene.render.fps = 24
     ob = make_face(scene)
     names, pos = smooth_track(mesh_coords(ob), rate=100.0)
-    pos[40:70, 1] = np.nan           # 30 samples, longer than max_gap
-    pos[95:, 2] = np.nan             # trailing
+    pos[40:70, 1] = np.nan  # 30 samples, longer than max_gap
+    pos[95:, 2] = np.nan  # trailing
     csv = write_wide_csv(tmp_path / "fast.csv", names, pos, rate=100.0)
     res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, rate_mode="TIME")
     want = np.isnan(pos[..., 0])
@@ -407,6 +424,7 @@ def test_gap_mask_with_fractional_key_steps(scene, tmp_path):
 
 
 # ---------------------------------------------------------------- summary and report
+
 
 def test_summary_is_reported_and_stored(scene, tmp_path, capfd):
     ob = make_face(scene)
@@ -423,8 +441,15 @@ def test_summary_is_reported_and_stored(scene, tmp_path, capfd):
     assert len(info) == 1 and s.summary in info[0]
     assert info[0].startswith("Info: Imported holes: ")
     assert len(warnings) == s.n_warnings >= 2
-    for part in ("3 markers", "40 frames (0-39)", "at 30 Hz", "units unknown", f"{100 * 15 / 120:.1f}% gaps",
-                 "3 samples filled", f"{s.n_warnings} warnings"):
+    for part in (
+        "3 markers",
+        "40 frames (0-39)",
+        "at 30 Hz",
+        "units unknown",
+        f"{100 * 15 / 120:.1f}% gaps",
+        "3 samples filled",
+        f"{s.n_warnings} warnings",
+    ):
         assert part in s.summary, part
     assert any("unfilled gaps" in w and "M01 (38%)" in w for w in warnings)
     res = pipeline.import_track(ob, csv, align="NONE", stabilize=False)
@@ -433,6 +458,7 @@ def test_summary_is_reported_and_stored(scene, tmp_path, capfd):
 
 
 # ---------------------------------------------------------------- UI: panel, dialog, menu, drop
+
 
 class _Layout:
     """Records labels (with icons) and checks every property, operator and panel it is given."""
@@ -486,7 +512,7 @@ def test_panel_shows_the_summary_and_flags_gaps(scene, tmp_path):
     lines = panel._wrapped(ob.facelbs.summary)
     assert len(lines) > 1 and " ".join(lines) == ob.facelbs.summary
     i = texts.index(lines[0])
-    assert texts[i:i + len(lines)] == lines                 # the whole summary, in order
+    assert texts[i : i + len(lines)] == lines  # the whole summary, in order
     assert ("1 markers with unfilled gaps: held at rest there", "ERROR") in log
     # The marker list: gap % and what was filled, the unfilled one flagged.
     s = ob.facelbs
@@ -517,24 +543,78 @@ def test_import_dialog_lays_out_every_option_in_sections():
     assert len(panels) == 5
     assert [t for t in _texts(log)] == ["Alignment", "Retargeting", "Gaps & Jitter", "Timing", "Markers"]
     drawn = {e[1] for e in log if e[0] == "prop"}
-    expected = {"align", "neutral_frame", "neutral_frame_end", "up_axis", "orientation", "mesh_up", "stabilize",
-                "stable_markers", "head_motion", "gain", "local_scale",
-                "fill_gaps", "max_gap", "fill_method", "filter_jitter", "cutoff_hz",
-                "filter_method", "rate_mode", "frame_range_start", "frame_range_end", "frame_offset", "markers",
-                "strip_prefixes", "include_unlabeled", "units", "take_name"}   # take_name: issue 6 takes
+    expected = {
+        "align",
+        "neutral_frame",
+        "neutral_frame_end",
+        "up_axis",
+        "orientation",
+        "mesh_up",
+        "stabilize",
+        "stable_markers",
+        "head_motion",
+        "gain",
+        "local_scale",
+        "fill_gaps",
+        "max_gap",
+        "fill_method",
+        "filter_jitter",
+        "cutoff_hz",
+        "filter_method",
+        "rate_mode",
+        "frame_range_start",
+        "frame_range_end",
+        "frame_offset",
+        "markers",
+        "strip_prefixes",
+        "include_unlabeled",
+        "units",
+        "take_name",
+    }  # take_name: issue 6 takes
     assert drawn == expected
 
 
 def test_operator_defaults():
     rna = bpy.ops.facelbs.import_track.get_rna_type().properties
-    got = {k: rna[k].default for k in ("align", "neutral_frame", "fill_gaps", "max_gap", "fill_method",
-                                        "filter_jitter", "cutoff_hz", "filter_method", "rate_mode",
-                                        "frame_range_start", "frame_range_end", "frame_offset", "markers",
-                                        "strip_prefixes", "include_unlabeled", "units")}
-    assert got == {"align": "AUTO", "neutral_frame": 0, "fill_gaps": True, "max_gap": 10, "fill_method": "PCHIP",
-                   "filter_jitter": False, "cutoff_hz": pytest.approx(10.0), "filter_method": "BUTTERWORTH",
-                   "rate_mode": "RESAMPLE", "frame_range_start": 0, "frame_range_end": 0, "frame_offset": 0,
-                   "markers": "", "strip_prefixes": True, "include_unlabeled": False, "units": "FILE"}
+    got = {
+        k: rna[k].default
+        for k in (
+            "align",
+            "neutral_frame",
+            "fill_gaps",
+            "max_gap",
+            "fill_method",
+            "filter_jitter",
+            "cutoff_hz",
+            "filter_method",
+            "rate_mode",
+            "frame_range_start",
+            "frame_range_end",
+            "frame_offset",
+            "markers",
+            "strip_prefixes",
+            "include_unlabeled",
+            "units",
+        )
+    }
+    assert got == {
+        "align": "AUTO",
+        "neutral_frame": 0,
+        "fill_gaps": True,
+        "max_gap": 10,
+        "fill_method": "PCHIP",
+        "filter_jitter": False,
+        "cutoff_hz": pytest.approx(10.0),
+        "filter_method": "BUTTERWORTH",
+        "rate_mode": "RESAMPLE",
+        "frame_range_start": 0,
+        "frame_range_end": 0,
+        "frame_offset": 0,
+        "markers": "",
+        "strip_prefixes": True,
+        "include_unlabeled": False,
+        "units": "FILE",
+    }
     assert {i.identifier for i in rna["rate_mode"].enum_items} == {"RESAMPLE", "TIME", "SET_SCENE"}
     assert {i.identifier for i in rna["units"].enum_items} == {"FILE", "M", "CM", "MM", "PX", "UNKNOWN"}
     # A remembered path would make the next File > Import skip the browser.
@@ -568,8 +648,10 @@ def test_file_import_menu_entry_is_registered(scene):
     assert funcs.count(operators.menu_func_import) == 1
     log = []
     operators.menu_func_import(SimpleNamespace(layout=_Layout(log)), bpy.context)
-    assert log == [("operator", "facelbs.import_track", "Facial Marker Track (.c3d, .csv, .mp4, .trc, ...)"),
-                   ("operator", "facelbs.extract_video", "Facial Markers from Video (.mp4, .mov, images, ...)")]
+    assert log == [
+        ("operator", "facelbs.import_track", "Facial Marker Track (.c3d, .csv, .mp4, .trc, ...)"),
+        ("operator", "facelbs.extract_video", "Facial Markers from Video (.mp4, .mov, images, ...)"),
+    ]
 
 
 def test_file_handler_is_registered_for_track_files(scene):
@@ -580,8 +662,7 @@ def test_file_handler_is_registered_for_track_files(scene):
     assert issubclass(fh, bpy.types.FileHandler) and fh.is_registered
 
     def ctx(area_type, ob):
-        return SimpleNamespace(area=None if area_type is None else SimpleNamespace(type=area_type),
-                               active_object=ob)
+        return SimpleNamespace(area=None if area_type is None else SimpleNamespace(type=area_type), active_object=ob)
 
     face = make_face(scene)
     empty = bpy.data.objects.new("E", None)
@@ -594,6 +675,7 @@ def test_file_handler_is_registered_for_track_files(scene):
 
 def test_unregister_removes_menu_entry_and_file_handler(scene):
     import addon
+
     menu = bpy.types.TOPBAR_MT_file_import
     addon.unregister()
     try:
@@ -605,26 +687,35 @@ def test_unregister_removes_menu_entry_and_file_handler(scene):
         addon.register()
     assert menu._dyn_ui_initialize().count(operators.menu_func_import) == 1
     assert hasattr(bpy.types, "FACELBS_FH_marker_track")
-    assert hasattr(bpy.types, "FACELBS_OT_import_clip")      # the movie-clip importer registers with us
+    assert hasattr(bpy.types, "FACELBS_OT_import_clip")  # the movie-clip importer registers with us
 
 
 # ---------------------------------------------------------------- the Track API (movie clips use it)
 
+
 def test_import_track_data_from_memory(scene):
     ob = make_face(scene)
     pos = np.array([[[0.1, 0.2], [-0.1, -0.3]], [[np.nan, np.nan], [-0.1, -0.35]], [[0.15, 0.2], [-0.05, -0.3]]])
-    tr = Track(names=["Brow", "Chin"], positions=pos, rate=25.0, first_frame=7, units="px", up_axis="Y",
-               source="/clips/shot.mov", format="movieclip")
+    tr = Track(
+        names=["Brow", "Chin"],
+        positions=pos,
+        rate=25.0,
+        first_frame=7,
+        units="px",
+        up_axis="Y",
+        source="/clips/shot.mov",
+        format="movieclip",
+    )
     res = pipeline.import_track_data(ob, tr, align="NONE", take_name="shot", frame_start=21, frame_offset=2)
     s = ob.facelbs
     assert (s.take, s.units, s.dims, s.n_frames, s.rate_mode) == ("shot", "px", 2, 3, "TIME")
     f, v = keys(ob, "Brow", 0)
-    step = 30.0 / 25.0                                   # time mapping: the scene is at 30 fps
+    step = 30.0 / 25.0  # time mapping: the scene is at 30 fps
     np.testing.assert_allclose(f, [23, 23 + 2 * step], atol=1e-6)
     np.testing.assert_allclose(v, [0.1, 0.15], atol=1e-6)
     assert [(g.start, g.length) for g in s.markers[0].gaps] == [(1, 1)]
     assert "Imported shot: 2 markers, 3 frames" in res.message
-    assert np.isnan(tr.positions[1, 0, 0])               # the caller's track is untouched
+    assert np.isnan(tr.positions[1, 0, 0])  # the caller's track is untouched
     with pytest.raises(FaceLBSError, match="neutral frame 3 is outside"):
         pipeline.import_track_data(ob, tr, neutral_frame=3)
     pipeline.import_track_data(ob, tr, align="NONE", set_scene_rate=True)
@@ -633,6 +724,7 @@ def test_import_track_data_from_memory(scene):
 
 
 # ---------------------------------------------------------------- real capture files
+
 
 def _resampled_frames(n, src, dst):
     return math.floor((n - 1) * dst / src + 1e-9) + 1
@@ -646,7 +738,7 @@ def test_real_c3d_end_to_end(scene, shared_data):
     assert (len(s.markers), s.source_frames, s.source_rate, s.rate, s.units) == (26, 450, 50.0, 30.0, "mm")
     assert s.n_frames == _resampled_frames(450, 50.0, 30.0) == 270
     assert len(pipeline.marker_empties(ob)) == 26
-    assert any(m.gap_fraction > 0 or m.filled > 0 for m in s.markers)      # 1.9 % gaps in this trial
+    assert any(m.gap_fraction > 0 or m.filled > 0 for m in s.markers)  # 1.9 % gaps in this trial
     assert "26 markers" in s.summary and "units mm" in s.summary
     assert run_import(path, rate_mode="TIME") == {"FINISHED"}
     assert (s.n_frames, s.rate) == (450, 50.0) and s.frame_step == pytest.approx(0.6)
@@ -671,10 +763,10 @@ def test_real_motive_csv_end_to_end(scene, shared_data):
     s = ob.facelbs
     assert (len(s.markers), s.source_frames, s.source_rate, s.units) == (6, 250, 120.0, "m")
     assert s.n_frames == _resampled_frames(250, 120.0, 30.0) == 63
-    assert "Marker1" in [m.name for m in s.markers]          # 'Rigid Body 1:Marker1' stripped
+    assert "Marker1" in [m.name for m in s.markers]  # 'Rigid Body 1:Marker1' stripped
     assert run_import(path, include_unlabeled=True, rate_mode="SET_SCENE") == {"FINISHED"}
     assert len(s.markers) == 12 and s.n_frames == 250 and scene.render.fps == 120
-    assert any(len(m.gaps) for m in s.markers)                # unlabeled markers come and go
+    assert any(len(m.gaps) for m in s.markers)  # unlabeled markers come and go
 
 
 def test_real_trc_with_unlabelled_columns(scene, shared_data):
@@ -687,4 +779,4 @@ def test_real_trc_with_unlabelled_columns(scene, shared_data):
     assert run_import(path, align="NONE", rate_mode="SET_SCENE", include_unlabeled=True) == {"FINISHED"}
     names = [m.name for m in s.markers]
     assert len(names) > 33 and names[33] == "Unlabeled1"
-    assert all(len(m.gaps) or m.gap_fraction == 1.0 for m in s.markers[33:])   # they come and go
+    assert all(len(m.gaps) or m.gap_fraction == 1.0 for m in s.markers[33:])  # they come and go

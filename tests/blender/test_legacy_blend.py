@@ -37,6 +37,7 @@ def _keys(ob) -> dict:
 
 def _curves(action) -> dict:
     from bpy_extras import anim_utils
+
     bag = anim_utils.action_get_channelbag_for_slot(action, action.slots[0])
     out = {}
     for fc in bag.fcurves:
@@ -59,7 +60,7 @@ def _check_curves(ob, ref, take):
     action = s.takes[pipeline.find_take(ob, take)].action
     got = _curves(action)
     prefix = f"curve:{take}:"
-    want = {k[len(prefix):]: v for k, v in ref.items() if k.startswith(prefix)}
+    want = {k[len(prefix) :]: v for k, v in ref.items() if k.startswith(prefix)}
     assert sorted(got) == sorted(want)
     for path, co in want.items():
         np.testing.assert_allclose(got[path], co, atol=1e-6, err_msg=path)

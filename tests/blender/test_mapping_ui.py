@@ -11,11 +11,20 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import activate, evaluated_coords, write_wide_csv  # noqa: E402
+from test_retarget2d import (  # noqa: E402
+    NAMES,
+    add_feature_points,
+    animface_names,
+    generic_take,
+    import_2d,
+    layout_take,
+    make_head,
+    to_pixels,
+)
+
 from addon.blender import anim, mapping_ui, pipeline, retarget2d  # noqa: E402
 from addon.core import mapping, sample  # noqa: E402
-from blhelpers import activate, evaluated_coords, write_wide_csv  # noqa: E402
-from test_retarget2d import (NAMES, add_feature_points, animface_names, generic_take, import_2d,  # noqa: E402
-                             layout_take, make_head, to_pixels)
 
 OPERATORS = [c for c in mapping_ui.CLASSES if issubclass(c, bpy.types.Operator)]
 
@@ -49,6 +58,7 @@ def set_pairs(ob, items):
 
 # ---------------------------------------------------------------- registration and UI
 
+
 def test_registered(scene):
     assert isinstance(bpy.types.Object.bl_rna.properties["facelbs_mapping"], bpy.types.PointerProperty)
     ob = make_head(scene)
@@ -56,8 +66,12 @@ def test_registered(scene):
     assert (pg.depth_2d, pg.view_axis, pg.y_down, pg.stable, len(pg.pairs)) == ("SURFACE", "-Y", False, "", 0)
     assert bpy.types.FACELBS_PT_mapping.bl_parent_id == "FACELBS_PT_main"
     assert hasattr(bpy.types, "FACELBS_UL_mapping")
-    assert {c.bl_idname for c in OPERATORS} == {"facelbs.mapping_auto", "facelbs.mapping_load",
-                                                "facelbs.mapping_save", "facelbs.mapping_apply"}
+    assert {c.bl_idname for c in OPERATORS} == {
+        "facelbs.mapping_auto",
+        "facelbs.mapping_load",
+        "facelbs.mapping_save",
+        "facelbs.mapping_apply",
+    }
     for cls in OPERATORS:
         assert {"REGISTER", "UNDO"} <= set(cls.bl_options)
         assert getattr(bpy.ops.facelbs, cls.bl_idname.split(".")[1]).get_rna_type() is not None
@@ -130,13 +144,13 @@ def test_panel_and_list_draw(scene, tmp_path):
     pg = ob.facelbs_mapping
     for item, active in zip(pg.pairs, (True, False)):
         row_log = []
-        mapping_ui.FACELBS_UL_mapping.draw_item(None, bpy.context, _Layout(row_log), pg, item, 0, pg,
-                                                "pair_index")
+        mapping_ui.FACELBS_UL_mapping.draw_item(None, bpy.context, _Layout(row_log), pg, item, 0, pg, "pair_index")
         assert ("set", "active", active) in row_log and ("prop", "feature_point") in row_log
         assert ("label", item.marker) in row_log
 
 
 # ---------------------------------------------------------------- load and save
+
 
 def test_load_the_shipped_optitrack_preset(scene):
     ob = make_head(scene)
@@ -154,12 +168,18 @@ def test_load_the_shipped_optitrack_preset(scene):
 def test_save_and_load_round_trip(scene, tmp_path):
     ob = make_head(scene)
     pg = ob.facelbs_mapping
-    items = [("LBrowIn", "Brow_L_In"), ("RBrowIn", "Brow_R_In"), ("Head1", "ForeHead_M"), ("Nose1", "Nose_Bridge"),
-             ("Ünïcode", "Chin_M"), ("Loose", "")]
+    items = [
+        ("LBrowIn", "Brow_L_In"),
+        ("RBrowIn", "Brow_R_In"),
+        ("Head1", "ForeHead_M"),
+        ("Nose1", "Nose_Bridge"),
+        ("Ünïcode", "Chin_M"),
+        ("Loose", ""),
+    ]
     set_pairs(ob, items)
-    pg.stable = "Head1, Nose_Bridge"          # a marker name and a feature-point name
+    pg.stable = "Head1, Nose_Bridge"  # a marker name and a feature-point name
     pg.preset = "My capture"
-    path = tmp_path / "mine"                  # .json is added
+    path = tmp_path / "mine"  # .json is added
     assert bpy.ops.facelbs.mapping_save(filepath=str(path)) == {"FINISHED"}
     saved = tmp_path / "mine.json"
     doc = mapping.load_mapping(saved)
@@ -183,12 +203,18 @@ def test_save_and_load_round_trip(scene, tmp_path):
     assert (a["mapping"], a["layout"], a["stable"]) == (b["mapping"], b["layout"], b["stable"])
 
 
-@pytest.mark.parametrize("text, match", [
-    ('{"format": "facelbs-mapping", "version": 1,\n "mapping": {"A": "B",}}', r"bad\.json, line 2, column \d+: not valid JSON"),
-    ('{"format": "something", "version": 1, "mapping": {}}', "this is not a FaceLBS mapping file"),
-    ('{"format": "facelbs-mapping", "version": 1, "mapping": {"A": "X", "B": "X"}}', "both map to 'X'"),
-    ('', "the mapping file is empty"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (
+            '{"format": "facelbs-mapping", "version": 1,\n "mapping": {"A": "B",}}',
+            r"bad\.json, line 2, column \d+: not valid JSON",
+        ),
+        ('{"format": "something", "version": 1, "mapping": {}}', "this is not a FaceLBS mapping file"),
+        ('{"format": "facelbs-mapping", "version": 1, "mapping": {"A": "X", "B": "X"}}', "both map to 'X'"),
+        ("", "the mapping file is empty"),
+    ],
+)
 def test_bad_file_is_reported(scene, tmp_path, text, match):
     ob = make_head(scene)
     set_pairs(ob, [("Keep", "Me")])
@@ -196,7 +222,7 @@ def test_bad_file_is_reported(scene, tmp_path, text, match):
     bad.write_text(text, encoding="utf-8")
     with pytest.raises(RuntimeError, match=match):
         bpy.ops.facelbs.mapping_load(filepath=str(bad))
-    assert pairs_of(ob) == [("Keep", "Me")]          # nothing changed
+    assert pairs_of(ob) == [("Keep", "Me")]  # nothing changed
 
 
 def test_missing_file_and_empty_mapping_are_reported(scene, tmp_path):
@@ -218,13 +244,14 @@ def test_missing_file_and_empty_mapping_are_reported(scene, tmp_path):
 
 # ---------------------------------------------------------------- auto mapping
 
+
 def test_auto_mapping_on_renamed_markers(scene, tmp_path):
     ob = make_head(scene)
     neutral, pos, _bvh = layout_take(ob)
     names = [renamed(n) for n in sample.FACE_MARKERS_33]
     import_3d(tmp_path, ob, names, pos)
     take = pipeline.marker_names(ob)
-    assert take == [stripped(n) for n in names]      # the import strips 'Actor:'
+    assert take == [stripped(n) for n in names]  # the import strips 'Actor:'
     assert bpy.ops.facelbs.mapping_auto(source="optitrack_face_33") == {"FINISHED"}
     assert pairs_of(ob) == list(zip(take, sample.FACE_MARKERS_33))
     pg = ob.facelbs_mapping
@@ -253,10 +280,12 @@ def test_2d_import_finds_feature_points_through_the_mapping(scene, tmp_path):
     assert bpy.ops.facelbs.mapping_load(preset="animface_41") == {"FINISHED"}
     tr_names = names
     from addon.core.track import Track
-    r = retarget2d.lift_details(ob, Track(names=tr_names, positions=to_pixels(pos), rate=30.0), 0,
-                                mapping=retarget2d.settings(ob)["mapping"])
+
+    r = retarget2d.lift_details(
+        ob, Track(names=tr_names, positions=to_pixels(pos), rate=30.0), 0, mapping=retarget2d.settings(ob)["mapping"]
+    )
     assert r.sources == [retarget2d.SOURCE_FEATURE_POINT] * 33
-    np.testing.assert_allclose(r.feature_points, neutral, atol=1e-6)     # through float32 matrices
+    np.testing.assert_allclose(r.feature_points, neutral, atol=1e-6)  # through float32 matrices
     got = import_2d(tmp_path, ob, names, to_pixels(pos), depth="SURFACE")
     size = float(np.ptp(pos, axis=(0, 1)).max())
     assert np.abs(got - pos).max() / size < 1e-5
@@ -267,6 +296,7 @@ def test_2d_import_finds_feature_points_through_the_mapping(scene, tmp_path):
 
 
 # ---------------------------------------------------------------- apply (rename)
+
 
 def own_fcurve_paths(ob):
     key = ob.data.shape_keys
@@ -311,7 +341,7 @@ def test_apply_renames_the_take_everywhere(scene, tmp_path):
     assert not [b.name for b in kb if any(b.name.startswith(f"FaceLBS.{o}.") for o in old)]
     paths = own_fcurve_paths(ob)
     assert len(paths) == len(paths_before)
-    assert all(p[len('key_blocks["'):p.index('"]')] in kb for p in paths)
+    assert all(p[len('key_blocks["') : p.index('"]')] in kb for p in paths)
     # Same animation, new names.
     np.testing.assert_array_equal(pipeline.sample_markers(ob), markers_before)
     np.testing.assert_array_equal(evaluated_coords(ob, frames[k]), before)
@@ -325,8 +355,7 @@ def test_apply_renames_the_take_everywhere(scene, tmp_path):
     assert pipeline.marker_names(ob) == new
     assert bpy.ops.facelbs.clear() == {"FINISHED"}
     assert not [g.name for g in ob.vertex_groups if g.name.startswith("FP.")]
-    assert ob.data.shape_keys is None or not [b for b in ob.data.shape_keys.key_blocks
-                                              if b.name.startswith("FaceLBS.")]
+    assert ob.data.shape_keys is None or not [b for b in ob.data.shape_keys.key_blocks if b.name.startswith("FaceLBS.")]
 
 
 def test_apply_swaps_and_refuses_clashes(scene, tmp_path):
@@ -341,15 +370,19 @@ def test_apply_swaps_and_refuses_clashes(scene, tmp_path):
     assert bpy.ops.facelbs.mapping_apply() == {"FINISHED"}
     new = pipeline.marker_names(ob)
     assert new[:4] == ["M01", "M00", "Brow", "M02"] and new[4:] == NAMES[4:]
-    np.testing.assert_array_equal(pipeline.sample_markers(ob), before)     # item j keeps its curves
+    np.testing.assert_array_equal(pipeline.sample_markers(ob), before)  # item j keeps its curves
     mk = pipeline.marker_empties(ob)
-    np.testing.assert_allclose(np.array(mk["M01"].location), before[0, 0], atol=1e-6)   # was M00's
+    np.testing.assert_allclose(np.array(mk["M01"].location), before[0, 0], atol=1e-6)  # was M00's
     np.testing.assert_array_equal(evaluated_coords(ob, frames[10]), face)
     assert not [o.name for o in bpy.data.objects if ".0" in o.name or "~facelbs" in o.name]
 
     def state():
-        return (pipeline.marker_names(ob), sorted(g.name for g in ob.vertex_groups),
-                sorted(ob.data.shape_keys.key_blocks.keys()), sorted(o.name for o in bpy.data.objects))
+        return (
+            pipeline.marker_names(ob),
+            sorted(g.name for g in ob.vertex_groups),
+            sorted(ob.data.shape_keys.key_blocks.keys()),
+            sorted(o.name for o in bpy.data.objects),
+        )
 
     # Clashes: two markers onto one name, a name held by an unmapped marker, a group of the user's.
     for items, match in [

@@ -9,20 +9,41 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import (  # noqa: E402
+    activate,
+    dense_weights_from_groups,
+    evaluated_coords,
+    fcurve_keys,
+    make_face,
+    mesh_coords,
+    synthetic_track,
+    write_wide_csv,
+)
 from bpy_extras import anim_utils  # noqa: E402
 from mathutils import Euler, Matrix, Vector  # noqa: E402
 
 from addon.blender import anim, operators, pipeline, vgroups  # noqa: E402
 from addon.core import lbs, weights  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
-from blhelpers import (activate, dense_weights_from_groups, evaluated_coords, fcurve_keys,  # noqa: E402
-                       make_face, mesh_coords, synthetic_track, write_wide_csv)
 
-FRAMES = (0, 3, 7, 11)   # source samples checked on the evaluated mesh
+FRAMES = (0, 3, 7, 11)  # source samples checked on the evaluated mesh
 
 
-def import_take(scene, tmp_path, ob, *, name="take1", n_markers=5, n_frames=12, seed=0,
-                neutral=0, rate=30.0, pos=None, names=None, **options):
+def import_take(
+    scene,
+    tmp_path,
+    ob,
+    *,
+    name="take1",
+    n_markers=5,
+    n_frames=12,
+    seed=0,
+    neutral=0,
+    rate=30.0,
+    pos=None,
+    names=None,
+    **options,
+):
     """Write a wide CSV and import it with the operator; ``options`` are more operator options."""
     rest = mesh_coords(ob)
     if pos is None:
@@ -31,8 +52,9 @@ def import_take(scene, tmp_path, ob, *, name="take1", n_markers=5, n_frames=12, 
     activate(ob)
     # Random synthetic markers have no rigid head to stabilize: they are used as they are.
     options.setdefault("stabilize", False)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", neutral_frame=neutral,
-                                        **options) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", neutral_frame=neutral, **options) == {
+        "FINISHED"
+    }
     return rest, names, pos, csv
 
 
@@ -51,6 +73,7 @@ def own_fcurves(key):
 
 # ---------------------------------------------------------------- registration
 
+
 def test_registered_api(scene):
     assert hasattr(bpy.types.Object, "facelbs")
     for cls in operators.CLASSES:
@@ -66,7 +89,7 @@ def test_operators_are_undoable(cls):
 
 
 def test_operators_need_an_active_mesh(scene):
-    assert not bpy.ops.facelbs.bake.poll()        # no active object
+    assert not bpy.ops.facelbs.bake.poll()  # no active object
     empty = bpy.data.objects.new("NotAFace", None)
     scene.collection.objects.link(empty)
     activate(empty)
@@ -77,6 +100,7 @@ def test_operators_need_an_active_mesh(scene):
 
 
 # ---------------------------------------------------------------- the numbers
+
 
 @pytest.mark.parametrize("faces", [True, False], ids=["mesh", "point_cloud"])
 @pytest.mark.parametrize("falloff", ["PAPER_AXIS", "LINEAR"])
@@ -100,7 +124,7 @@ def test_bake_matches_numpy_reference(scene, tmp_path, falloff, faces):
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     key = ob.data.shape_keys
     own = [kb for kb in key.key_blocks if kb.name.startswith("FaceLBS.")]
-    assert len(own) == ob.facelbs.n_keys == 3 * len(names)   # every marker moves on every axis
+    assert len(own) == ob.facelbs.n_keys == 3 * len(names)  # every marker moves on every axis
     for kb in own:
         assert kb.relative_key == key.reference_key
         assert (kb.slider_min, kb.slider_max) == (-1.0, 1.0)
@@ -109,7 +133,7 @@ def test_bake_matches_numpy_reference(scene, tmp_path, falloff, faces):
     for fc in curves:
         k = fcurve_keys(fc)
         np.testing.assert_allclose(k[:, 0], 1 + np.arange(len(pos)))
-        assert np.abs(k[:, 1]).max() == pytest.approx(1.0, abs=1e-6)   # value = dF / max|dF|
+        assert np.abs(k[:, 1]).max() == pytest.approx(1.0, abs=1e-6)  # value = dF / max|dF|
 
     dF = pos - pos[0]
     for k in FRAMES:
@@ -117,7 +141,7 @@ def test_bake_matches_numpy_reference(scene, tmp_path, falloff, faces):
         ev = evaluated_coords(ob, 1 + k)
         np.testing.assert_allclose(ev, ref, atol=1e-5, err_msg=f"source frame {k}")
         if k:
-            assert np.abs(ref - rest).max() > 1e-2   # the check can fail: the face really moves
+            assert np.abs(ref - rest).max() > 1e-2  # the check can fail: the face really moves
     # Between source frames the key values are linear, so is the face.
     ev = evaluated_coords(ob, 1 + 3.5)
     np.testing.assert_allclose(ev, reference(ob, rest, names, 0.5 * (dF[3] + dF[4])), atol=1e-5)
@@ -131,30 +155,29 @@ def test_published_numbers_through_blender(scene, tmp_path):
     dF = np.array([0.0100, 0.0060, 0.0078])
     # The paper omits the farthest member; put it where n_max gives A its printed
     # x/z weights (n_max = n / (1 - w)) and B its printed y weight 0.976.
-    nmax = np.array([abs(A[0] - C[0]) / (1 - 0.507), abs(B[1] - C[1]) / (1 - 0.976),
-                     abs(A[2] - C[2]) / (1 - 0.818)])
+    nmax = np.array([abs(A[0] - C[0]) / (1 - 0.507), abs(B[1] - C[1]) / (1 - 0.976), abs(A[2] - C[2]) / (1 - 0.818)])
     far = C + nmax * np.array([1.0, -1.0, 1.0])
     verts = np.array([C, A, B, far])
     ob = make_face(scene, name="PaperFace", verts=verts, location=(2.0, 0.0, -1.0))
 
-    pos = np.array([[C], [C + dF]])          # (2 frames, 1 marker, 3)
+    pos = np.array([[C], [C + dF]])  # (2 frames, 1 marker, 3)
     import_take(scene, tmp_path, ob, name="paper", names=["P"], pos=pos)
     assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
 
     # First principles: w_a(v) = 1 - |v_a - c_a| / max over members |m_a - c_a|.
-    w = np.array([[1.0 - abs(v[a] - C[a]) / max(abs(m[a] - C[a]) for m in verts) for a in range(3)]
-                  for v in verts])
-    np.testing.assert_allclose(w[1], [0.507, 0.999, 0.818], atol=1.5e-3)   # published for A
+    w = np.array([[1.0 - abs(v[a] - C[a]) / max(abs(m[a] - C[a]) for m in verts) for a in range(3)] for v in verts])
+    np.testing.assert_allclose(w[1], [0.507, 0.999, 0.818], atol=1.5e-3)  # published for A
     np.testing.assert_allclose(w[0], 1.0)
-    np.testing.assert_allclose(w[3], 0.0, atol=1e-12)                       # the far member
+    np.testing.assert_allclose(w[3], 0.0, atol=1e-12)  # the far member
     ev = evaluated_coords(ob, 2)
     np.testing.assert_allclose(ev, verts + w * dF, atol=1e-5)
-    np.testing.assert_allclose(ev[1], [-0.0230, 0.2157, 0.1234], atol=2e-4)   # published A'
+    np.testing.assert_allclose(ev[1], [-0.0230, 0.2157, 0.1234], atol=2e-4)  # published A'
     np.testing.assert_allclose(evaluated_coords(ob, 1), verts, atol=1e-7)
 
 
 # ---------------------------------------------------------------- the animator's edits
+
 
 def test_rebake_honours_painted_weights(scene, tmp_path):
     ob = make_face(scene)
@@ -225,7 +248,7 @@ def test_rebake_honours_edited_marker_curves(scene, tmp_path):
     anim.write_fcurve(mk[names[1]], "location", 0, frames, edited[:, 1, 0])
     anim.write_fcurve(mk[names[4]], "location", 2, frames[[0, -1]], edited[[0, -1], 4, 2])
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
-    assert f"FaceLBS.{names[4]}.Z" not in ob.data.shape_keys.key_blocks   # no motion left on that axis
+    assert f"FaceLBS.{names[4]}.Z" not in ob.data.shape_keys.key_blocks  # no motion left on that axis
     dF = edited - edited[0]
     for k in FRAMES:
         np.testing.assert_allclose(evaluated_coords(ob, 1 + k), reference(ob, rest, names, dF[k]), atol=1e-5)
@@ -236,8 +259,8 @@ def test_unfilled_gaps_are_not_keyed_and_bake_to_rest(scene, tmp_path):
     rest = mesh_coords(ob)
     names, pos = synthetic_track(rest, n_markers=3, n_frames=12, seed=4)
     holey = pos.copy()
-    holey[4:7, 1] = np.nan        # marker 1 lost for three frames
-    holey[10:, 2] = np.nan        # marker 2 lost at the end
+    holey[4:7, 1] = np.nan  # marker 1 lost for three frames
+    holey[10:, 2] = np.nan  # marker 2 lost at the end
     import_take(scene, tmp_path, ob, names=names, pos=holey, fill_gaps=False)
     mk = pipeline.marker_empties(ob)
     frames = 1.0 + np.arange(12)
@@ -261,13 +284,14 @@ def test_unfilled_gaps_are_not_keyed_and_bake_to_rest(scene, tmp_path):
     dF[10:, 2] = 0.0
     for k in (3, 5, 11):
         np.testing.assert_allclose(evaluated_coords(ob, 1 + k), reference(ob, rest, names, dF[k]), atol=1e-5)
-    assert np.abs(pos[5, 1] - pos[0, 1]).max() > 1e-3    # marker 1 really moved there
+    assert np.abs(pos[5, 1] - pos[0, 1]).max() > 1e-3  # marker 1 really moved there
 
 
 # ---------------------------------------------------------------- the user's data
 
+
 def _snapshot(ob):
-    bpy.context.scene.frame_set(1)     # animated values (Smile, location) at a fixed frame
+    bpy.context.scene.frame_set(1)  # animated values (Smile, location) at a fixed frame
     me = ob.data
     key = me.shape_keys
     user_keys = {}
@@ -329,7 +353,7 @@ def test_user_data_survives_bake_rebake_and_clear(scene, tmp_path):
     cheek = ob.vertex_groups.new(name="Cheek")
     cheek.add(list(range(0, 60, 3)), 0.7, "REPLACE")
     mod = ob.modifiers.new("Displace", "DISPLACE")
-    mod.strength = 0.0          # present, but leaves the geometry alone
+    mod.strength = 0.0  # present, but leaves the geometry alone
     ob.keyframe_insert("location", frame=1)
     ob.location = (1.0, 2.0, 3.0)
     ob.keyframe_insert("location", frame=20)
@@ -337,7 +361,7 @@ def test_user_data_survives_bake_rebake_and_clear(scene, tmp_path):
 
     _, names, pos, _ = import_take(scene, tmp_path, ob)
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
-    for _round in range(2):          # bake, then re-bake
+    for _round in range(2):  # bake, then re-bake
         assert bpy.ops.facelbs.bake() == {"FINISHED"}
         key = ob.data.shape_keys
         # Takes: the user's action moves, untouched, into an NLA track under the take's own action.
@@ -372,7 +396,7 @@ def test_user_data_survives_bake_rebake_and_clear(scene, tmp_path):
 def test_clear_removes_what_the_addon_created(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob)
-    keeper = bpy.data.objects.new("UserChild", None)     # the user's own child of the face
+    keeper = bpy.data.objects.new("UserChild", None)  # the user's own child of the face
     scene.collection.objects.link(keeper)
     keeper.parent = ob
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
@@ -382,7 +406,7 @@ def test_clear_removes_what_the_addon_created(scene, tmp_path):
     action = key.animation_data.action
     assert action.name == "FaceLBS.take1"
     assert bpy.ops.facelbs.clear() == {"FINISHED"}
-    assert ob.data.shape_keys is None                  # the Basis it made went too
+    assert ob.data.shape_keys is None  # the Basis it made went too
     assert "FaceLBS.take1" not in bpy.data.actions
     assert not [a for a in bpy.data.actions if a.name.startswith("Face.MK.")]
     assert len(ob.vertex_groups) == 0
@@ -397,7 +421,7 @@ def test_mask_group_vertices_outside_never_move(scene, tmp_path):
     ob = make_face(scene)
     rest = mesh_coords(ob)
     inside = rest[:, 0] < 0.15
-    mask_w = np.where(inside, np.where(rest[:, 2] > 0, 1.0, 0.3), 0.0)   # partial weights count too
+    mask_w = np.where(inside, np.where(rest[:, 2] > 0, 1.0, 0.3), 0.0)  # partial weights count too
     vgroups.write_groups(ob, {"FaceMask": mask_w})
     _, names, pos, _ = import_take(scene, tmp_path, ob, seed=2)
     assert bpy.ops.facelbs.build_clusters(mask_group="FaceMask") == {"FINISHED"}
@@ -418,6 +442,7 @@ def test_mask_group_vertices_outside_never_move(scene, tmp_path):
 
 
 # ---------------------------------------------------------------- errors
+
 
 def test_missing_file_is_a_clear_error(scene, tmp_path):
     ob = make_face(scene)
@@ -465,13 +490,14 @@ def test_bad_arguments_are_clear_errors(scene, tmp_path):
     assert not [g for g in ob.vertex_groups if g.name.startswith("FP.")]
     with pytest.raises(RuntimeError, match="neutral frame 40"):
         bpy.ops.facelbs.import_track(filepath=str(csv), neutral_frame=40)
-    assert len(pipeline.marker_empties(ob)) == len(names)    # the previous import is intact
+    assert len(pipeline.marker_empties(ob)) == len(names)  # the previous import is intact
     vgroups.write_groups(ob, {"Empty": np.zeros(len(rest))})
     with pytest.raises(FaceLBSError, match="'Empty'"):
         pipeline.build_clusters(ob, mask_group="Empty")
 
 
 # ---------------------------------------------------------------- import details
+
 
 def test_import_makes_native_marker_and_feature_point_empties(scene, tmp_path):
     ob = make_face(scene, location=(0.5, 1.0, -2.0))
@@ -499,8 +525,7 @@ def test_import_makes_native_marker_and_feature_point_empties(scene, tmp_path):
             assert {kp.interpolation for kp in fc.keyframe_points} == {"LINEAR"}
             np.testing.assert_allclose(fcurve_keys(fc), np.c_[frames, pos[:, j, a]], atol=1e-6)
         # The marker plays in face space: world = face matrix @ local track position.
-        np.testing.assert_allclose(e.matrix_world.translation, ob.matrix_world @ _vec(pos[3, j]),
-                                   atol=1e-5)
+        np.testing.assert_allclose(e.matrix_world.translation, ob.matrix_world @ _vec(pos[3, j]), atol=1e-5)
         f = fp[m]
         assert f.name == f"Face.FP.{m}" and f.empty_display_type == "SPHERE"
         assert f["facelbs_role"] == "FEATURE" and f.parent == ob
@@ -539,7 +564,7 @@ def test_2d_track_maps_to_the_front_plane(scene, tmp_path):
         np.testing.assert_allclose(pipeline.feature_points(ob)[m].location, rest[idx[j]], atol=1e-6)
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
-    assert not [kb for kb in ob.data.shape_keys.key_blocks if kb.name.endswith(".Y")]   # no depth motion
+    assert not [kb for kb in ob.data.shape_keys.key_blocks if kb.name.endswith(".Y")]  # no depth motion
     dF = np.zeros((3, 2, 3))
     dF[:, :, 0] = pos2[:, :, 0] - pos2[0, :, 0]
     dF[:, :, 2] = pos2[:, :, 1] - pos2[0, :, 1]
@@ -556,7 +581,7 @@ def test_neutral_frame_is_honoured(scene, tmp_path):
         np.testing.assert_allclose(fp[m].location, rest[idx[j]], atol=1e-6)
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
-    np.testing.assert_allclose(evaluated_coords(ob, 5), rest, atol=1e-6)     # rest at the neutral sample
+    np.testing.assert_allclose(evaluated_coords(ob, 5), rest, atol=1e-6)  # rest at the neutral sample
     dF = pos - pos[4]
     for k in (0, 8, 11):
         np.testing.assert_allclose(evaluated_coords(ob, 1 + k), reference(ob, rest, names, dF[k]), atol=1e-5)
@@ -576,7 +601,7 @@ def test_track_rate_maps_onto_scene_frames(scene, tmp_path):
         np.testing.assert_allclose(anim.read_fcurve(e, "location", 0)[0], 10 + src / 2)
     e = pipeline.marker_empties(ob)[names[1]]
     scene.frame_set(13)
-    np.testing.assert_allclose(e.location, pos[6, 1], atol=1e-6)            # source frame 6 at 10 + 6/2
+    np.testing.assert_allclose(e.location, pos[6, 1], atol=1e-6)  # source frame 6 at 10 + 6/2
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     assert (s.bake_frame_start, s.bake_frame_end) == (10.0, 20.0)
@@ -584,8 +609,7 @@ def test_track_rate_maps_onto_scene_frames(scene, tmp_path):
         np.testing.assert_allclose(fcurve_keys(fc)[:, 0], 10 + src / 2)
     dF = pos - pos[0]
     for f in (10, 13, 17, 20):
-        np.testing.assert_allclose(evaluated_coords(ob, f), reference(ob, rest, names, dF[2 * (f - 10)]),
-                                   atol=1e-5)
+        np.testing.assert_allclose(evaluated_coords(ob, f), reference(ob, rest, names, dF[2 * (f - 10)]), atol=1e-5)
 
 
 def test_scene_range_covers_the_take_without_shrinking(scene, tmp_path):
@@ -604,6 +628,7 @@ def test_scene_range_covers_the_take_without_shrinking(scene, tmp_path):
 
 # ---------------------------------------------------------------- feature points
 
+
 def test_clusters_follow_moved_feature_points(scene, tmp_path):
     ob = make_face(scene, location=(1.0, 0.0, 0.0))
     ob.rotation_euler = Euler((0.0, 0.0, 0.7))
@@ -616,7 +641,7 @@ def test_clusters_follow_moved_feature_points(scene, tmp_path):
     mw.translation = world
     fp[names[0]].matrix_world = mw
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
-    np.testing.assert_allclose(fp[names[0]].location, rest[target], atol=1e-6)   # snapped onto its centroid
+    np.testing.assert_allclose(fp[names[0]].location, rest[target], atol=1e-6)  # snapped onto its centroid
     W = dense_weights_from_groups(ob, names)
     np.testing.assert_allclose(W[target, 0], 1.0)
 
@@ -634,12 +659,13 @@ def test_snap_feature_points_and_snap_toggle(scene, tmp_path):
     ts.snap_elements = {"INCREMENT"}
     ob.facelbs.snap = True
     assert ts.use_snap and set(ts.snap_elements) == {"VERTEX", "FACE_NEAREST"}
-    ob.facelbs.snap = True       # setting it again must not lose the saved state
+    ob.facelbs.snap = True  # setting it again must not lose the saved state
     ob.facelbs.snap = False
     assert not ts.use_snap and set(ts.snap_elements) == {"INCREMENT"}
 
 
 # ---------------------------------------------------------------- panel
+
 
 class _Layout:
     """Records what the panel draws and checks every property and operator it names."""
@@ -684,17 +710,18 @@ class _OpProps:
 
 def _draw_panel():
     from types import SimpleNamespace
+
     log = []
     bpy.types.FACELBS_PT_main.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
     return log
 
 
 def test_panel_draws_in_every_state(scene, tmp_path):
-    assert "Select the face mesh" in _draw_panel()               # nothing active
+    assert "Select the face mesh" in _draw_panel()  # nothing active
     empty = bpy.data.objects.new("E", None)
     scene.collection.objects.link(empty)
     activate(empty)
-    assert "Select the face mesh" in _draw_panel()               # not a mesh
+    assert "Select the face mesh" in _draw_panel()  # not a mesh
     ob = make_face(scene)
     assert "No track imported" in _draw_panel()
     import_take(scene, tmp_path, ob)
@@ -734,7 +761,7 @@ def test_baked_file_saves_and_reloads(scene, tmp_path):
     assert s.has_track and s.n_keys == 3 * len(names) and s.collection.name == "FaceLBS Face"
     assert sorted(pipeline.marker_empties(ob)) == names
     np.testing.assert_allclose(evaluated_coords(ob, 7), expected, atol=1e-6)
-    assert bpy.ops.facelbs.bake() == {"FINISHED"}          # the stored state drives a re-bake
+    assert bpy.ops.facelbs.bake() == {"FINISHED"}  # the stored state drives a re-bake
     np.testing.assert_allclose(evaluated_coords(ob, 7), expected, atol=1e-6)
     assert bpy.ops.facelbs.clear() == {"FINISHED"}
     assert ob.data.shape_keys is None and not ob.children
@@ -747,10 +774,11 @@ def test_import_dialog_lists_every_reader_extension(scene):
 
 def test_progress_is_silent_headless_and_ends_on_error():
     from addon.blender.progress import Progress
+
     with Progress(3) as p:
         p.step()
         p.update(10)
-    assert p.value == 3                       # clamped to the total
+    assert p.value == 3  # clamped to the total
     with pytest.raises(ValueError):
         with Progress(2):
             raise ValueError("body failed")

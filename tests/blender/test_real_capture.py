@@ -15,9 +15,10 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import activate, evaluated_coords  # noqa: E402
+
 from addon.blender import pipeline  # noqa: E402
 from addon.core import align  # noqa: E402
-from blhelpers import activate, evaluated_coords  # noqa: E402
 
 TAKE = "face_mocap/AnimFace_CheeksMoCap_41markers_60Hz.csv"
 MESH = "meshes/mediapipe_canonical_face_model.obj"
@@ -57,7 +58,7 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
     # along world -Y (its nose is the front-most point) with world +Z up, so the character's left is +X.
     nose_tip = rest[np.argmin(rest[:, 1])]
     assert nose_tip[2] > np.percentile(rest[:, 2], 30) and abs(nose_tip[0]) < 0.05 * np.ptp(rest[:, 0])
-    assert np.ptp(rest[:, 2]) > np.ptp(rest[:, 1])            # taller than deep
+    assert np.ptp(rest[:, 2]) > np.ptp(rest[:, 1])  # taller than deep
 
     res = pipeline.import_track(ob, shared_data / TAKE, align="AUTO", units="CM", up_axis="Y")
     st = ob.facelbs
@@ -69,7 +70,7 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
     assert st.aligned and st.stabilized
     # The actor's face is not MediaPipe's: the residual is the shape difference, a few % at most.
     assert st.align_residual_median < 3.0 and st.align_residual_max < 10.0
-    assert 0.5 < st.align_scale < 2.0                          # cm markers onto a cm-sized mesh
+    assert 0.5 < st.align_scale < 2.0  # cm markers onto a cm-sized mesh
     stable = st.stable_markers.split(", ")
     assert len(stable) >= 4 and not [m for m in stable if re.search("mouth|chin|cheek|jaw", m, re.I)]
     assert st.stable_residual_median < 0.01 * st.align_face_size
@@ -88,10 +89,10 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
     chins = pts(lambda m: m.startswith("Chin"))
     assert len(brows) == 7 and len(eyes_low) == 6 and len(mouth) == 8 and len(chins) == 5
     eye_level = np.mean([p[2] for p in eyes.values()])
-    for m, p in brows.items():                                  # brows above the eyes
+    for m, p in brows.items():  # brows above the eyes
         assert p[2] > eye_level and p[2] > max(q[2] for q in eyes_low.values()), m
     mouth_level = np.mean([p[2] for p in mouth.values()])
-    for m, p in chins.items():                                  # the chin below the mouth
+    for m, p in chins.items():  # the chin below the mouth
         assert p[2] < mouth_level, m
     assert P["Chin"][2] < min(p[2] for p in mouth.values())
     assert P["ForeHead_M"][2] > max(p[2] for p in brows.values())
@@ -121,7 +122,7 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
             v = centroid[m]
             np.testing.assert_allclose(ev[v] - rest_local[v], dF[f, j], atol=1e-4 * size, err_msg=f"{m} @ {f}")
         moved_most = max(moved_most, float(np.linalg.norm(ev - rest_local, axis=1).max()))
-    assert moved_most > 0.03 * size                             # a visible expression, not noise
+    assert moved_most > 0.03 * size  # a visible expression, not noise
     print(f"largest vertex motion at the checked frames: {100 * moved_most / size:.1f}% of the face size")
 
 

@@ -19,31 +19,42 @@ import pytest
 bpy = pytest.importorskip("bpy")
 
 import bmesh  # noqa: E402
+from blhelpers import activate, evaluated_coords, write_wide_csv  # noqa: E402
 from mathutils import Matrix, Vector  # noqa: E402
 from mathutils.bvhtree import BVHTree  # noqa: E402
 
-from addon.blender import clip as clipmod  # noqa: E402
 from addon.blender import anim, pipeline, retarget2d  # noqa: E402
+from addon.blender import clip as clipmod  # noqa: E402
 from addon.core import meshgeom, project2d, sample  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 from addon.core.track import Track  # noqa: E402
-from blhelpers import activate, evaluated_coords, write_wide_csv  # noqa: E402
 
-F = 40                                     # frames of the take
+F = 40  # frames of the take
 PX_S, PX_ANGLE, PX_T = 260.0, 0.2, np.array([480.0, 270.0])
-HEIGHT = 540.0                             # image height for y-down pixels
+HEIGHT = 540.0  # image height for y-down pixels
 HEAD_LOCATION = (0.7, -0.4, 1.2)
 
 # Neutral (x, z) of the generic markers on the front of the head; the first three do not move.
-NEUTRAL_XZ = np.array([[-0.35, 0.55], [0.0, 0.6], [0.35, 0.55],            # forehead (stable)
-                       [-0.3, 0.2], [0.3, 0.2], [-0.25, -0.35], [0.25, -0.35], [0.0, -0.55],
-                       [0.08, -0.05]])                                        # slides off the nose
+NEUTRAL_XZ = np.array(
+    [
+        [-0.35, 0.55],
+        [0.0, 0.6],
+        [0.35, 0.55],  # forehead (stable)
+        [-0.3, 0.2],
+        [0.3, 0.2],
+        [-0.25, -0.35],
+        [0.25, -0.35],
+        [0.0, -0.55],
+        [0.08, -0.05],
+    ]
+)  # slides off the nose
 NAMES = [f"M{j:02d}" for j in range(len(NEUTRAL_XZ))]
 STABLE = 3
 SLIDER = len(NEUTRAL_XZ) - 1
 
 
 # ---------------------------------------------------------------- the head and the take
+
 
 def head_verts():
     me = bpy.data.meshes.new("tmp_sphere")
@@ -61,7 +72,7 @@ def head_verts():
     v[:, 2] *= 1.05
     # A nose: the front pushed towards the viewer (-Y); each front (x, z) keeps one surface point.
     front = v[:, 1] < 0
-    v[:, 1] -= front * 0.25 * np.exp(-(v[:, 0] ** 2 / (2 * 0.12 ** 2) + (v[:, 2] + 0.05) ** 2 / (2 * 0.18 ** 2)))
+    v[:, 1] -= front * 0.25 * np.exp(-(v[:, 0] ** 2 / (2 * 0.12**2) + (v[:, 2] + 0.05) ** 2 / (2 * 0.18**2)))
     return v, polys
 
 
@@ -160,6 +171,7 @@ def surface_distance(bvh, pts):
 
 # ---------------------------------------------------------------- ray casting
 
+
 def test_bvh_ray_caster_hits_like_meshgeom(scene):
     ob = make_head(scene)
     verts, tris = retarget2d.face_mesh(ob)
@@ -169,7 +181,7 @@ def test_bvh_ray_caster_hits_like_meshgeom(scene):
     o = np.column_stack([rng.uniform(-1.2, 1.2, k), np.full(k, -3.0), rng.uniform(-1.2, 1.2, k)])
     d = np.column_stack([rng.normal(0, 0.1, k), np.ones(k), rng.normal(0, 0.1, k)])
     pts, hit, tri, dist = caster(o, d)
-    assert 0.3 < hit.mean() < 0.9                      # some rays pass beside the head
+    assert 0.3 < hit.mean() < 0.9  # some rays pass beside the head
     assert np.isnan(pts[~hit]).all() and (tri[~hit] == -1).all() and np.isinf(dist[~hit]).all()
     dn = d / np.linalg.norm(d, axis=1)[:, None]
     np.testing.assert_allclose(pts[hit], o[hit] + dist[hit, None] * dn[hit], atol=1e-12)
@@ -187,7 +199,7 @@ def test_bvh_ray_caster_hits_like_meshgeom(scene):
     # The first hit, as meshgeom (the pure-Python default) finds it.
     mp, mh, _mt, md = meshgeom.ray_cast(o, d, verts, tris)
     both = hit & mh
-    assert (hit != mh).sum() <= 2                       # grazing rays may differ at an edge
+    assert (hit != mh).sum() <= 2  # grazing rays may differ at an edge
     np.testing.assert_allclose(pts[both], mp[both], atol=1e-5)
     np.testing.assert_allclose(dist[both], md[both], atol=1e-5)
     with pytest.raises(FaceLBSError, match="no faces"):
@@ -208,7 +220,7 @@ def test_lift_track_takes_a_ray_caster(scene):
         return caster(o, d)
 
     got, info = project2d.lift_track(tr, neutral, 0, depth="SURFACE", mesh=(verts, tris), ray_cast=counting)
-    assert calls == [len(NAMES) * (F + 1)]               # the neutral rays and every sample, in one call
+    assert calls == [len(NAMES) * (F + 1)]  # the neutral rays and every sample, in one call
     size = float(np.ptp(pos, axis=(0, 1)).max())
     assert rel(got.positions, pos, size) < 1e-5
     ref, _ = project2d.lift_track(tr, neutral, 0, depth="SURFACE", mesh=(verts, tris))
@@ -216,6 +228,7 @@ def test_lift_track_takes_a_ray_caster(scene):
 
 
 # ---------------------------------------------------------------- import: feature points on the face
+
 
 @pytest.mark.parametrize("y_down", [False, True])
 def test_zero_depth_reproduces_the_3d_takes_xz_motion(scene, tmp_path, y_down):
@@ -252,7 +265,7 @@ def test_surface_depth_follows_the_surface(scene, tmp_path):
     size = float(np.ptp(pos, axis=(0, 1)).max())
     got = import_2d(tmp_path, ob, NAMES, to_pixels(pos), depth="SURFACE")
     assert rel(got[..., [0, 2]], pos[..., [0, 2]], size) < 1e-6
-    assert rel(got[..., 1], pos[..., 1], size) < 1e-5              # y = the take's: the surface
+    assert rel(got[..., 1], pos[..., 1], size) < 1e-5  # y = the take's: the surface
     assert surface_distance(bvh, got).max() < 1e-5 * size
     # The slider went from the nose over the cheek: a big change in depth, followed.
     assert np.ptp(got[:, SLIDER, 1]) > 0.1
@@ -270,7 +283,7 @@ def test_lift_api_with_given_feature_points(scene):
     given = dict(zip(NAMES, neutral))
     size = float(np.ptp(pos, axis=(0, 1)).max())
     zero, notes = retarget2d.lift(ob, tr, 0, depth="ZERO", feature_points=given)
-    assert rel(zero[..., [0, 2]], pos[..., [0, 2]], size) < 1e-9     # float64 all the way
+    assert rel(zero[..., [0, 2]], pos[..., [0, 2]], size) < 1e-9  # float64 all the way
     surf, _ = retarget2d.lift(ob, tr, 0, depth="SURFACE", feature_points=given)
     assert rel(surf, pos, size) < 1e-5
     assert any("from the face's feature points" in n for n in notes)
@@ -280,6 +293,7 @@ def test_lift_api_with_given_feature_points(scene):
 
 
 # ---------------------------------------------------------------- import: no feature points
+
 
 def test_no_feature_points_fits_the_markers_box_to_the_front(scene, tmp_path):
     """Case (b): generic names, no feature points: the neutral pixels' box fitted to the front of the mesh.
@@ -303,8 +317,9 @@ def test_no_feature_points_fits_the_markers_box_to_the_front(scene, tmp_path):
     A, *_ = np.linalg.lstsq(d_true, d_got, rcond=None)
     k = float(np.sqrt(abs(np.linalg.det(A))))
     assert 0.5 < k < 2.0
-    np.testing.assert_allclose(A.T / k, [[math.cos(PX_ANGLE), -math.sin(PX_ANGLE)],
-                                         [math.sin(PX_ANGLE), math.cos(PX_ANGLE)]], atol=1e-9)
+    np.testing.assert_allclose(
+        A.T / k, [[math.cos(PX_ANGLE), -math.sin(PX_ANGLE)], [math.sin(PX_ANGLE), math.cos(PX_ANGLE)]], atol=1e-9
+    )
     assert rel(d_got, d_true @ A, float(np.abs(d_got).max())) < 1e-9
     # The box of the markers fills the front region on its tighter axis.
     lo, hi, _vis, _local = retarget2d._front_region(retarget2d.face_mesh(ob)[0], project2d.front_basis("-Y"))
@@ -318,7 +333,7 @@ def test_no_feature_points_fits_the_markers_box_to_the_front(scene, tmp_path):
     fps = retarget2d.existing_feature_points(ob)
     rest = pipeline.rest_positions(ob)
     for j, m in enumerate(NAMES):
-        assert np.linalg.norm(rest - fps[m], axis=1).min() < 1e-6       # float32 locations
+        assert np.linalg.norm(rest - fps[m], axis=1).min() < 1e-6  # float32 locations
         assert np.linalg.norm(fps[m] - got[0, j]) < 0.1
 
 
@@ -336,6 +351,7 @@ def layout_take(ob, seed=4):
 def animface_names():
     """The 33 layout markers under the AnimFace capture's names (the shipped animface_41 preset)."""
     from addon.core import mapping
+
     doc = mapping.load_preset("animface_41")
     back = {t: m for m, t in doc["mapping"].items()}
     return [back[n] for n in sample.FACE_MARKERS_33]
@@ -357,7 +373,7 @@ def test_layout_names_through_a_preset_with_head_motion(scene, tmp_path):
     R = np.stack([np.stack([np.cos(ang), -np.sin(ang)], -1), np.stack([np.sin(ang), np.cos(ang)], -1)], -2)
     moved = sc[:, None, None] * np.einsum("fab,fmb->fma", R, px - c) + c + sh[:, None]
     moved[0] = px[0]
-    assert np.abs(moved - px).max() > 10                      # the head really moves in the image
+    assert np.abs(moved - px).max() > 10  # the head really moves in the image
 
     activate(ob)
     assert bpy.ops.facelbs.mapping_load(preset="animface_41") == {"FINISHED"}
@@ -383,6 +399,7 @@ def test_layout_names_through_a_preset_with_head_motion(scene, tmp_path):
 
 # ---------------------------------------------------------------- movie clips, gaps, bake
 
+
 def test_movie_clip_goes_through_the_2d_lift(scene, tmp_path):
     cv2 = pytest.importorskip("cv2")
     W, H = 960, 540
@@ -396,8 +413,7 @@ def test_movie_clip_goes_through_the_2d_lift(scene, tmp_path):
     assert tuple(c.size) == (W, H) and c.frame_duration == F
     px = to_pixels(pos)
     assert (px > 0).all() and (px[..., 0] < W).all() and (px[..., 1] < H).all()
-    clipmod.write_clip_tracks(c, Track(names=NAMES, positions=px, rate=30.0, first_frame=1, units="px",
-                                       up_axis="Y"))
+    clipmod.write_clip_tracks(c, Track(names=NAMES, positions=px, rate=30.0, first_frame=1, units="px", up_axis="Y"))
     ob.facelbs_mapping.depth_2d = "SURFACE"
     activate(ob)
     assert bpy.ops.facelbs.import_clip(clip=c.name, align="AUTO") == {"FINISHED"}
@@ -415,8 +431,8 @@ def test_gaps_stay_gaps_and_unseen_markers_are_reported(scene, tmp_path):
     neutral, pos, bvh = generic_take(ob)
     add_feature_points(ob, NAMES, neutral)
     px = to_pixels(pos)
-    px[:15, 4] = np.nan          # missing at the neutral frame (longer than the gap filler's reach)
-    px[20:33, 5] = np.nan        # an inner gap
+    px[:15, 4] = np.nan  # missing at the neutral frame (longer than the gap filler's reach)
+    px[20:33, 5] = np.nan  # an inner gap
     names = NAMES + ["Ghost"]
     px = np.concatenate([px, np.full((F, 1, 2), np.nan)], axis=1)
     got = import_2d(tmp_path, ob, names, px, depth="SURFACE")
@@ -477,6 +493,7 @@ def test_align_none_keeps_the_plain_front_plane(scene, tmp_path):
 
 # ---------------------------------------------------------------- options and bad input
 
+
 def test_settings_come_from_the_face(scene):
     ob = make_head(scene)
     opt = retarget2d.settings(ob)
@@ -486,8 +503,13 @@ def test_settings_come_from_the_face(scene):
     p = pg.pairs.add()
     p.marker, p.feature_point = "LBrow", "Brow_L_In"
     pg.pairs.add().marker = "Unmapped"
-    assert retarget2d.settings(ob) == {"depth": "ZERO", "view_axis": "+Z", "y_down": True,
-                                       "mapping": {"LBrow": "Brow_L_In"}, "stable": "A, B"}
+    assert retarget2d.settings(ob) == {
+        "depth": "ZERO",
+        "view_axis": "+Z",
+        "y_down": True,
+        "mapping": {"LBrow": "Brow_L_In"},
+        "stable": "A, B",
+    }
 
 
 def test_other_view_axis(scene):

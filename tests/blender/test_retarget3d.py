@@ -19,18 +19,17 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import dense_weights_from_groups, evaluated_coords, make_suzanne, mesh_coords, write_wide_csv  # noqa: E402
 from mathutils import Euler, Vector  # noqa: E402
 
 from addon.blender import anim, pipeline  # noqa: E402
 from addon.core import align, lbs, retarget, sample  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
-from blhelpers import (activate, dense_weights_from_groups, evaluated_coords, make_suzanne, mesh_coords,  # noqa: E402
-                       write_wide_csv)
 
 NAMES = list(sample.FACE_MARKERS_33)
 RIGID = ("ForeHead_L", "ForeHead_M", "ForeHead_R", "Nose_Bridge", "Eye_L_Lower", "Eye_R_Lower")
 N_FRAMES = 40
-RATE = 30.0                     # the scene's fps: sample k is scene frame 1 + k
+RATE = 30.0  # the scene's fps: sample k is scene frame 1 + k
 ROTATIONS = align.axis_rotations()
 
 
@@ -69,8 +68,7 @@ def make_take(points, seed=0, n=N_FRAMES, head=True, still=0):
         for k in range(n):
             R = _rot((0, 0, 1), yaw[k]) @ _rot((1, 0, 0), pitch[k]) @ _rot((0, 1, 0), roll[k])
             H[k, :3, :3] = R
-            H[k, :3, 3] = pivot - R @ pivot + 0.05 * size * np.array([np.sin(0.1 * tt[k]), 0.0,
-                                                                      np.sin(0.13 * tt[k])])
+            H[k, :3, 3] = pivot - R @ pivot + 0.05 * size * np.array([np.sin(0.1 * tt[k]), 0.0, np.sin(0.13 * tt[k])])
     return E, H
 
 
@@ -180,6 +178,7 @@ def test_point_cloud_face_and_align_none_with_stabilization(scene, tmp_path):
 
 # ---------------------------------------------------------------- bake, gains
 
+
 def reference(ob, rest, dF):
     return rest + lbs.offsets(dense_weights_from_groups(ob, NAMES), dF)
 
@@ -191,8 +190,7 @@ def test_bake_matches_numpy_reference_and_gains_scale_it_exactly(scene, tmp_path
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     frames = (5, 17, 33)
     for f in frames:
-        np.testing.assert_allclose(evaluated_coords(c.ob, 1 + f), reference(c.ob, c.rest, c.E[f]),
-                                   atol=2e-5 * c.size)
+        np.testing.assert_allclose(evaluated_coords(c.ob, 1 + f), reference(c.ob, c.rest, c.E[f]), atol=2e-5 * c.size)
     base = {f: evaluated_coords(c.ob, 1 + f) - c.rest for f in frames}
 
     # Gains are read at bake time: no re-import. Global 1.5, the left mouth corner 0 and the chin 2.
@@ -231,15 +229,17 @@ def test_feature_points_stay_editable_after_auto(scene, tmp_path):
     assert bpy.ops.facelbs.snap_feature_points() == {"FINISHED"}
     np.testing.assert_allclose(chin.location, moved, atol=1e-6)
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
-    np.testing.assert_allclose(chin.location, moved, atol=1e-6)            # re-clustered around it
+    np.testing.assert_allclose(chin.location, moved, atol=1e-6)  # re-clustered around it
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     v = int(np.argmin(np.linalg.norm(c.rest - moved, axis=1)))
     # The centroid vertex follows its marker exactly.
-    np.testing.assert_allclose(evaluated_coords(c.ob, 1 + 20)[v] - c.rest[v], c.E[20, NAMES.index("Chin_M")],
-                               atol=2e-5 * c.size)
+    np.testing.assert_allclose(
+        evaluated_coords(c.ob, 1 + 20)[v] - c.rest[v], c.E[20, NAMES.index("Chin_M")], atol=2e-5 * c.size
+    )
 
 
 # ---------------------------------------------------------------- head motion
+
 
 def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(scene, tmp_path):
     c = setup(scene, tmp_path, k=7, s=0.001, seed=4)
@@ -251,8 +251,7 @@ def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(
     for f in (1, 40):
         ob.keyframe_insert("location", frame=f)
     user_action = ob.animation_data.action
-    user_keys = {(fc.data_path, fc.array_index): [tuple(k.co) for k in fc.keyframe_points]
-                 for fc in anim.fcurves(ob)}
+    user_keys = {(fc.data_path, fc.array_index): [tuple(k.co) for k in fc.keyframe_points] for fc in anim.fcurves(ob)}
     scene.frame_set(1)
     W0 = np.array(ob.matrix_world)
     assert run_import(c.csv, align="AUTO", head_motion="EMPTY") == {"FINISHED"}
@@ -269,14 +268,14 @@ def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(
         scene.frame_set(1 + f)
         bpy.context.view_layer.update()
         # The face carries the head motion: W0 H(f), so each feature point is where the head put it ...
-        want_fp = head_moved(c.H[f:f + 1], fp_local)[0] @ W0[:3, :3].T + W0[:3, 3]
+        want_fp = head_moved(c.H[f : f + 1], fp_local)[0] @ W0[:3, :3].T + W0[:3, 3]
         got_fp = np.array([fp[m].matrix_world.translation for m in NAMES])
         np.testing.assert_allclose(got_fp, want_fp, atol=2e-5 * c.size * 1.5)
         # ... and the markers play the actor's whole motion (head + expression) on the character.
-        want_mk = head_moved(c.H[f:f + 1], c.P[None] + c.E[f:f + 1])[0] @ W0[:3, :3].T + W0[:3, 3]
+        want_mk = head_moved(c.H[f : f + 1], c.P[None] + c.E[f : f + 1])[0] @ W0[:3, :3].T + W0[:3, 3]
         got_mk = np.array([mk[m].matrix_world.translation for m in NAMES])
         np.testing.assert_allclose(got_mk, want_mk, atol=2e-5 * c.size * 1.5)
-    scene.frame_set(1)                                          # the neutral frame: the rest pose, unchanged
+    scene.frame_set(1)  # the neutral frame: the rest pose, unchanged
     bpy.context.view_layer.update()
     np.testing.assert_allclose(np.array(ob.matrix_world), W0, atol=1e-5)
     # The bake is unaffected by the head motion (it deforms in face space).
@@ -285,8 +284,9 @@ def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(
     np.testing.assert_allclose(evaluated_coords(ob, 1 + 23), reference(ob, c.rest, c.E[23]), atol=2e-5 * c.size)
     # The user's animation is as it was.
     assert ob.animation_data.action == user_action
-    assert {(fc.data_path, fc.array_index): [tuple(k.co) for k in fc.keyframe_points]
-            for fc in anim.fcurves(ob)} == user_keys
+    assert {
+        (fc.data_path, fc.array_index): [tuple(k.co) for k in fc.keyframe_points] for fc in anim.fcurves(ob)
+    } == user_keys
 
     # Re-importing replaces the empty (never two); without head motion it is gone; clear removes it all.
     assert run_import(c.csv, align="AUTO", head_motion="EMPTY") == {"FINISHED"}
@@ -303,17 +303,18 @@ def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(
     bpy.context.view_layer.update()
     np.testing.assert_allclose(np.array(ob.matrix_world), W0, atol=1e-5)
     assert ob.animation_data.action == user_action
-    assert {(fc.data_path, fc.array_index): [tuple(k.co) for k in fc.keyframe_points]
-            for fc in anim.fcurves(ob)} == user_keys
+    assert {
+        (fc.data_path, fc.array_index): [tuple(k.co) for k in fc.keyframe_points] for fc in anim.fcurves(ob)
+    } == user_keys
 
 
 # ---------------------------------------------------------------- neutral range, stable set, overrides
 
+
 def test_neutral_range_and_user_stable_markers(scene, tmp_path):
     c = setup(scene, tmp_path, k=2, s=1.0, seed=5, still=6)
     picked = "ForeHead_L, ForeHead_M, ForeHead_R, Nose_Bridge"
-    res = pipeline.import_track(c.ob, c.csv, align="AUTO", neutral_frame=0, neutral_frame_end=5,
-                                stable_markers=picked)
+    res = pipeline.import_track(c.ob, c.csv, align="AUTO", neutral_frame=0, neutral_frame_end=5, stable_markers=picked)
     st = c.ob.facelbs
     assert (st.neutral_frame, st.neutral_frame_end) == (0, 5)
     assert st.stable_markers == picked
@@ -329,8 +330,9 @@ def test_neutral_range_and_user_stable_markers(scene, tmp_path):
     assert np.abs((pos - pos[:6].mean(axis=0)) - (c.E - mean) @ lin.T).max() < 1e-6 * c.size
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
-    np.testing.assert_allclose(evaluated_coords(c.ob, 1 + 30), reference(c.ob, c.rest, (c.E[30] - mean) @ lin.T),
-                               atol=2e-5 * c.size)
+    np.testing.assert_allclose(
+        evaluated_coords(c.ob, 1 + 30), reference(c.ob, c.rest, (c.E[30] - mean) @ lin.T), atol=2e-5 * c.size
+    )
 
     # Bad picks are one clear error naming the file and what is wrong (the operator reports it).
     with pytest.raises(RuntimeError, match="take.csv: unknown stable marker 'Nose_Tipp'.*'Nose_Tip'"):
@@ -373,7 +375,7 @@ def test_mesh_imported_y_up_is_found(scene, tmp_path):
     # The same character with its vertices turned Y up (looking along +Z), as an OBJ imported without
     # axis conversion: AUTO tries Z up, sees the names disagree, and fits it Y up.
     c = setup(scene, tmp_path, k=0, s=1.0, seed=7)
-    to_y = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])        # (x, y, z) -> (x, z, -y)
+    to_y = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])  # (x, y, z) -> (x, z, -y)
     c.ob.data.vertices.foreach_set("co", (c.rest @ to_y.T).astype(np.float32).ravel())
     c.ob.data.update()
     assert run_import(c.csv) == {"FINISHED"}
@@ -410,6 +412,7 @@ def test_local_proportions_scale_each_markers_motion(scene, tmp_path):
 
 def test_panel_shows_the_retargeting_report(scene, tmp_path):
     from test_import_options import _Layout, _texts
+
     c = setup(scene, tmp_path, k=0, s=1.0, seed=9)
     assert run_import(c.csv, head_motion="EMPTY") == {"FINISHED"}
     log = []
@@ -430,12 +433,34 @@ def test_panel_shows_the_retargeting_report(scene, tmp_path):
 
 def test_gaps_and_operator_defaults(scene, tmp_path):
     rna = bpy.ops.facelbs.import_track.get_rna_type().properties
-    got = {k: rna[k].default for k in ("align", "stabilize", "stable_markers", "neutral_frame_end", "head_motion",
-                                        "up_axis", "orientation", "mesh_up", "gain", "local_scale")}
-    assert got == {"align": "AUTO", "stabilize": True, "stable_markers": "", "neutral_frame_end": -1,
-                   "head_motion": "NONE", "up_axis": "FILE", "orientation": "AUTO", "mesh_up": "AUTO",
-                   "gain": pytest.approx(1.0), "local_scale": False}
-    assert len(rna["orientation"].enum_items) == 25           # AUTO and the 24 axis-aligned orientations
+    got = {
+        k: rna[k].default
+        for k in (
+            "align",
+            "stabilize",
+            "stable_markers",
+            "neutral_frame_end",
+            "head_motion",
+            "up_axis",
+            "orientation",
+            "mesh_up",
+            "gain",
+            "local_scale",
+        )
+    }
+    assert got == {
+        "align": "AUTO",
+        "stabilize": True,
+        "stable_markers": "",
+        "neutral_frame_end": -1,
+        "head_motion": "NONE",
+        "up_axis": "FILE",
+        "orientation": "AUTO",
+        "mesh_up": "AUTO",
+        "gain": pytest.approx(1.0),
+        "local_scale": False,
+    }
+    assert len(rna["orientation"].enum_items) == 25  # AUTO and the 24 axis-aligned orientations
     # A marker lost for 16 samples and a stable one for 2 (no gap filling): the import still stabilizes
     # (on the stable markers seen) and aligns, the gaps are stored, and the rest of the take is exact.
     c = setup(scene, tmp_path, k=1, s=1.0, seed=10)

@@ -3,11 +3,10 @@
 import bpy
 import numpy as np
 import pytest
+from blhelpers import evaluated_coords, make_face, mesh_coords, synthetic_track, write_wide_csv
 
 from addon.blender import pipeline, vgroups
 from addon.core import lbs
-
-from blhelpers import evaluated_coords, make_face, mesh_coords, synthetic_track, write_wide_csv
 
 
 def _two_sheets(scene):
@@ -19,8 +18,11 @@ def _two_sheets(scene):
     lower = np.stack([x.ravel(), np.zeros(n * n), z.ravel() - 0.22], axis=1)
     faces = []
     for base in (0, n * n):
-        faces += [(base + r * n + c, base + r * n + c + 1, base + (r + 1) * n + c + 1, base + (r + 1) * n + c)
-                  for r in range(n - 1) for c in range(n - 1)]
+        faces += [
+            (base + r * n + c, base + r * n + c + 1, base + (r + 1) * n + c + 1, base + (r + 1) * n + c)
+            for r in range(n - 1)
+            for c in range(n - 1)
+        ]
     me = bpy.data.meshes.new("Lips")
     me.from_pydata([tuple(p) for p in np.vstack([upper, lower])], [], faces)
     ob = bpy.data.objects.new("Lips", me)
@@ -45,7 +47,7 @@ def test_smooth_groups_properties_and_exact_bake(scene, tmp_path, method):
     groups = [f"FP.{m}" for m in names]
     assert all(g in ob.vertex_groups for g in groups)
     assert not any(f"FP.{m}.X" in ob.vertex_groups for m in names)
-    W = vgroups.read_groups(ob, groups).astype(np.float64)          # (n, m)
+    W = vgroups.read_groups(ob, groups).astype(np.float64)  # (n, m)
     assert W.min() >= 0 and W.max() <= 1
     assert W.sum(axis=1).max() <= 1 + 1e-5
     # exactly 1 at its own feature point (the snapped vertex), 0 at the others'
@@ -64,10 +66,12 @@ def test_smooth_groups_properties_and_exact_bake(scene, tmp_path, method):
     for k in (3, 7, 9):
         ref = rest + lbs.offsets(W[:, :, None], dF[k])
         np.testing.assert_allclose(evaluated_coords(ob, scene.frame_start + k), ref, atol=1e-5)
+
     # seams: the offset field's edge jumps (99th percentile) are far below the paper clusters'
     def seam(frame):
         d = evaluated_coords(ob, frame) - rest
         return np.percentile(np.linalg.norm(d[e[:, 0]] - d[e[:, 1]], axis=1), 99)
+
     smooth_seam = seam(scene.frame_start + 7)
     assert bpy.ops.facelbs.build_clusters(method=method, falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
@@ -82,14 +86,14 @@ def test_geodesic_keeps_unconnected_parts_out(scene, tmp_path):
     lo_i = n_upper + int(np.argmin(np.linalg.norm(rest[n_upper:] - [0.3, 0, -0.02], axis=1)))
     neutral = rest[[up_i, lo_i]]
     pos = np.repeat(neutral[None], 6, axis=0)
-    pos[:, 1, 2] -= np.linspace(0, 0.1, 6)          # the lower lip drops, the upper lip stays
+    pos[:, 1, 2] -= np.linspace(0, 0.1, 6)  # the lower lip drops, the upper lip stays
     _import(ob, tmp_path, ["UpperLip", "LowerLip"], pos)
     for falloff in ("SMOOTH", "LINEAR", "PAPER_AXIS"):
         assert bpy.ops.facelbs.build_clusters(method="GEODESIC", falloff=falloff) == {"FINISHED"}
         bpy.ops.facelbs.bake()
         moved = evaluated_coords(ob, scene.frame_start + 5) - rest
-        assert np.abs(moved[:n_upper]).max() < 1e-7, falloff    # the upper lip never moves
-        assert np.abs(moved[lo_i, 2] + 0.1) < 1e-5, falloff      # the lower lip's marker vertex follows
+        assert np.abs(moved[:n_upper]).max() < 1e-7, falloff  # the upper lip never moves
+        assert np.abs(moved[lo_i, 2] + 0.1) < 1e-5, falloff  # the lower lip's marker vertex follows
     # The paper's Euclidean clusters, for contrast, let the lower lip drag upper-lip vertices.
     bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="LINEAR")
     bpy.ops.facelbs.bake()
@@ -105,5 +109,5 @@ def test_surface_methods_on_a_point_cloud_say_why(scene, tmp_path):
     for method, falloff in (("GEODESIC", "PAPER_AXIS"), ("EUCLIDEAN", "SMOOTH")):
         with pytest.raises(RuntimeError, match="(?i)edge|connect|surface"):
             bpy.ops.facelbs.build_clusters(method=method, falloff=falloff)
-    assert not any(g.name.startswith("FP.") for g in ob.vertex_groups)   # nothing half-built
+    assert not any(g.name.startswith("FP.") for g in ob.vertex_groups)  # nothing half-built
     assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="LINEAR") == {"FINISHED"}

@@ -11,13 +11,21 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
+from blhelpers import (  # noqa: E402
+    activate,
+    dense_weights_from_groups,
+    evaluated_coords,
+    fcurve_keys,
+    make_face,
+    mesh_coords,
+    synthetic_track,
+    write_wide_csv,
+)
 from bpy_extras import anim_utils  # noqa: E402
 
 from addon.blender import anim, pipeline  # noqa: E402
 from addon.core import lbs  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
-from blhelpers import (activate, dense_weights_from_groups, evaluated_coords, fcurve_keys,  # noqa: E402
-                       make_face, mesh_coords, synthetic_track, write_wide_csv)
 
 N_A, N_B = 12, 9
 
@@ -30,7 +38,7 @@ def _takes(rest):
     k = (np.arange(N_B) * 5) % N_A
     b = a[0][None] + 2.0 * (a[k] - a[0][None])
     _, extra = synthetic_track(rest, n_markers=5, n_frames=N_B, seed=3)
-    b[:, 3, 0] = a[0, 3, 0] + 1.5 * (extra[:, 3, 0] - extra[0, 3, 0])    # B alone moves M03 on X
+    b[:, 3, 0] = a[0, 3, 0] + 1.5 * (extra[:, 3, 0] - extra[0, 3, 0])  # B alone moves M03 on X
     b[:, 4, 2] = a[0, 4, 2]
     return names, a, b
 
@@ -38,8 +46,7 @@ def _takes(rest):
 def _import(tmp_path, ob, names, pos, stem, **options):
     csv = write_wide_csv(tmp_path / f"{stem}.csv", names, pos)
     activate(ob)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False,
-                                        **options) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False, **options) == {"FINISHED"}
     return csv
 
 
@@ -106,7 +113,7 @@ def test_takes_switch_remove_and_clear_with_user_animation(scene, tmp_path):
     assert adt.action == act_a and adt.action_slot == act_a.slots[0]
     assert act_a["facelbs_take"] == "A" and act_a["facelbs_role"] == "KEY_ACTION"
     assert len(act_a.slots) == 1 and act_a.slots[0].target_id_type == "KEY"
-    assert all(p.startswith('key_blocks["FaceLBS.') for p in _curves(act_a))   # only the add-on's curves
+    assert all(p.startswith('key_blocks["FaceLBS.') for p in _curves(act_a))  # only the add-on's curves
     assert 'key_blocks["FaceLBS.M03.X"].value' not in _curves(act_a)
     # The user's action plays, untouched, from an NLA track under the take.
     track = adt.nla_tracks[pipeline.USER_TRACK]
@@ -115,14 +122,14 @@ def test_takes_switch_remove_and_clear_with_user_animation(scene, tmp_path):
     assert pipeline.active_take(ob) == "A"
     _check_take(ob, rest, names, pos_a, smile)
     ev_a = {f: evaluated_coords(ob, f) for f in (4, 8, 12)}
-    assert max(np.abs(ev_a[f] - rest).max() for f in ev_a) > 1e-2     # the face really moves
+    assert max(np.abs(ev_a[f] - rest).max() for f in ev_a) > 1e-2  # the face really moves
     curves_a = _curves(act_a)
 
     # ---- take B, named by the import's take_name
     _import(tmp_path, ob, names, pos_b, "b_file", take_name="B")
     assert ob.facelbs.take == "B"
     res = pipeline.bake(ob)
-    assert "re-normalised" in res.message        # B moves farther: the shared scales grew
+    assert "re-normalised" in res.message  # B moves farther: the shared scales grew
     act_b = bpy.data.actions["FaceLBS.B"]
     assert _own_actions() == ["FaceLBS.A", "FaceLBS.B"]
     assert adt.action == act_b and pipeline.active_take(ob) == "B"
@@ -130,7 +137,7 @@ def test_takes_switch_remove_and_clear_with_user_animation(scene, tmp_path):
     assert [(t.n_markers, t.frame_start, t.frame_end) for t in ob.facelbs.takes] == [(5, 1, 12), (5, 1, 9)]
     assert 'key_blocks["FaceLBS.M04.Z"].value' not in _curves(act_b)
     assert 'key_blocks["FaceLBS.M03.X"].value' in _curves(act_b)
-    assert len(adt.nla_tracks) == 1                # pushed once
+    assert len(adt.nla_tracks) == 1  # pushed once
     _check_take(ob, rest, names, pos_b, smile)
     # A's curves were re-normalised (values divided), their frames untouched ...
     changed = [p for p, k in _curves(act_a).items() if not np.array_equal(k[:, 1], curves_a[p][:, 1])]
@@ -188,7 +195,7 @@ def test_takes_without_user_animation_and_errors(scene, tmp_path):
     pipeline.bake(ob)
     key = ob.data.shape_keys
     adt = key.animation_data
-    assert len(adt.nla_tracks) == 0 and ob.facelbs.user_action is None      # nothing of the user's to move
+    assert len(adt.nla_tracks) == 0 and ob.facelbs.user_action is None  # nothing of the user's to move
     _check_take(ob, rest, names, pos_b)
     pipeline.set_take(ob, "A")
     _check_take(ob, rest, names, pos_a)

@@ -13,10 +13,11 @@ import pytest
 bpy = pytest.importorskip("bpy")
 pytest.importorskip("cv2")
 
-from addon.blender import pipeline, video_ops  # noqa: E402
-from addon.core import video  # noqa: E402
 from blhelpers import activate, evaluated_coords, mesh_coords  # noqa: E402
 from test_video_fixture import DOTS, FPS, HEAD, N_FRAMES, _sphere_mesh, footage  # noqa: E402,F401
+
+from addon.blender import pipeline, video_ops  # noqa: E402
+from addon.core import video  # noqa: E402
 
 BLINK_NAME = "Brow_L"
 
@@ -51,12 +52,13 @@ def test_extracted_video_drives_the_face(scene, footage):
     pipeline.bake(ob)
 
     # Which dot each marker is: nearest on the neutral frame (truth is in the Track's pixels).
-    truth = footage["truth"]                         # (frames, dots, 2) px, y up
+    truth = footage["truth"]  # (frames, dots, 2) px, y up
     fp = pipeline.feature_points(ob)
     emp = pipeline.marker_empties(ob)
     scene.frame_set(scene.frame_start)
-    neutral_px = np.array([[t.markers.find_frame(1).co[0] * 640, t.markers.find_frame(1).co[1] * 480]
-                           for t in (tracks[n] for n in names)])
+    neutral_px = np.array(
+        [[t.markers.find_frame(1).co[0] * 640, t.markers.find_frame(1).co[1] * 480] for t in (tracks[n] for n in names)]
+    )
     dot_of = np.linalg.norm(neutral_px[:, None] - truth[0][None], axis=-1).argmin(1)
     assert sorted(dot_of.tolist()) == list(range(len(DOTS)))
     # The 2D path maps pixels (x, y up) onto the face's X, Z by a similarity (box fit: no rotation);
@@ -70,16 +72,16 @@ def test_extracted_video_drives_the_face(scene, footage):
     fp_vert = np.array([np.linalg.norm(rest - np.array(tuple(fp[n].location)), axis=1).argmin() for n in names])
     blink = footage["names"].index(BLINK_NAME)
     report = []
-    for frame in (9, 18, 24):                        # expression rising, full, and head turned back
+    for frame in (9, 18, 24):  # expression rising, full, and head turned back
         k = frame - scene.frame_start
-        want = scale * (truth[k][dot_of] - truth[0][dot_of])          # (markers, 2): X, Z motion
+        want = scale * (truth[k][dot_of] - truth[0][dot_of])  # (markers, 2): X, Z motion
         got = (evaluated_coords(ob, frame) - rest)[fp_vert][:, [0, 2]]
         seen = (dot_of != blink) | footage["visible"][k, blink]
         mag = np.linalg.norm(want, axis=1)
         err = np.linalg.norm(got - want, axis=1)
-        assert (mag[seen] > 0.005).all(), (frame, mag)                 # the dots really moved
+        assert (mag[seen] > 0.005).all(), (frame, mag)  # the dots really moved
         assert (err[seen] <= 0.2 * mag[seen] + 1e-3).all(), (frame, err / mag)
-        assert (np.einsum("ij,ij->i", got, want)[seen] > 0).all()   # the right direction
+        assert (np.einsum("ij,ij->i", got, want)[seen] > 0).all()  # the right direction
         report.append((frame, float(np.median(err / mag)), float((err / mag)[seen].max()), float(mag.mean())))
         # The marker empties hold the same motion the mesh follows.
         scene.frame_set(frame)
@@ -121,9 +123,11 @@ def test_modal_handler_steps_on_timer_and_cancels_on_escape(scene, footage):
     ob = _head(scene)
     before = _state()
     log = []
-    wm = SimpleNamespace(progress_update=lambda v: log.append(("progress", v)),
-                         progress_end=lambda: log.append(("end",)),
-                         event_timer_remove=lambda t: log.append(("timer_removed",)))
+    wm = SimpleNamespace(
+        progress_update=lambda v: log.append(("progress", v)),
+        progress_end=lambda: log.append(("end",)),
+        event_timer_remove=lambda t: log.append(("timer_removed",)),
+    )
     ctx = SimpleNamespace(window_manager=wm, area=None, workspace=None, scene=scene)
     op = _FakeOp(video_ops.open_extraction(str(footage["mp4"])))
     other = SimpleNamespace(type="MOUSEMOVE", value="NOTHING", timer=None)

@@ -14,33 +14,46 @@ import pytest
 bpy = pytest.importorskip("bpy")
 cv2 = pytest.importorskip("cv2")
 
+from blhelpers import activate, make_face  # noqa: E402
 from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 
-from addon.blender import clip as clipmod, operators, pipeline  # noqa: E402
+from addon.blender import clip as clipmod  # noqa: E402
+from addon.blender import operators, pipeline
 from addon.core import video  # noqa: E402
 from addon.core.track import load_track  # noqa: E402
-from blhelpers import activate, make_face  # noqa: E402
 
 W, H = 640, 480
 N_FRAMES = 30
 FPS = 24
-HEAD = (0.80, 0.78, 1.05)          # ellipsoid semi-axes: lateral, depth, height (mesh units)
-DOT_R = 0.02                       # about 4.6 px at the camera's 2.8-unit width
+HEAD = (0.80, 0.78, 1.05)  # ellipsoid semi-axes: lateral, depth, height (mesh units)
+DOT_R = 0.02  # about 4.6 px at the camera's 2.8-unit width
 BLINK = ("Brow_L", range(11, 16))  # scene frames the dot is hidden on (1-based)
-SKIN = (0.62, 0.38, 0.27, 1.0)     # linear RGB; Standard view transform
-COLOURS = {"white": (1.0, 1.0, 1.0, 1.0), "green": (0.05, 0.8, 0.08, 1.0),
-           "blue": (0.04, 0.2, 1.0, 1.0), "yellow": (1.0, 0.85, 0.02, 1.0)}
+SKIN = (0.62, 0.38, 0.27, 1.0)  # linear RGB; Standard view transform
+COLOURS = {
+    "white": (1.0, 1.0, 1.0, 1.0),
+    "green": (0.05, 0.8, 0.08, 1.0),
+    "blue": (0.04, 0.2, 1.0, 1.0),
+    "yellow": (1.0, 0.85, 0.02, 1.0),
+}
 
 # Dots: name -> (longitude, latitude) in degrees on the head (0, 0 = the front, +x = the actor's left
 # = the image's right), and the expression that moves them (d longitude, d latitude at full strength).
 DOTS = {
-    "Fore_L": ((22, 38), (0, 2)), "Fore_R": ((-22, 38), (0, 2)),
-    "Brow_L": ((24, 22), (0, 5)), "Brow_R": ((-24, 22), (0, 5)), "Brow_M": ((0, 24), (0, 3)),
+    "Fore_L": ((22, 38), (0, 2)),
+    "Fore_R": ((-22, 38), (0, 2)),
+    "Brow_L": ((24, 22), (0, 5)),
+    "Brow_R": ((-24, 22), (0, 5)),
+    "Brow_M": ((0, 24), (0, 3)),
     "Nose": ((0, 2), (0, 0)),
-    "Cheek_L": ((32, -6), (3, 3)), "Cheek_R": ((-32, -6), (-3, 3)),
-    "Mouth_L": ((17, -24), (6, 4)), "Mouth_R": ((-17, -24), (-6, 4)),
-    "Lip_Up": ((0, -18), (0, 1)), "Lip_Low": ((0, -32), (0, -6)),
-    "Chin": ((0, -45), (0, -7)), "Jaw_L": ((30, -36), (1, -5)), "Jaw_R": ((-30, -36), (-1, -5)),
+    "Cheek_L": ((32, -6), (3, 3)),
+    "Cheek_R": ((-32, -6), (-3, 3)),
+    "Mouth_L": ((17, -24), (6, 4)),
+    "Mouth_R": ((-17, -24), (-6, 4)),
+    "Lip_Up": ((0, -18), (0, 1)),
+    "Lip_Low": ((0, -32), (0, -6)),
+    "Chin": ((0, -45), (0, -7)),
+    "Jaw_L": ((30, -36), (1, -5)),
+    "Jaw_R": ((-30, -36), (-1, -5)),
 }
 
 
@@ -56,6 +69,7 @@ def _ellipsoid_point(lon, lat, lift):
 
 def _sphere_mesh(name, radius, segments=32, rings=16, scale=(1.0, 1.0, 1.0)):
     import bmesh
+
     me = bpy.data.meshes.new(name)
     bm = bmesh.new()
     bmesh.ops.create_uvsphere(bm, u_segments=segments, v_segments=rings, radius=radius)
@@ -96,7 +110,7 @@ def _fcurve(obj, path, index):
     action = ad.action
     if hasattr(action, "fcurve_ensure_for_datablock"):
         return action.fcurve_ensure_for_datablock(obj, path, index=index)
-    return action.fcurves.new(path, index=index)   # pragma: no cover - older Blender
+    return action.fcurves.new(path, index=index)  # pragma: no cover - older Blender
 
 
 @pytest.fixture(scope="module")
@@ -143,11 +157,15 @@ def footage(tmp_path_factory):
 
     frames = np.arange(1, N_FRAMES + 1, dtype=np.float64)
     strength = np.array([_strength(f) for f in frames])
-    turn = np.radians(14.0) * np.sin(2 * np.pi * (frames - 1) / N_FRAMES)         # head turn (Z)
-    nod = np.radians(6.0) * np.sin(2 * np.pi * (frames - 1) / N_FRAMES * 1.5)      # and nod (X)
+    turn = np.radians(14.0) * np.sin(2 * np.pi * (frames - 1) / N_FRAMES)  # head turn (Z)
+    nod = np.radians(6.0) * np.sin(2 * np.pi * (frames - 1) / N_FRAMES * 1.5)  # and nod (X)
     _key_all(head, "rotation_euler", np.stack([nod, np.zeros_like(nod), turn], 1), frames)
-    _key_all(head, "location", np.stack([0.04 * np.sin(frames / 5), np.zeros_like(frames),
-                                         0.03 * np.cos(frames / 7)], 1), frames)
+    _key_all(
+        head,
+        "location",
+        np.stack([0.04 * np.sin(frames / 5), np.zeros_like(frames), 0.03 * np.cos(frames / 7)], 1),
+        frames,
+    )
 
     dot_me = _sphere_mesh("Dot", DOT_R, 24, 12)
     objs = {}
@@ -171,7 +189,7 @@ def footage(tmp_path_factory):
         sc.frame_set(int(f))
         for j, name in enumerate(names):
             u, v, _d = world_to_camera_view(sc, cam, objs[name].matrix_world.translation)
-            truth[i, j] = (u * W, v * H)          # Track pixels: (0, 0) at the bottom-left corner, y up
+            truth[i, j] = (u * W, v * H)  # Track pixels: (0, 0) at the bottom-left corner, y up
             visible[i, j] = not objs[name].hide_render
     sc.render.filepath = str(out / "frame_")
     bpy.ops.render.render(animation=True)
@@ -204,17 +222,17 @@ def _compare(track, footage):
 
 def test_rendered_take_extracts_to_a_fraction_of_a_pixel(footage):
     tr = video.extract_track(footage["mp4"])
-    assert tr.n_markers == len(DOTS), tr.warnings       # no eye, lip or edge taken for a dot
+    assert tr.n_markers == len(DOTS), tr.warnings  # no eye, lip or edge taken for a dot
     assert tr.n_frames == N_FRAMES and tr.rate == FPS and tr.units == "px" and tr.up_axis == "Y"
     err, col = _compare(tr, footage)
     vis = footage["visible"]
     gaps = np.isnan(tr.positions[:, col, 0])
-    np.testing.assert_array_equal(gaps, ~vis)          # gaps exactly where the dot was hidden
+    np.testing.assert_array_equal(gaps, ~vis)  # gaps exactly where the dot was hidden
     e = err[vis]
     assert np.median(e) <= 0.3 and e.max() <= 1.5, (np.median(e), e.max())
     # The blinking dot has its name back after the blink (same column, right place).
     j = footage["names"].index(BLINK[0])
-    after = max(BLINK[1])          # scene frame after the blink = index max(frames)
+    after = max(BLINK[1])  # scene frame after the blink = index max(frames)
     assert err[after:, j].max() <= 1.5
 
 
@@ -256,11 +274,12 @@ def test_dot_centre_convention(footage):
     sc.render.filepath = str(footage["dir"] / "centre.png")
     bpy.ops.render.render(write_still=True)
     found = video.detect_markers(cv2.imread(sc.render.filepath))
-    want = [world_to_camera_view(sc, cam, ob.matrix_world.translation) for ob in (sc.objects["Dot1"],
-                                                                             sc.objects["Dot0"])]
+    want = [
+        world_to_camera_view(sc, cam, ob.matrix_world.translation) for ob in (sc.objects["Dot1"], sc.objects["Dot0"])
+    ]
     want = np.array([(u * 160, v * 120) for u, v, _d in want])
-    np.testing.assert_allclose(want[1], (80.0, 60.0), atol=1e-4)      # float32 matrices
-    np.testing.assert_allclose(found, want, atol=0.1)   # Workbench's AA pattern: a few hundredths off
+    np.testing.assert_allclose(want[1], (80.0, 60.0), atol=1e-4)  # float32 matrices
+    np.testing.assert_allclose(found, want, atol=0.1)  # Workbench's AA pattern: a few hundredths off
 
 
 def test_import_operator_reads_the_video(scene, footage):
@@ -269,8 +288,9 @@ def test_import_operator_reads_the_video(scene, footage):
     assert "*.mp4" in glob.split(";")
     scene.render.fps = FPS
     ob = activate(make_face(scene))
-    assert bpy.ops.facelbs.import_track(filepath=str(footage["mp4"]), align="NONE", fill_gaps=False,
-                                        rate_mode="SET_SCENE") == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(
+        filepath=str(footage["mp4"]), align="NONE", fill_gaps=False, rate_mode="SET_SCENE"
+    ) == {"FINISHED"}
     s = ob.facelbs
     assert s.has_track and s.dims == 2 and s.units == "px" and s.n_frames == N_FRAMES
     assert len(s.markers) == len(DOTS)

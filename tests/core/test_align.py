@@ -10,7 +10,7 @@ from addon.core.errors import FaceLBSError
 from addon.core.track import load_track
 
 ROTS = align.axis_rotations()
-SCALES = np.logspace(-3, 3, len(ROTS))   # 0.001 ... 1000, one per orientation
+SCALES = np.logspace(-3, 3, len(ROTS))  # 0.001 ... 1000, one per orientation
 NAMES = list(sample.FACE_MARKERS_33)
 MP = "meshes/mediapipe_canonical_face_model.obj"
 ANIMFACE = "face_mocap/AnimFace_CheeksMoCap_41markers_60Hz.csv"
@@ -103,6 +103,7 @@ def mediapipe():
 
 # ----------------------------------------------------------------------------- Similarity, units, names
 
+
 def test_similarity_algebra():
     rng = np.random.default_rng(0)
     R = align._rodrigues(rng.normal(size=(1, 3)))[0]
@@ -138,19 +139,47 @@ def test_axis_rotations_are_the_cube_group():
 
 
 def test_marker_names():
-    sides = {"Leyebrow_Inside": 1, "Mouth_Lend": 1, "Cheek_L": 1, "Brow_R_Out": -1, "ForeHead_L": 1,
-             "Reye_Up": -1, "Rcheek_up": -1, "Mouth_UpL1": 1, "Mouth_DownR": -1, "Chin_R2": -1, "NoseHead_L": 1,
-             "Subject:LeftCheek": 1, "MouthCornerRight": -1, "l_eye": 1, "Lip_Lower_M": 0, "Lower_Lip": 0,
-             "Rear_Head": 0, "Chin": 0, "Eyebrow_Center": 0, "ForeHead_M": 0}
+    sides = {
+        "Leyebrow_Inside": 1,
+        "Mouth_Lend": 1,
+        "Cheek_L": 1,
+        "Brow_R_Out": -1,
+        "ForeHead_L": 1,
+        "Reye_Up": -1,
+        "Rcheek_up": -1,
+        "Mouth_UpL1": 1,
+        "Mouth_DownR": -1,
+        "Chin_R2": -1,
+        "NoseHead_L": 1,
+        "Subject:LeftCheek": 1,
+        "MouthCornerRight": -1,
+        "l_eye": 1,
+        "Lip_Lower_M": 0,
+        "Lower_Lip": 0,
+        "Rear_Head": 0,
+        "Chin": 0,
+        "Eyebrow_Center": 0,
+        "ForeHead_M": 0,
+    }
     assert {n: align.marker_side(n) for n in sides} == sides
-    regions = {"Leyebrow_M": "upper", "ForeHead_R": "upper", "Reye_Down": "upper", "Eye_L_Lower": "upper",
-               "Mouth_Up": "lower", "Chin_L1": "lower", "Lip_Upper_M": "lower", "Jaw_R": "lower",
-               "NoseTop": "nose", "Nose_L": "nose", "Lcheek_Outside": ""}
+    regions = {
+        "Leyebrow_M": "upper",
+        "ForeHead_R": "upper",
+        "Reye_Down": "upper",
+        "Eye_L_Lower": "upper",
+        "Mouth_Up": "lower",
+        "Chin_L1": "lower",
+        "Lip_Upper_M": "lower",
+        "Jaw_R": "lower",
+        "NoseTop": "nose",
+        "Nose_L": "nose",
+        "Lcheek_Outside": "",
+    }
     assert {n: align.marker_region(n) for n in regions} == regions
 
 
 def test_orientation_strings():
-    frame = align.axis_frame("Z")          # Blender: -Y front
+    frame = align.axis_frame("Z")  # Blender: -Y front
     r = align.parse_orientation("Y_UP_Z_FORWARD", frame)
     # A Y-up, +Z-forward capture into Blender: (x, y, z) -> (x, -z, y).
     np.testing.assert_allclose(r @ [0, 1, 0], [0, 0, 1])
@@ -167,6 +196,7 @@ def test_orientation_strings():
 
 
 # ----------------------------------------------------------------------------- synthetic recovery
+
 
 @pytest.mark.parametrize("k", range(24))
 def test_recovers_every_orientation_and_scale_synthetic(synth, k):
@@ -233,13 +263,14 @@ def test_mirrored_capture_is_reported(synth):
 
 def test_known_units_fixed_scale_gaps_and_orientation(synth):
     verts, tris, idx = synth
-    truth = full_face_markers(verts, tris)            # "cm"
+    truth = full_face_markers(verts, tris)  # "cm"
     # A Y-up capture in millimetres, looking along +Z: (x, y, z)_blender -> (x, z, -y)_capture.
     to_cap = align.parse_orientation("Y_UP_Z_FORWARD", align.axis_frame("Z")).T
     capture = 10.0 * truth @ to_cap.T + [120.0, 1500.0, -40.0]
-    capture[5] = np.nan                                # a gap in the neutral frame
-    res = align.auto_align(capture, verts, tris, names=NAMES, units="mm", mesh_units="cm", up_axis="Y",
-                           fit_scale=False, index=idx)
+    capture[5] = np.nan  # a gap in the neutral frame
+    res = align.auto_align(
+        capture, verts, tris, names=NAMES, units="mm", mesh_units="cm", up_axis="Y", fit_scale=False, index=idx
+    )
     assert res.sim.s == 0.1
     assert res.orientation_used == "Y_UP_Z_FORWARD"
     assert np.isnan(res.residuals[5]) and np.isnan(res.closest[5]).all() and res.tri[5] == -1
@@ -247,8 +278,9 @@ def test_known_units_fixed_scale_gaps_and_orientation(synth):
     size = sample.face_size(truth)
     assert np.abs(res.aligned[ok] - truth[ok]).max() < 0.005 * size
     # The same with the orientation given: only that one candidate, same answer.
-    res2 = align.auto_align(capture, verts, tris, names=NAMES, units="mm", mesh_units="cm",
-                            orientation="Y_UP_Z_FORWARD", index=idx)
+    res2 = align.auto_align(
+        capture, verts, tris, names=NAMES, units="mm", mesh_units="cm", orientation="Y_UP_Z_FORWARD", index=idx
+    )
     assert res2.candidates == 1
     assert np.abs(res2.aligned[ok] - truth[ok]).max() < 0.005 * size
     np.testing.assert_allclose(res2.sim.R, to_cap.T, atol=1e-6)
@@ -287,6 +319,7 @@ def test_bad_input(synth):
 
 # ----------------------------------------------------------------------------- the MediaPipe face
 
+
 @pytest.mark.parametrize("k", range(24))
 def test_recovers_every_orientation_and_scale_mediapipe(mediapipe, k):
     verts, tris, idx = mediapipe
@@ -307,6 +340,7 @@ def test_mediapipe_without_names_and_sample_placement(mediapipe, k):
 
 # ----------------------------------------------------------------------------- real capture onto MediaPipe
 
+
 @pytest.fixture(scope="module")
 def animface_neutral():
     track = load_track(shared_file(ANIMFACE))
@@ -318,11 +352,12 @@ def test_real_animface_neutral_onto_mediapipe(mediapipe, animface_neutral):
     names, neutral = animface_neutral
     assert len(names) == 41 and np.isfinite(neutral).all()
     # The capture: centimetres, Y up, the face looking along +Z; MediaPipe: the same axes.
-    res = align.auto_align(neutral, verts, tris, names=names, units="cm", up_axis="Y", mesh_units="cm",
-                           mesh_up="Y", index=idx)
+    res = align.auto_align(
+        neutral, verts, tris, names=names, units="cm", up_axis="Y", mesh_units="cm", mesh_up="Y", index=idx
+    )
     assert res.orientation_used == "Y_UP_Z_FORWARD"
     assert res.warnings == [] and not any(res.penalties.values())
-    assert 0.85 < res.sim.s < 1.15          # two human faces in cm
+    assert 0.85 < res.sim.s < 1.15  # two human faces in cm
     at = dict(zip(names, res.aligned))
     # MediaPipe landmarks: eye corners 33/133/263/362, mouth corners 61/291, nose tip 1, chin 152.
     eyes_y = verts[[33, 133, 263, 362], 1].max()
@@ -334,7 +369,7 @@ def test_real_animface_neutral_onto_mediapipe(mediapipe, animface_neutral):
             assert p[1] < mouth_y - 1.0, n
         side = align.marker_side(n)
         if side:
-            assert side * p[0] > 0.5, n           # the character's left is +X here
+            assert side * p[0] > 0.5, n  # the character's left is +X here
     assert np.linalg.norm(at["NoseHead"] - verts[1]) < 1.5
     assert np.linalg.norm(at["Chin"] - verts[152]) < 1.5
     rel = res.relative_residuals

@@ -16,8 +16,7 @@ PROCESSORS = ("intel", "dec", "sgi")
 STORAGES = ("float", "int")
 
 
-def make_track(frames=40, markers=6, *, seed=0, gaps=0.1, first=0, names=None, units="mm", up_axis="Z",
-               rate=120.0):
+def make_track(frames=40, markers=6, *, seed=0, gaps=0.1, first=0, names=None, units="mm", up_axis="Z", rate=120.0):
     rng = np.random.default_rng(seed)
     pos = rng.normal(0.0, 300.0, (frames, markers, 3))
     pos[rng.random((frames, markers)) < gaps] = np.nan
@@ -68,11 +67,12 @@ def assert_same_points(got, track, tol=0.0):
 
 # ---------------------------------------------------------------- real files
 
+
 def raw_points(path, data_block, stride, n_points, dtype):
     """The (frames, points, 4) words of a data section, cut by hand from the numbers in data/README.md."""
-    raw = np.frombuffer(path.read_bytes()[(data_block - 1) * 512:], dtype=dtype)
+    raw = np.frombuffer(path.read_bytes()[(data_block - 1) * 512 :], dtype=dtype)
     frames = raw.size // stride
-    return raw[:frames * stride].reshape(frames, stride)[:, :4 * n_points].reshape(frames, n_points, 4)
+    return raw[: frames * stride].reshape(frames, stride)[:, : 4 * n_points].reshape(frames, n_points, 4)
 
 
 def test_eb015pi_intel_int(shared_data):
@@ -135,7 +135,7 @@ def test_mocap36_malformed_description(shared_data):
     assert t.units == "mm" and t.up_axis is None and t.warnings == []
     # POINT:LABELS claims a 12-byte description that overlaps the next item; the walk goes on.
     assert t.names[:2] == ["Skeleton_Hip2", "Skeleton_Hip1"] and t.names[-1] == "Skeleton_RFoot2"
-    assert "POINT:DESCRIPTIONS" in c3d._parse_params(path.read_bytes()[512:512 * 11], c3d._Format(84), [])
+    assert "POINT:DESCRIPTIONS" in c3d._parse_params(path.read_bytes()[512 : 512 * 11], c3d._Format(84), [])
     n_gaps = int(np.isnan(t.positions[..., 0]).sum())
     assert n_gaps == 8244 and round(100 * t.gap_fraction, 1) == 16.6  # README: 16.6 % gaps
     words = raw_points(path, 12, 4 * 36, 36, "<f4")
@@ -143,15 +143,16 @@ def test_mocap36_malformed_description(shared_data):
 
 
 def test_dance_labels_past_the_counted_parameter_blocks(shared_data):
-    pyc3d = pytest.importorskip("c3d", reason="py-c3d is not installed (pip install c3d==0.6.0, "
-                                              "requirements-dev.txt)")
+    pyc3d = pytest.importorskip("c3d", reason="py-c3d is not installed (pip install c3d==0.6.0, requirements-dev.txt)")
     path = shared_data / "c3d" / "btk_Dance.c3d"
     t = load_track(path)
     assert (t.n_markers, t.n_frames, t.first_frame, t.units, t.up_axis) == (40, 499, 1, "mm", "Z")
     assert t.rate == pytest.approx(65.05334, abs=1e-5)
     # Header block count 3, items up to block 7, data at block 8: the labels are read, not invented.
-    assert t.warnings[0] == ("the C3D parameter section's header counts 3 blocks but its items run on to "
-                             "block 7 (the data starts at block 8); all of them were read")
+    assert t.warnings[0] == (
+        "the C3D parameter section's header counts 3 blocks but its items run on to "
+        "block 7 (the data starts at block 8); all of them were read"
+    )
     assert not any("no label" in w for w in t.warnings), t.warnings
     assert t.names[:3] == ["Channel101", "Channel102", "Channel103"] and t.names[-1] == "Channel164"
     with warnings.catch_warnings():
@@ -164,7 +165,7 @@ def test_dance_labels_past_the_counted_parameter_blocks(shared_data):
     gap = frames[..., 3] < 0
     np.testing.assert_array_equal(np.isnan(t.positions).any(axis=2), gap)
     # Both decode the same float32 words; allow one float32 ulp at the largest coordinate.
-    tol = float(np.abs(frames[..., :3]).max()) * 2.0 ** -23
+    tol = float(np.abs(frames[..., :3]).max()) * 2.0**-23
     np.testing.assert_allclose(t.positions[~gap], frames[..., :3][~gap].astype(np.float64), rtol=0, atol=tol)
 
 
@@ -174,6 +175,7 @@ def test_kistler_analog_only_is_refused(shared_data):
 
 
 # ---------------------------------------------------------------- round trips
+
 
 @pytest.mark.parametrize("processor", PROCESSORS)
 @pytest.mark.parametrize("storage", STORAGES)
@@ -218,7 +220,7 @@ def test_data_section_not_after_parameters(tmp_path, processor):
     data = p.read_bytes()
     nblocks = data[512 + 2]
     assert struct.unpack(">H" if processor == "sgi" else "<H", data[16:18])[0] == 2 + nblocks + 3
-    assert data[(1 + nblocks) * 512:(4 + nblocks) * 512] == b"\x00" * 1536
+    assert data[(1 + nblocks) * 512 : (4 + nblocks) * 512] == b"\x00" * 1536
     assert_same_points(load_track(p), track)
 
 
@@ -298,8 +300,12 @@ def test_parameters_past_the_counted_blocks(tmp_path):
     p.write_bytes(buf)
     t = load_track(p)
     assert t.names == track.names
-    assert t.warnings == [("the C3D parameter section's header counts 1 block but its items run on to block 4 "
-                           "(the data starts at block 5); all of them were read")]
+    assert t.warnings == [
+        (
+            "the C3D parameter section's header counts 1 block but its items run on to block 4 "
+            "(the data starts at block 5); all of them were read"
+        )
+    ]
     assert_same_points(t, track)
 
 
@@ -367,7 +373,7 @@ def test_header_only_file(tmp_path):
     track = make_track(first=5)
     buf = bytearray(written(tmp_path, track, storage="int").read_bytes())
     i = bytes(buf).index(b"\x05\xffPOINT")
-    buf[i + 2:i + 7] = b"POINX"
+    buf[i + 2 : i + 7] = b"POINX"
     p = tmp_path / "bare.c3d"
     p.write_bytes(buf)
     t = load_track(p)
@@ -409,11 +415,10 @@ def test_truncated_data_warns_and_reads_what_is_there(tmp_path):
     data = written(tmp_path, track).read_bytes()
     start = (struct.unpack_from("<H", data, 16)[0] - 1) * 512
     p = tmp_path / "cut.c3d"
-    p.write_bytes(data[:start + 64 * 4 * 16 + 20])  # 64 whole frames and a bit
+    p.write_bytes(data[: start + 64 * 4 * 16 + 20])  # 64 whole frames and a bit
     t = load_track(p)
     assert t.n_frames == 64
-    assert t.warnings == ["the C3D claims 100 frames (POINT:FRAMES) but the file holds only 64 (cut short?); "
-                          "read 64"]
+    assert t.warnings == ["the C3D claims 100 frames (POINT:FRAMES) but the file holds only 64 (cut short?); read 64"]
     np.testing.assert_array_equal(t.positions, track.positions[:64].astype(np.float32))
 
 
@@ -447,8 +452,10 @@ def test_absurd_layouts_are_refused(tmp_path):
     p.write_bytes(buf)
     t = load_track(p)
     assert_same_points(t, track)
-    assert t.warnings == ["the C3D parameters and header disagree about the data layout; "
-                          "the header's analog count fits the file and is used"]
+    assert t.warnings == [
+        "the C3D parameters and header disagree about the data layout; "
+        "the header's analog count fits the file and is used"
+    ]
     # ... and when the header says so too, nothing fits.
     struct.pack_into("<H", buf, 4, 60000)
     p.write_bytes(buf)
@@ -478,7 +485,7 @@ def test_malformed_headers(tmp_path):
     p.write_bytes(buf)
     assert "point scale is 0" in fails(p)
 
-    p.write_bytes(good[:(struct.unpack_from("<H", good, 16)[0] - 1) * 512])  # no data section at all
+    p.write_bytes(good[: (struct.unpack_from("<H", good, 16)[0] - 1) * 512])  # no data section at all
     fails(p)
 
 
@@ -494,7 +501,7 @@ def test_corrupt_and_truncated_files_fail_cleanly(tmp_path, processor):
     for k in range(250):
         buf = bytearray(good)
         if k % 5 == 0:
-            buf = buf[:int(rng.integers(2, len(good)))]
+            buf = buf[: int(rng.integers(2, len(good)))]
             buf[1] = 0x50
         else:
             for at in rng.integers(0, n_param, int(rng.integers(1, 8))):

@@ -52,8 +52,9 @@ def make_track(markers, frames, gaps, units, first, seed):
     pos = rng.normal(0.0, spread, (frames, markers, 3))
     pos[rng.random((frames, markers)) < gaps] = np.nan
     names = [f"Face:M{i:03d}" for i in range(markers)]
-    return Track(names=names, positions=pos, rate=120.0 if markers > 1 else 59.94, first_frame=first,
-                 units=units, up_axis="Z")
+    return Track(
+        names=names, positions=pos, rate=120.0 if markers > 1 else 59.94, first_frame=first, units=units, up_axis="Z"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +74,8 @@ def tolerance(track, storage):
     """Largest expected error: float32 rounding, or half the integer quantum the writer uses."""
     top = float(np.nanmax(np.abs(track.positions)))
     if storage == "float":
-        return top * 2.0 ** -24
-    return 0.5 * float(np.float32(top / 32000.0)) + top * 2.0 ** -23
+        return top * 2.0**-24
+    return 0.5 * float(np.float32(top / 32000.0)) + top * 2.0**-23
 
 
 def assert_points(got, track, storage):
@@ -90,10 +91,10 @@ def assert_points(got, track, storage):
 
 # ---------------------------------------------------------------- py-c3d
 
+
 @pytest.fixture(scope="module")
 def pyc3d():
-    return pytest.importorskip("c3d", reason="py-c3d is not installed (pip install c3d==0.6.0, "
-                                              "requirements-dev.txt)")
+    return pytest.importorskip("c3d", reason="py-c3d is not installed (pip install c3d==0.6.0, requirements-dev.txt)")
 
 
 def pyc3d_read(pyc3d, path):
@@ -150,6 +151,7 @@ def test_we_read_what_pyc3d_writes(pyc3d, tmp_path):
 
 # ---------------------------------------------------------------- ezc3d
 
+
 def _base_python():
     """A python3.11 that is not this venv's (a venv made from a venv's python is fragile)."""
     base = getattr(sys, "_base_executable", None)
@@ -179,10 +181,25 @@ def _ezc3d_venv():
             return None, f"{EZC3D_VENV} exists and is not a venv; not touching it"
         shutil.rmtree(EZC3D_VENV)  # stamped for other pins (or half made): start again
     # Short network timeouts: offline, the skip should come in seconds, not after pip's retries.
-    steps = ((f"{base} -m venv {EZC3D_VENV}", [base, "-m", "venv", str(EZC3D_VENV)]),
-             (f"pip install {' '.join(EZC3D_PINS)}",
-              [str(python), "-m", "pip", "install", "--disable-pip-version-check", "-q", "--timeout", "30",
-               "--retries", "1", *EZC3D_PINS]))
+    steps = (
+        (f"{base} -m venv {EZC3D_VENV}", [base, "-m", "venv", str(EZC3D_VENV)]),
+        (
+            f"pip install {' '.join(EZC3D_PINS)}",
+            [
+                str(python),
+                "-m",
+                "pip",
+                "install",
+                "--disable-pip-version-check",
+                "-q",
+                "--timeout",
+                "30",
+                "--retries",
+                "1",
+                *EZC3D_PINS,
+            ],
+        ),
+    )
     for what, cmd in steps:
         try:
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=900, env=_clean_env(), check=False)
@@ -212,8 +229,14 @@ def ezc3d_seen(ezc3d_python, written, tmp_path_factory):
     """What ezc3d reads from every written file: {case: (report, points (frames, points, 3), residuals)}."""
     out = tmp_path_factory.mktemp("ezc3d_out")
     paths = [str(p) for p, _ in written.values()]
-    done = subprocess.run([str(ezc3d_python), str(PROBE), str(out), *paths], capture_output=True, text=True,
-                          timeout=300, env=_clean_env(), check=False)
+    done = subprocess.run(
+        [str(ezc3d_python), str(PROBE), str(out), *paths],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=_clean_env(),
+        check=False,
+    )
     assert done.returncode == 0, done.stderr
     report = json.loads(done.stdout.strip().splitlines()[-1])
     seen = {}

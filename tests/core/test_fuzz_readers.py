@@ -29,22 +29,41 @@ from addon.core.track import Track, load_track
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # as tests/conftest.py
 
-MUTATIONS = 2000         # per format, over its synthetic seeds
-REAL_MUTATIONS = 60      # per real seed file, when ../shared/data is present
-TIME_LIMIT = 1.0         # seconds per input (a robustness bound, not a speed benchmark)
-ALLOC_FACTOR = 50        # peak allocation during one load <= 50 x file size + 1 MB
+MUTATIONS = 2000  # per format, over its synthetic seeds
+REAL_MUTATIONS = 60  # per real seed file, when ../shared/data is present
+TIME_LIMIT = 1.0  # seconds per input (a robustness bound, not a speed benchmark)
+ALLOC_FACTOR = 50  # peak allocation during one load <= 50 x file size + 1 MB
 ALLOC_SLACK = 1 << 20
 
 # Values written into header fields: huge, negative, zero, fractional and not numbers.
-TEXT_VALUES = (b"4000000000", b"-4000000000", b"99999999999999999999999", b"65535", b"99999", b"-1", b"0",
-               b"1e308", b"-1e308", b"1e-300", b"nan", b"inf", b"-inf", b"2.5", b"", b"x", b"0x10", b"1_0")
+TEXT_VALUES = (
+    b"4000000000",
+    b"-4000000000",
+    b"99999999999999999999999",
+    b"65535",
+    b"99999",
+    b"-1",
+    b"0",
+    b"1e308",
+    b"-1e308",
+    b"1e-300",
+    b"nan",
+    b"inf",
+    b"-inf",
+    b"2.5",
+    b"",
+    b"x",
+    b"0x10",
+    b"1_0",
+)
 INT16_VALUES = (32767, -32768, -1, 0, 1, 255, 256, 0x7F00)
 FLOAT_VALUES = (1e38, -1e38, float("nan"), float("inf"), -float("inf"), 0.0, -1.0, 1e-38, 4e9)
 BYTE_VALUES = (0, 1, 2, 0x7F, 0x80, 0xFF)
-ALPHABET = np.frombuffer(b",;\t\n\r\" .-+eE0123456789XYZ_:#\x00\xff\xc3", dtype=np.uint8)
+ALPHABET = np.frombuffer(b',;\t\n\r" .-+eE0123456789XYZ_:#\x00\xff\xc3', dtype=np.uint8)
 
 
 # ---------------------------------------------------------------- seeds
+
 
 def _rng_track(n_frames, n_markers, seed):
     rng = np.random.default_rng(seed)
@@ -79,14 +98,17 @@ def long_csv(n_frames=10, n_markers=3, seed=1):
 def trc_file(n_frames=15, n_markers=3, seed=2, crlf=False):
     pos = _rng_track(n_frames, n_markers, seed)
     names = [f"M{k}" for k in range(n_markers)]
-    lines = ["PathFileType\t4\t(X/Y/Z)\tseed.trc",
-             "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
-             f"100.00\t100.00\t{n_frames}\t{n_markers}\tmm\t100.00\t1\t{n_frames}",
-             "Frame#\tTime\t" + "".join(f"{nm}\t\t\t" for nm in names),
-             "\t\t" + "\t".join(f"X{k}\tY{k}\tZ{k}" for k in range(1, n_markers + 1)), ""]
+    lines = [
+        "PathFileType\t4\t(X/Y/Z)\tseed.trc",
+        "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames",
+        f"100.00\t100.00\t{n_frames}\t{n_markers}\tmm\t100.00\t1\t{n_frames}",
+        "Frame#\tTime\t" + "".join(f"{nm}\t\t\t" for nm in names),
+        "\t\t" + "\t".join(f"X{k}\tY{k}\tZ{k}" for k in range(1, n_markers + 1)),
+        "",
+    ]
     for f in range(n_frames):
         row = f"{f + 1}\t{f / 100:.3f}\t" + "\t".join(_cell(v) for v in pos[f].ravel())
-        lines.append(row.rstrip("\t") if f % 4 == 3 else row)   # some short rows
+        lines.append(row.rstrip("\t") if f % 4 == 3 else row)  # some short rows
     nl = "\r\n" if crlf else "\n"
     return (nl.join(lines) + nl).encode()
 
@@ -95,15 +117,27 @@ def motive_file(n_frames=15, seed=3, version="1.21"):
     pos = _rng_track(n_frames, 4, seed)
     labelled = version >= "1.23"
     types = ["Rigid Body"] * 7 + ["Rigid Body Marker"] * 4 + ["Marker"] * 9
-    names = (["RB"] * 7 + ["RB:Marker1"] * 4 + ["RB:Marker1"] * 3 + ["Jaw"] * 3
-             + ["Unlabeled:5" if version < "1.23" else "Unlabeled 1000"] * 3)
+    names = (
+        ["RB"] * 7
+        + ["RB:Marker1"] * 4
+        + ["RB:Marker1"] * 3
+        + ["Jaw"] * 3
+        + ["Unlabeled:5" if version < "1.23" else "Unlabeled 1000"] * 3
+    )
     kinds = ["Rotation"] * 4 + ["Position"] * 3 + ["Position"] * 3 + ["Marker Quality"] + ["Position"] * 9
     axes = list("XYZWXYZXYZ") + [""] + list("XYZ" * 3)
     time_name = "Time (Seconds)" if labelled else "Time"
-    lines = [f"Format Version,{version},Take Name,seed,Capture Frame Rate,120.000000,Export Frame Rate,"
-             f"120.000000,Total Frames in Take,{n_frames},Total Exported Frames,{n_frames},Rotation Type,"
-             "Quaternion,Length Units,Millimeters,Coordinate Space,Global", ""]
-    for label, row in (("Type", types), ("Name", names), ("ID", ["1"] * 7 + ["2"] * 4 + ["3"] * 3 + ["4"] * 3 + ["5"] * 3)):
+    lines = [
+        f"Format Version,{version},Take Name,seed,Capture Frame Rate,120.000000,Export Frame Rate,"
+        f"120.000000,Total Frames in Take,{n_frames},Total Exported Frames,{n_frames},Rotation Type,"
+        "Quaternion,Length Units,Millimeters,Coordinate Space,Global",
+        "",
+    ]
+    for label, row in (
+        ("Type", types),
+        ("Name", names),
+        ("ID", ["1"] * 7 + ["2"] * 4 + ["3"] * 3 + ["4"] * 3 + ["5"] * 3),
+    ):
         lines.append(("," + label if labelled else ",") + "," + ",".join(row))
     lines.append(",," + ",".join(kinds))
     lines.append(f"Frame,{time_name}," + ",".join(axes))
@@ -117,6 +151,7 @@ def motive_file(n_frames=15, seed=3, version="1.21"):
 
 def c3d_file(tmp_path, processor="intel", storage="float", analog_channels=0, seed=4):
     from addon.core.readers.c3d import write_c3d
+
     pos = _rng_track(12, 3, seed)
     track = Track(names=["Sub:A", "Sub:B", "C"], positions=pos, rate=50.0, first_frame=1, units="mm")
     p = tmp_path / f"seed_{processor}_{storage}_{analog_channels}.c3d"
@@ -126,19 +161,25 @@ def c3d_file(tmp_path, processor="intel", storage="float", analog_channels=0, se
 
 # ---------------------------------------------------------------- header fields to damage
 
+
 def text_fields(data: bytes, fmt: str) -> list:
     """Byte spans of the values that size or time things, per format."""
     spans = []
     text = data.decode("latin-1")
     if fmt == "trc" and text.count("\n") >= 3:
-        start = text.index("\n", text.index("\n") + 1) + 1   # the values line (DataRate ... NumFrames ...)
+        start = text.index("\n", text.index("\n") + 1) + 1  # the values line (DataRate ... NumFrames ...)
         end = text.index("\n", start)
         for v in re.finditer(r"[^\t\r\n]+", text[start:end]):
             spans.append((start + v.start(), start + v.end()))
     elif fmt == "motive" and "\n" in text:
         end = text.index("\n")
-        for key in ("Capture Frame Rate", "Export Frame Rate", "Total Frames in Take", "Total Exported Frames",
-                    "Format Version"):
+        for key in (
+            "Capture Frame Rate",
+            "Export Frame Rate",
+            "Total Frames in Take",
+            "Total Exported Frames",
+            "Format Version",
+        ):
             i = text.index(key, 0, end) + len(key) + 1
             spans.append((i, text.index(",", i)))
     # Frame numbers (first cell of data rows) and times (second) for every text format.
@@ -156,16 +197,16 @@ def c3d_fields(data: bytes, found=None) -> list:
     pblock = data[0]
     pstart = (pblock - 1) * 512
     e = proc.get(data[pstart + 3], "<")
-    fields = [(0, "u8", e), (pstart + 2, "u8", e)]                            # parameter block, count
-    fields += [(o, "i16", e) for o in (2, 4, 6, 8, 10, 16, 18)]              # points, analogs, frames, DATA_START
-    fields += [(o, "f32", e) for o in (12, 20)]                              # scale, rate
+    fields = [(0, "u8", e), (pstart + 2, "u8", e)]  # parameter block, count
+    fields += [(o, "i16", e) for o in (2, 4, 6, 8, 10, 16, 18)]  # points, analogs, frames, DATA_START
+    fields += [(o, "f32", e) for o in (12, 20)]  # scale, rate
     groups, i = {}, pstart + 4
     while i + 4 < len(data):
         nlen, gid = struct.unpack_from("bb", data, i)
         nlen = abs(nlen)
         if nlen == 0:
             break
-        name = data[i + 2:i + 2 + nlen].decode("latin-1").upper()
+        name = data[i + 2 : i + 2 + nlen].decode("latin-1").upper()
         off_pos = i + 2 + nlen
         (nxt,) = struct.unpack_from(e + "h", data, off_pos)
         if gid < 0:
@@ -177,16 +218,23 @@ def c3d_fields(data: bytes, found=None) -> list:
             typ, ndim = struct.unpack_from("bB", data, off_pos + 2)
             dims_at = off_pos + 4
             body = dims_at + ndim
-            fields.append((off_pos + 3, "u8", e))                            # number of dimensions
-            fields += [(dims_at + d, "u8", e) for d in range(ndim)]          # each dimension
-            if (group, name) in {("POINT", "USED"), ("POINT", "FRAMES"), ("POINT", "DATA_START"),
-                                 ("ANALOG", "USED"), ("POINT", "SCALE"), ("POINT", "RATE"),
-                                 ("ANALOG", "RATE"), ("TRIAL", "ACTUAL_START_FIELD"),
-                                 ("TRIAL", "ACTUAL_END_FIELD")}:
+            fields.append((off_pos + 3, "u8", e))  # number of dimensions
+            fields += [(dims_at + d, "u8", e) for d in range(ndim)]  # each dimension
+            if (group, name) in {
+                ("POINT", "USED"),
+                ("POINT", "FRAMES"),
+                ("POINT", "DATA_START"),
+                ("ANALOG", "USED"),
+                ("POINT", "SCALE"),
+                ("POINT", "RATE"),
+                ("ANALOG", "RATE"),
+                ("TRIAL", "ACTUAL_START_FIELD"),
+                ("TRIAL", "ACTUAL_END_FIELD"),
+            }:
                 kind = {2: "i16", 4: "f32", 1: "u8"}.get(abs(typ))
                 if kind:
                     fields.append((body, kind, e))
-        fields.append((off_pos, "i16", e))                                   # the next-item offset
+        fields.append((off_pos, "i16", e))  # the next-item offset
         if nxt == 0:
             break
         i = off_pos + nxt
@@ -210,13 +258,14 @@ def write_field(data: bytearray, field, rng) -> str:
         else:
             return "field past end"
         return f"set {kind}@{off}={v}"
-    a, b = field         # a text field: the byte span of its value
+    a, b = field  # a text field: the byte span of its value
     v = TEXT_VALUES[int(rng.integers(len(TEXT_VALUES)))]
     data[a:b] = v
     return f"set {a}:{b}={v.decode()!r}"
 
 
 # ---------------------------------------------------------------- mutations
+
 
 def mutate(seed: bytes, fields: list, rng) -> tuple:
     """(damaged bytes, what was done): a header field first (offsets still valid), then byte damage."""
@@ -230,48 +279,50 @@ def mutate(seed: bytes, fields: list, rng) -> tuple:
         op = int(rng.integers(8))
         n = len(data)
         pos = int(rng.integers(n + 1))
-        if op == 0 and n:                      # bit flips
+        if op == 0 and n:  # bit flips
             for _ in range(int(rng.integers(1, 9))):
                 i = int(rng.integers(n))
                 data[i] ^= 1 << int(rng.integers(8))
             ops.append(f"flip@{pos}")
-        elif op == 1:                          # insert bytes (text-ish or random)
+        elif op == 1:  # insert bytes (text-ish or random)
             k = int(rng.integers(1, 6))
-            ins = bytes(rng.choice(ALPHABET, k)) if rng.random() < 0.6 else bytes(rng.integers(0, 256, k,
-                                                                                              dtype=np.uint8))
+            ins = (
+                bytes(rng.choice(ALPHABET, k)) if rng.random() < 0.6 else bytes(rng.integers(0, 256, k, dtype=np.uint8))
+            )
             data[pos:pos] = ins
             ops.append(f"insert@{pos}:{ins!r}")
-        elif op == 2:                          # delete a range
+        elif op == 2:  # delete a range
             k = int(rng.integers(1, 64))
-            del data[pos:pos + k]
+            del data[pos : pos + k]
             ops.append(f"delete@{pos}+{k}")
-        elif op == 3:                          # truncate
+        elif op == 3:  # truncate
             del data[pos:]
             ops.append(f"truncate@{pos}")
-        elif op == 4 and n:                    # duplicate a chunk somewhere
+        elif op == 4 and n:  # duplicate a chunk somewhere
             a = int(rng.integers(n))
             b = min(n, a + int(rng.integers(1, 400)))
             at = int(rng.integers(n + 1))
             data[at:at] = data[a:b]
             ops.append(f"dup {a}:{b}@{at}")
-        elif op == 5 and n:                    # overwrite a byte with an edge value
+        elif op == 5 and n:  # overwrite a byte with an edge value
             i = int(rng.integers(n))
             data[i] = int(rng.choice(BYTE_VALUES))
             ops.append(f"byte@{i}")
-        elif op == 6:                          # other digits: the layout survives, the values change
+        elif op == 6:  # other digits: the layout survives, the values change
             digits = [i for i in range(n) if 48 <= data[i] <= 57]
             for i in rng.choice(digits, min(len(digits), int(rng.integers(1, 6))), replace=False) if digits else ():
                 data[int(i)] = int(rng.integers(48, 58))
             ops.append("digits")
-        elif op == 7:                          # truncate at a line end (a cut-short export)
+        elif op == 7:  # truncate at a line end (a cut-short export)
             ends = [i for i in range(n) if data[i] == 10]
             if ends:
-                del data[int(rng.choice(ends)) + 1:]
+                del data[int(rng.choice(ends)) + 1 :]
             ops.append("truncate-line")
     return bytes(data), ops
 
 
 # ---------------------------------------------------------------- the check
+
 
 def check_track(t):
     assert isinstance(t, Track)
@@ -343,9 +394,13 @@ def synthetic_seeds(fmt, tmp_path):
     if fmt == "motive":
         return _text_seeds("motive", [motive_file(), motive_file(8, seed=10, version="1.23")])
     if fmt == "c3d":
-        blobs = [c3d_file(tmp_path), c3d_file(tmp_path, storage="int"),
-                 c3d_file(tmp_path, processor="sgi"), c3d_file(tmp_path, processor="dec", storage="int"),
-                 c3d_file(tmp_path, analog_channels=2)]
+        blobs = [
+            c3d_file(tmp_path),
+            c3d_file(tmp_path, storage="int"),
+            c3d_file(tmp_path, processor="sgi"),
+            c3d_file(tmp_path, processor="dec", storage="int"),
+            c3d_file(tmp_path, analog_channels=2),
+        ]
         found = set()
         seeds = [(b, c3d_fields(b, found)) for b in blobs]
         # The fields that size the data must be among those damaged.
@@ -385,7 +440,7 @@ FORMATS = ("csv-wide", "csv-long", "trc", "motive", "c3d")
 
 @pytest.fixture(scope="module")
 def traced():
-    load_track  # warm imports so they are not counted in the first load
+    assert callable(load_track)  # warm imports so they are not counted in the first load
     tracemalloc.start()
     yield
     tracemalloc.stop()

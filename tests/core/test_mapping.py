@@ -19,22 +19,37 @@ def _write(tmp_path, text, name="map.json"):
 
 
 def _doc(**extra):
-    d = {"format": "facelbs-mapping", "version": 1, "name": "test",
-         "mapping": {"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R"}}
+    d = {
+        "format": "facelbs-mapping",
+        "version": 1,
+        "name": "test",
+        "mapping": {"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R"},
+    }
     d.update(extra)
     return d
 
 
 # ---------------------------------------------------------------- files
 
+
 def test_round_trip(tmp_path):
     p = tmp_path / "m.json"
-    MP.save_mapping({"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R", "Nöse": "Nose_Tip"}, p, name="mine",
-                    layout=FACE_MARKERS_33, stable=["ForeHead_M", "Nose_Bridge"])
+    MP.save_mapping(
+        {"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R", "Nöse": "Nose_Tip"},
+        p,
+        name="mine",
+        layout=FACE_MARKERS_33,
+        stable=["ForeHead_M", "Nose_Bridge"],
+    )
     doc = MP.load_mapping(p)
-    assert doc == {"format": "facelbs-mapping", "version": 1, "name": "mine",
-                   "mapping": {"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R", "Nöse": "Nose_Tip"},
-                   "layout": list(FACE_MARKERS_33), "stable": ["ForeHead_M", "Nose_Bridge"]}
+    assert doc == {
+        "format": "facelbs-mapping",
+        "version": 1,
+        "name": "mine",
+        "mapping": {"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R", "Nöse": "Nose_Tip"},
+        "layout": list(FACE_MARKERS_33),
+        "stable": ["ForeHead_M", "Nose_Bridge"],
+    }
     # Saving what was loaded gives the same file, byte for byte.
     q = tmp_path / "again.json"
     MP.save_mapping(doc, q)
@@ -56,27 +71,33 @@ def test_bad_json_says_line_and_column(tmp_path):
 
 def test_unknown_key_is_refused_where_it_is(tmp_path):
     text = json.dumps(_doc(), indent=2)[:-2] + ',\n  "stabel": ["Nose_Bridge"]\n}'
-    with pytest.raises(FaceLBSError, match=r"map.json, line 9, column 3: unknown key 'stabel' \(did you mean "
-                                           r"'stable'\?\)"):
+    with pytest.raises(
+        FaceLBSError,
+        match=r"map.json, line 9, column 3: unknown key 'stabel' \(did you mean "
+        r"'stable'\?\)",
+    ):
         MP.load_mapping(_write(tmp_path, text))
     with pytest.raises(FaceLBSError, match="unknown key 'colour'; known keys: format, version"):
         MP.load_mapping(_write(tmp_path, json.dumps(_doc(colour="red"))))
 
 
-@pytest.mark.parametrize("change, message", [
-    ({"format": "other"}, "'format' is 'other', not 'facelbs-mapping'"),
-    ({"version": 2}, "version 2 is newer than this FaceLBS reads"),
-    ({"version": "1"}, "'version' must be a whole number"),
-    ({"name": 3}, "'name' must be text"),
-    ({"mapping": ["a"]}, "'mapping' must be an object"),
-    ({"mapping": {"a": ""}}, "marker 'a': the feature point name must be non-empty"),
-    ({"mapping": {"a": 5}}, "marker 'a': the feature point name must be non-empty text, got 5"),
-    ({"mapping": {"a": "X", "b": "X"}}, "marker 'b': markers 'a' and 'b' both map to 'X'"),
-    ({"layout": ["Brow_L_In"]}, "marker 'Jaw-R': maps to 'Jaw_R', which is not in the file's 'layout'"),
-    ({"layout": ["A", "A"]}, "'layout' lists 'A' twice"),
-    ({"stable": ["Chin_M"]}, "stable name 'Chin_M' is not in the mapping's feature point names"),
-    ({"stable": "Jaw_R"}, "'stable' must be a list of non-empty names"),
-])
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"format": "other"}, "'format' is 'other', not 'facelbs-mapping'"),
+        ({"version": 2}, "version 2 is newer than this FaceLBS reads"),
+        ({"version": "1"}, "'version' must be a whole number"),
+        ({"name": 3}, "'name' must be text"),
+        ({"mapping": ["a"]}, "'mapping' must be an object"),
+        ({"mapping": {"a": ""}}, "marker 'a': the feature point name must be non-empty"),
+        ({"mapping": {"a": 5}}, "marker 'a': the feature point name must be non-empty text, got 5"),
+        ({"mapping": {"a": "X", "b": "X"}}, "marker 'b': markers 'a' and 'b' both map to 'X'"),
+        ({"layout": ["Brow_L_In"]}, "marker 'Jaw-R': maps to 'Jaw_R', which is not in the file's 'layout'"),
+        ({"layout": ["A", "A"]}, "'layout' lists 'A' twice"),
+        ({"stable": ["Chin_M"]}, "stable name 'Chin_M' is not in the mapping's feature point names"),
+        ({"stable": "Jaw_R"}, "'stable' must be a list of non-empty names"),
+    ],
+)
 def test_bad_content(tmp_path, change, message):
     text = json.dumps(_doc(**change), indent=2)
     with pytest.raises(FaceLBSError, match=message) as e:
@@ -96,8 +117,9 @@ def test_missing_key_duplicate_key_not_an_object_empty_missing_file(tmp_path):
     with pytest.raises(FaceLBSError, match="the key 'mapping' is missing"):
         MP.load_mapping(_write(tmp_path, '{"format": "facelbs-mapping", "version": 1}'))
     with pytest.raises(FaceLBSError, match="line 3, column 3: the key 'a' appears twice"):
-        MP.load_mapping(_write(tmp_path, '{"format": "facelbs-mapping", "version": 1, "mapping": {\n'
-                                         '  "a": "X",\n  "a": "Y"}}'))
+        MP.load_mapping(
+            _write(tmp_path, '{"format": "facelbs-mapping", "version": 1, "mapping": {\n  "a": "X",\n  "a": "Y"}}')
+        )
     with pytest.raises(FaceLBSError, match="one JSON object, not a list"):
         MP.load_mapping(_write(tmp_path, "[1, 2]"))
     with pytest.raises(FaceLBSError, match="empty"):
@@ -122,6 +144,7 @@ def test_save_refuses_what_load_would_refuse(tmp_path):
 
 # ---------------------------------------------------------------- applying
 
+
 def test_apply_mapping_order_none_and_prefixes():
     m = {"LBrowIn": "Brow_L_In", "Jaw-R": "Jaw_R", "Face:Chin": "Chin_M"}
     names = ["Jaw-R", "Other", "Actor1:LBrowIn", "Chin"]
@@ -144,11 +167,12 @@ def test_auto_mapping_uses_name_matching_and_a_base():
 
 # ---------------------------------------------------------------- presets
 
+
 def test_presets_ship_inside_the_package():
     assert MP.PRESETS_DIR.parent.name == "core" and MP.PRESETS_DIR.parent.parent.name == "addon"
     assert {"optitrack_face_33", "animface_41"} <= set(MP.list_presets())
     for name in MP.list_presets():
-        doc = MP.load_preset(name)                          # every shipped preset loads cleanly
+        doc = MP.load_preset(name)  # every shipped preset loads cleanly
         assert doc["name"]
     assert MP.preset_path("optitrack_face_33.json") == MP.preset_path("optitrack_face_33")
     with pytest.raises(FaceLBSError, match="no mapping preset 'nope'; presets: .*optitrack_face_33"):
@@ -178,8 +202,17 @@ def test_real_animface_names_against_the_33_layout(shared_data):
     mapped = [t for t in got if t is not None]
     assert sorted(mapped) == sorted(FACE_MARKERS_33)
     assert sorted(n for n, t in zip(tr.names, got) if t is None) == sorted(
-        ["Leye_Up", "Leye_Inside", "Leye_Outside", "Reye_Up", "Reye_Inside", "Reye_Outside",
-         "Lcheek_Outside", "Rcheek_Outside"])
+        [
+            "Leye_Up",
+            "Leye_Inside",
+            "Leye_Outside",
+            "Reye_Up",
+            "Reye_Inside",
+            "Reye_Outside",
+            "Lcheek_Outside",
+            "Rcheek_Outside",
+        ]
+    )
     # And the preset agrees with the capture's geometry: the face looks along +Z with Y up, so the
     # character's left is +X; every *_L target sits left of its *_R twin, and above/below hold.
     p = dict(zip(tr.names, tr.positions[0]))
@@ -189,6 +222,12 @@ def test_real_animface_names_against_the_33_layout(shared_data):
     for t in lefts:
         twin = "_".join("R" if part == "L" else part for part in t.split("_"))
         assert at[t][0] > at[twin][0], t
-    assert at["ForeHead_M"][1] > at["Brow_M"][1] > at["Nose_Tip"][1] > at["Lip_Upper_M"][1] \
-        > at["Lip_Lower_M"][1] > at["Chin_M"][1]
+    assert (
+        at["ForeHead_M"][1]
+        > at["Brow_M"][1]
+        > at["Nose_Tip"][1]
+        > at["Lip_Upper_M"][1]
+        > at["Lip_Lower_M"][1]
+        > at["Chin_M"][1]
+    )
     assert MP.stable_markers(tr.names, doc) == ["ForeHead_M", "ForeHead_L", "ForeHead_R", "NoseTop"]

@@ -11,8 +11,9 @@ def brute_closest(points, verts, tris):
     """Distance from each point to the mesh: every point against every triangle."""
     a, b, c = verts[tris[:, 0]], verts[tris[:, 1]], verts[tris[:, 2]]
     n, k = len(tris), len(points)
-    q = mg.closest_on_triangles(np.repeat(points, n, axis=0), np.tile(a, (k, 1)), np.tile(b, (k, 1)),
-                                np.tile(c, (k, 1)))
+    q = mg.closest_on_triangles(
+        np.repeat(points, n, axis=0), np.tile(a, (k, 1)), np.tile(b, (k, 1)), np.tile(c, (k, 1))
+    )
     d = np.linalg.norm(q - np.repeat(points, n, axis=0), axis=1).reshape(k, n)
     return d.min(axis=1), d.argmin(axis=1)
 
@@ -152,7 +153,7 @@ def test_ray_cast_matches_brute_force():
 
 
 def test_ray_cast_on_a_big_mesh_max_dist_and_sides():
-    verts, tris = grid_mesh(n=120, size=3.0)   # 28,322 triangles
+    verts, tris = grid_mesh(n=120, size=3.0)  # 28,322 triangles
     idx = mg.MeshIndex(verts, tris)
     rng = np.random.default_rng(5)
     xy = rng.uniform(-2.9, 2.9, (60, 2))
@@ -195,15 +196,15 @@ def test_many_parallel_rays_match_brute_force():
     idx = mg.MeshIndex(verts, tris)
     pts, hit, tri, dist = idx.ray_cast(origins, dirs)
     ref = brute_rays(origins, dirs, verts, tris)
-    assert 50 < hit.sum() < 400     # some rays miss the big triangle's shadow
+    assert 50 < hit.sum() < 400  # some rays miss the big triangle's shadow
     np.testing.assert_array_equal(hit, np.isfinite(ref))
     np.testing.assert_allclose(dist[hit], ref[hit], atol=1e-9)
     # The sphere tree (fewer rays at a time) gives the same answers.
-    parts = [idx.ray_cast(origins[s:s + 100], dirs[s:s + 100]) for s in range(0, 400, 100)]
+    parts = [idx.ray_cast(origins[s : s + 100], dirs[s : s + 100]) for s in range(0, 400, 100)]
     np.testing.assert_array_equal(np.concatenate([p[2] for p in parts]), tri)
     # Front faces only: the grid path honours the winding too.
     _, hit1, _, dist1 = idx.ray_cast(origins, dirs, two_sided=False)
-    parts = [idx.ray_cast(origins[s:s + 100], dirs[s:s + 100], two_sided=False) for s in range(0, 400, 100)]
+    parts = [idx.ray_cast(origins[s : s + 100], dirs[s : s + 100], two_sided=False) for s in range(0, 400, 100)]
     np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), hit1)
     np.testing.assert_array_equal(np.concatenate([p[3] for p in parts]), dist1)
     # Skipping back faces only ever finds a hit farther along (or none); here some rays see one.
@@ -238,9 +239,11 @@ def test_bad_input_errors():
 
 def test_load_obj(tmp_path):
     p = tmp_path / "quad.obj"
-    p.write_text("# a quad, a triangle with negative indices, texture/normal forms\n"
-                 "o thing\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n"
-                 "f 1/1/1 2/1/1 3/1/1 4/1/1\nv 0 0 1\nf -1 1//1 2\n")
+    p.write_text(
+        "# a quad, a triangle with negative indices, texture/normal forms\n"
+        "o thing\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\n"
+        "f 1/1/1 2/1/1 3/1/1 4/1/1\nv 0 0 1\nf -1 1//1 2\n"
+    )
     verts, tris = mg.load_obj(p)
     assert verts.shape == (5, 3)
     np.testing.assert_array_equal(tris, [[0, 1, 2], [0, 2, 3], [4, 0, 1]])

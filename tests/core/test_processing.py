@@ -43,17 +43,18 @@ def assert_unchanged(track, snap):
 
 def rms(a, b):
     d = (a - b)[np.isfinite(a - b)]
-    return float(np.sqrt(np.mean(d ** 2)))
+    return float(np.sqrt(np.mean(d**2)))
 
 
 # ---------------------------------------------------------------- fill_gaps
+
 
 def test_cubic_fill_reproduces_smooth_signal():
     tr, clean = sine_track()
     gaps = [(40, 3), (120, 6), (250, 10)]
     for s, n in gaps:
-        tr.positions[s:s + n, 0] = np.nan
-    tr.positions[300:304, 1, 2] = np.nan            # one axis only
+        tr.positions[s : s + n, 0] = np.nan
+    tr.positions[300:304, 1, 2] = np.nan  # one axis only
     snap = snapshot(tr)
 
     out, rep = P.fill_gaps(tr, max_gap=10, method="cubic")
@@ -71,13 +72,18 @@ def test_cubic_fill_reproduces_smooth_signal():
 
     assert rep.filled == 3 + 6 + 10 + 4
     assert [(g.marker, g.start, g.length, g.kind) for g in rep.filled_gaps] == [
-        ("M0", 40, 3, "filled"), ("M0", 120, 6, "filled"), ("M0", 250, 10, "filled"), ("M1", 300, 4, "filled")]
+        ("M0", 40, 3, "filled"),
+        ("M0", 120, 6, "filled"),
+        ("M0", 250, 10, "filled"),
+        ("M1", 300, 4, "filled"),
+    ]
     assert rep.unfilled == [] and rep.mostly_missing == []
     assert rep.gap_percent["M0"] == pytest.approx(100 * 19 / 400)
     assert rep.remaining_percent == {"M0": 0.0, "M1": 0.0}
     assert rep.filled_per_marker == {"M0": 19, "M1": 4}
-    assert out.warnings == tr.warnings + ["filled 23 missing samples in 4 gaps of at most 10 frames "
-                                          "(cubic interpolation)"]
+    assert out.warnings == tr.warnings + [
+        "filled 23 missing samples in 4 gaps of at most 10 frames (cubic interpolation)"
+    ]
 
 
 def test_pchip_fill_never_overshoots():
@@ -108,21 +114,25 @@ def test_linear_fill_is_exact_on_linear_signal():
 
 
 def test_long_and_edge_gaps_stay_nan_and_are_reported_in_file_frames():
-    tr, clean = sine_track(n=100, markers=4, first_frame=1)   # TRC-style numbering: index 0 is frame 1
+    tr, clean = sine_track(n=100, markers=4, first_frame=1)  # TRC-style numbering: index 0 is frame 1
     p = tr.positions
-    p[0:4, 0] = np.nan          # leading, frames 1-4
-    p[20:23, 0] = np.nan        # short, frames 21-23: filled
-    p[50:62, 0] = np.nan        # 12 > max_gap: long, frames 51-62
-    p[95:, 0] = np.nan          # trailing, frames 96-100
-    p[10:70, 1] = np.nan        # 60 % missing, long
-    p[:, 2] = np.nan            # never seen
+    p[0:4, 0] = np.nan  # leading, frames 1-4
+    p[20:23, 0] = np.nan  # short, frames 21-23: filled
+    p[50:62, 0] = np.nan  # 12 > max_gap: long, frames 51-62
+    p[95:, 0] = np.nan  # trailing, frames 96-100
+    p[10:70, 1] = np.nan  # 60 % missing, long
+    p[:, 2] = np.nan  # never seen
     snap = snapshot(tr)
 
     out, rep = P.fill_gaps(tr, max_gap=10)
     assert_unchanged(tr, snap)
     assert [(g.marker, g.start, g.end, g.length, g.kind) for g in rep.unfilled] == [
-        ("M0", 1, 4, 4, "leading"), ("M0", 51, 62, 12, "long"), ("M0", 96, 100, 5, "trailing"),
-        ("M1", 11, 70, 60, "long"), ("M2", 1, 100, 100, "all")]
+        ("M0", 1, 4, 4, "leading"),
+        ("M0", 51, 62, 12, "long"),
+        ("M0", 96, 100, 5, "trailing"),
+        ("M1", 11, 70, 60, "long"),
+        ("M2", 1, 100, 100, "all"),
+    ]
     assert [(g.start, g.length) for g in rep.filled_gaps] == [(21, 3)]
     assert rep.filled == 3
     q = out.positions
@@ -149,8 +159,8 @@ def test_gap_next_to_long_gap_is_filled_from_its_own_segment():
     # Samples beyond a long gap (here wildly off) must not steer a short gap's spline.
     tr, clean = sine_track(n=200, markers=1)
     tr.positions[100:] += 1000.0
-    tr.positions[60:80] = np.nan       # long: splits the marker
-    tr.positions[40:45] = np.nan       # short, before the long gap
+    tr.positions[60:80] = np.nan  # long: splits the marker
+    tr.positions[40:45] = np.nan  # short, before the long gap
     out, _ = P.fill_gaps(tr, max_gap=10)
     assert np.abs(out.positions[40:45] - clean[40:45]).max() < 1e-3
 
@@ -167,12 +177,13 @@ def test_fill_gaps_bad_options():
 
 # ---------------------------------------------------------------- filter_jitter
 
+
 def test_butterworth_removes_noise_without_lag_and_keeps_gaps():
     n, rate = 1000, 100.0
     tr, clean = sine_track(n=n, rate=rate, freq=0.25, markers=3)
     rng = np.random.default_rng(7)
     noisy = clean + rng.normal(0.0, 0.05, clean.shape)
-    noisy[300:320, 1] = np.nan          # a gap splits marker 1 into two runs
+    noisy[300:320, 1] = np.nan  # a gap splits marker 1 into two runs
     noisy[700:702, 2] = np.nan
     tr.positions = noisy
     snap = snapshot(tr)
@@ -193,7 +204,7 @@ def test_butterworth_removes_noise_without_lag_and_keeps_gaps():
     clean_tr = make_track(clean, rate=rate)
     f = P.filter_jitter(clean_tr, cutoff_hz=2.0).positions
     for j in range(3):
-        for lo in (0, 400):                # one peak per 4 s period
+        for lo in (0, 400):  # one peak per 4 s period
             seg = slice(lo, lo + 400)
             assert np.argmax(f[seg, j, 0]) == np.argmax(clean[seg, j, 0])
     assert np.abs(f[100:900] - clean[100:900]).max() < 0.01
@@ -202,8 +213,8 @@ def test_butterworth_removes_noise_without_lag_and_keeps_gaps():
 def test_butterworth_short_runs():
     tr, clean = sine_track(n=60, markers=1)
     p = tr.positions
-    p[2] = np.nan                       # run 0-1: 2 samples, left alone
-    p[10] = np.nan                      # run 3-9: 7 samples, shorter than the default pad (9)
+    p[2] = np.nan  # run 0-1: 2 samples, left alone
+    p[10] = np.nan  # run 3-9: 7 samples, shorter than the default pad (9)
     out = P.filter_jitter(tr, cutoff_hz=5.0)
     np.testing.assert_array_equal(out.positions[0:2], p[0:2])
     assert np.isfinite(out.positions[3:10]).all()
@@ -225,7 +236,7 @@ def test_one_euro_smooths_and_has_no_lag():
     n, rate = 1000, 100.0
     t = np.arange(n) / rate
     clean = np.zeros((n, 1, 3))
-    clean[:, 0, 0] = 0.2 * np.sin(2 * np.pi * 0.2 * t)     # slow drift
+    clean[:, 0, 0] = 0.2 * np.sin(2 * np.pi * 0.2 * t)  # slow drift
     clean[:, 0, 1] = 5.0
     rng = np.random.default_rng(3)
     noisy = clean + rng.normal(0, 0.05, clean.shape)
@@ -262,6 +273,7 @@ def test_one_euro_smooths_and_has_no_lag():
 
 # ---------------------------------------------------------------- resample
 
+
 def f_known(t):
     return np.sin(2 * np.pi * 0.5 * t) + 0.3 * t
 
@@ -272,7 +284,7 @@ def test_resample_100hz_to_24fps(method):
     t = np.arange(n) / 100.0
     pos = np.stack([f_known(t), 2 * f_known(t), -f_known(t) + 1], -1)[:, None]
     tr = make_track(pos, rate=100.0, first_frame=1)
-    tr.positions[300:321] = np.nan              # source times 3.00-3.20 s
+    tr.positions[300:321] = np.nan  # source times 3.00-3.20 s
     snap = snapshot(tr)
 
     out = P.resample(tr, 24.0, method=method)
@@ -288,7 +300,7 @@ def test_resample_100hz_to_24fps(method):
     expect_nan = ((lo >= 300) & (lo <= 320)) | ((hi >= 300) & (hi <= 320))
     got_nan = np.isnan(out.positions[:, 0, 0])
     np.testing.assert_array_equal(got_nan, expect_nan)
-    assert expect_nan.sum() == 6          # 2.9583 s (299.58: next is 300) ... 3.2083 s (320.8)
+    assert expect_nan.sum() == 6  # 2.9583 s (299.58: next is 300) ... 3.2083 s (320.8)
     ok = ~got_nan
     want = np.stack([f_known(tn), 2 * f_known(tn), -f_known(tn) + 1], -1)
     assert np.abs(out.positions[ok, 0] - want[ok]).max() < 1e-3
@@ -297,19 +309,25 @@ def test_resample_100hz_to_24fps(method):
 
 
 def test_resample_sample_counts_and_upsampling():
-    for n, src, dst, expect in [(101, 100.0, 24.0, 25), (100, 100.0, 24.0, 24), (1, 60.0, 24.0, 1),
-                                (61, 60.0, 24.0, 25), (11, 10.0, 30.0, 31), (1499, 60.0, 24.0, 600)]:
+    for n, src, dst, expect in [
+        (101, 100.0, 24.0, 25),
+        (100, 100.0, 24.0, 24),
+        (1, 60.0, 24.0, 1),
+        (61, 60.0, 24.0, 25),
+        (11, 10.0, 30.0, 31),
+        (1499, 60.0, 24.0, 600),
+    ]:
         tr = make_track(np.zeros((n, 1, 3)), rate=src)
         assert P.resample(tr, dst).n_frames == expect == math.floor((n - 1) / src * dst + 1e-9) + 1
     # Upsampling 10 -> 30 Hz of a cubic: linear is exact on the source samples, cubic everywhere.
     t = np.arange(11) / 10.0
-    y = t ** 3 - t
+    y = t**3 - t
     tr = make_track(np.stack([y, y, y], -1)[:, None], rate=10.0)
     lin = P.resample(tr, 30.0)
     cub = P.resample(tr, 30.0, "cubic")
     tn = P.time_of(cub)
     np.testing.assert_allclose(lin.positions[::3, 0, 0], y, atol=1e-12)
-    np.testing.assert_allclose(cub.positions[:, 0, 0], tn ** 3 - tn, atol=1e-12)
+    np.testing.assert_allclose(cub.positions[:, 0, 0], tn**3 - tn, atol=1e-12)
     assert "low-passed" not in lin.warnings[-1]
 
 
@@ -321,6 +339,7 @@ def test_resample_bad_rate():
 
 
 # ---------------------------------------------------------------- frames
+
 
 def test_select_frames_and_first_frame():
     tr, clean = sine_track(n=100, markers=2, first_frame=1)
@@ -358,6 +377,7 @@ def test_select_frames_and_first_frame():
 
 # ---------------------------------------------------------------- markers and names
 
+
 def test_select_markers():
     pos = np.arange(4 * 5 * 3, dtype=float).reshape(4, 5, 3)
     tr = make_track(pos, names=["Nose", "Brow_L", "Brow_R", "Jaw", "Chin"])
@@ -387,7 +407,11 @@ def test_strip_prefixes():
     assert P.strip_prefixes(["Subject:LBrow", "Subject:Nose", "Jaw"]) == ["LBrow", "Nose", "Jaw"]
     # Collisions keep their prefix; the rest are stripped.
     assert P.strip_prefixes(["Body1:Marker1", "Body2:Marker1", "Body1:Marker2", "Unlabeled:1000"]) == [
-        "Body1:Marker1", "Body2:Marker1", "Marker2", "1000"]
+        "Body1:Marker1",
+        "Body2:Marker1",
+        "Marker2",
+        "1000",
+    ]
     # A bare name keeps its spot, the prefixed one keeps its prefix.
     assert P.strip_prefixes(["Marker1", "RigidBody:Marker1"]) == ["Marker1", "RigidBody:Marker1"]
     # Only as many parts as needed.
@@ -400,22 +424,47 @@ def test_strip_prefixes():
     out = P.strip_subject_prefixes(tr)
     assert_unchanged(tr, snap)
     assert out.names == ["Nose", "Sub:Jaw", "Other:Jaw"]
-    assert out.warnings[-1] == ("removed name prefixes from 1 markers (e.g. 'Sub:Nose' -> 'Nose'); "
-                                "2 kept a prefix to stay unique")
+    assert out.warnings[-1] == (
+        "removed name prefixes from 1 markers (e.g. 'Sub:Nose' -> 'Nose'); 2 kept a prefix to stay unique"
+    )
 
 
 def test_strip_prefixes_on_real_motive_names(shared_data):
     # Names as a real OptiTrack Motive export writes them (its 'Name' header row, one per X/Y/Z column).
     import csv
+
     with open(shared_data / "motive_csv" / "hmv-s16_sample_optitrack_take_v1.21.csv", newline="") as f:
         rows = list(csv.reader(f))
     kinds, names = rows[2], rows[3]
     markers = list(dict.fromkeys(n for k, n in zip(kinds, names) if k in ("Marker", "Rigid Body Marker")))
-    assert markers == ["Rigid Body 1_1", "Rigid Body 1_2", "Rigid Body 1_3", "Unlabeled:108", "Unlabeled:110",
-                       "Unlabeled:111", "Rigid Body 1:Marker1", "Rigid Body 1:Marker2", "Rigid Body 1:Marker3",
-                       "Unlabeled:105", "Unlabeled:107", "Unlabeled:106"]
-    assert P.strip_prefixes(markers) == ["Rigid Body 1_1", "Rigid Body 1_2", "Rigid Body 1_3", "108", "110",
-                                         "111", "Marker1", "Marker2", "Marker3", "105", "107", "106"]
+    assert markers == [
+        "Rigid Body 1_1",
+        "Rigid Body 1_2",
+        "Rigid Body 1_3",
+        "Unlabeled:108",
+        "Unlabeled:110",
+        "Unlabeled:111",
+        "Rigid Body 1:Marker1",
+        "Rigid Body 1:Marker2",
+        "Rigid Body 1:Marker3",
+        "Unlabeled:105",
+        "Unlabeled:107",
+        "Unlabeled:106",
+    ]
+    assert P.strip_prefixes(markers) == [
+        "Rigid Body 1_1",
+        "Rigid Body 1_2",
+        "Rigid Body 1_3",
+        "108",
+        "110",
+        "111",
+        "Marker1",
+        "Marker2",
+        "Marker3",
+        "105",
+        "107",
+        "106",
+    ]
     # Two rigid bodies with the same marker names keep their body names.
     two = markers[6:9] + [n.replace("Body 1", "Body 2") for n in markers[6:9]]
     assert P.strip_prefixes(two) == two
@@ -437,10 +486,29 @@ def test_rename_markers():
 
 
 def test_match_names():
-    targets = ["Brow_L_Out", "Brow_R_Out", "Brow_L_In", "Nose_Tip", "Mouth_Corner_L", "Mouth_Corner_R",
-               "Lip_Upper_M", "Chin_M", "ForeHead_L"]
-    sources = ["Subject:LBrow_Out", "Subject:RBrow_Out", "subject:brow-l-in", "NOSE TIP", "Left_Mouth_Corner",
-               "Mouth.Corner.Right", "M_Upper_Lip", "Chin", "Forehead_L", "Ear_L"]
+    targets = [
+        "Brow_L_Out",
+        "Brow_R_Out",
+        "Brow_L_In",
+        "Nose_Tip",
+        "Mouth_Corner_L",
+        "Mouth_Corner_R",
+        "Lip_Upper_M",
+        "Chin_M",
+        "ForeHead_L",
+    ]
+    sources = [
+        "Subject:LBrow_Out",
+        "Subject:RBrow_Out",
+        "subject:brow-l-in",
+        "NOSE TIP",
+        "Left_Mouth_Corner",
+        "Mouth.Corner.Right",
+        "M_Upper_Lip",
+        "Chin",
+        "Forehead_L",
+        "Ear_L",
+    ]
     m = P.match_names(sources, targets)
     assert m == {
         "Subject:LBrow_Out": "Brow_L_Out",
@@ -456,14 +524,15 @@ def test_match_names():
     assert "Chin" not in m and "Ear_L" not in m
     # Sides must agree; an ambiguous key matches nothing; one-to-one.
     assert P.match_names(["Brow_Out"], ["Brow_L_Out", "Brow_R_Out"]) == {}
-    assert P.match_names(["LBrow"], ["Brow_L", "L_Brow"]) == {"LBrow": "L_Brow"}       # 'lbrow' exact wins
-    assert P.match_names(["Brow-L", "Brow L"], ["Brow_L"]) == {}                       # two claim it
+    assert P.match_names(["LBrow"], ["Brow_L", "L_Brow"]) == {"LBrow": "L_Brow"}  # 'lbrow' exact wins
+    assert P.match_names(["Brow-L", "Brow L"], ["Brow_L"]) == {}  # two claim it
     assert P.match_names(["Jaw", "jaw"], ["Jaw", "JAW"]) == {"Jaw": "Jaw"}
     assert P.match_names(["Nose"], ["Nose"]) == {"Nose": "Nose"}
     assert P.match_names([], ["Nose"]) == {}
 
 
 # ---------------------------------------------------------------- summary and pipeline
+
 
 def test_summarize_and_format():
     tr, _ = sine_track(n=121, rate=60.0, markers=3, first_frame=1)
@@ -479,8 +548,10 @@ def test_summarize_and_format():
     assert d["gap_percent_per_marker"]["M2"] == pytest.approx(100 * 80 / 121)
     assert d["filled"] == 3 and d["unfilled_gaps"] == 1 and d["mostly_missing"] == ["M2"]
     assert d["warnings"] == out.warnings
-    assert P.format_summary(d) == ("3 markers, 121 frames (1-121) at 60 Hz, 2.00 s, 3D, units cm, 22.0% gaps, "
-                                   "3 samples filled, 1 gaps unfilled, 1 markers mostly missing")
+    assert P.format_summary(d) == (
+        "3 markers, 121 frames (1-121) at 60 Hz, 2.00 s, 3D, units cm, 22.0% gaps, "
+        "3 samples filled, 1 gaps unfilled, 1 markers mostly missing"
+    )
     plain = P.summarize(tr)
     assert plain["filled"] == 0 and plain["unfilled_gaps"] is None
     tr.rate_from_file = False
@@ -491,24 +562,38 @@ def test_process_runs_the_steps_in_order():
     n, rate = 600, 100.0
     t = np.arange(n) / rate
     clean = np.stack([np.sin(2 * np.pi * 0.5 * t), np.cos(2 * np.pi * 0.5 * t), 0.1 * t], -1)
-    clean = np.stack([clean, 2 * clean, clean + 1], 1)          # 3 markers
+    clean = np.stack([clean, 2 * clean, clean + 1], 1)  # 3 markers
     rng = np.random.default_rng(11)
     noisy = clean + rng.normal(0, 0.03, clean.shape)
-    noisy[200:208, 0] = np.nan                                  # short gap: filled, then filtered
-    noisy[400:450, 1] = np.nan                                  # long gap: stays
+    noisy[200:208, 0] = np.nan  # short gap: filled, then filtered
+    noisy[400:450, 1] = np.nan  # long gap: stays
     tr = make_track(noisy, names=["S:Nose", "S:Jaw", "S:Chin"], rate=rate, first_frame=1)
     snap = snapshot(tr)
 
-    out, summary = P.process(tr, strip_prefixes=True, markers=["Nose", "S:Jaw"], frame_range=(51, 550),
-                             fill_max_gap=10, fill_method="cubic", cutoff_hz=20.0, rate=24.0)
+    out, summary = P.process(
+        tr,
+        strip_prefixes=True,
+        markers=["Nose", "S:Jaw"],
+        frame_range=(51, 550),
+        fill_max_gap=10,
+        fill_method="cubic",
+        cutoff_hz=20.0,
+        rate=24.0,
+    )
     assert_unchanged(tr, snap)
-    assert summary["steps"] == ["strip_prefixes", "select_markers", "select_frames", "fill_gaps",
-                                "filter_jitter", "resample"]
+    assert summary["steps"] == [
+        "strip_prefixes",
+        "select_markers",
+        "select_frames",
+        "fill_gaps",
+        "filter_jitter",
+        "resample",
+    ]
     assert out.names == ["Nose", "Jaw"]
     # 20 Hz is fine at 100 Hz but above 24 fps's Nyquist: the filter ran before the resample.
     assert out.rate == 24.0 and out.first_frame == 51
     assert out.n_frames == math.floor(499 / 100 * 24) + 1
-    tn = P.time_of(out) + 0.5                                   # frame 51 is 0.5 s into the take
+    tn = P.time_of(out) + 0.5  # frame 51 is 0.5 s into the take
     want = np.stack([np.sin(2 * np.pi * 0.5 * tn), np.cos(2 * np.pi * 0.5 * tn), 0.1 * tn], -1)
     # The filled gap (source 2.00-2.07 s) is finite and on the curve; the long gap is still a gap.
     in_gap = (tn >= 2.0) & (tn < 2.08)
@@ -524,8 +609,17 @@ def test_process_runs_the_steps_in_order():
     assert [(g.marker, g.start, g.length, g.kind) for g in rep.unfilled] == [("Jaw", 401, 50, "long")]
     assert summary["filled"] == 8 and summary["rate"] == 24.0 and summary["frames"] == out.n_frames
     text = " | ".join(out.warnings)
-    order = [text.index(s) for s in ("removed name prefixes", "kept 2 of 3", "kept frames 51-550",
-                                     "filled 8", "jitter filtered", "resampled")]
+    order = [
+        text.index(s)
+        for s in (
+            "removed name prefixes",
+            "kept 2 of 3",
+            "kept frames 51-550",
+            "filled 8",
+            "jitter filtered",
+            "resampled",
+        )
+    ]
     assert order == sorted(order)
 
     # Filtering first would have smeared noise into the gap's neighbours and left the gap NaN:
@@ -552,8 +646,14 @@ def test_process_on_real_animface_take(shared_data):
     path = shared_data / "face_mocap" / "AnimFace_CheeksMoCap_41markers_60Hz.csv"
     tr = load_track(path, default_rate=25.0)
     raw = tr.positions.copy()
-    out, summary = P.process(tr, fill_max_gap=10, cutoff_hz=6.0, rate=24.0, frame_range=(100, 1099),
-                             markers=["ForeHead_M", "Mouth_Lend", "Chin_R2"])
+    out, summary = P.process(
+        tr,
+        fill_max_gap=10,
+        cutoff_hz=6.0,
+        rate=24.0,
+        frame_range=(100, 1099),
+        markers=["ForeHead_M", "Mouth_Lend", "Chin_R2"],
+    )
     np.testing.assert_array_equal(tr.positions, raw)
     assert out.names == ["ForeHead_M", "Mouth_Lend", "Chin_R2"]
     assert out.n_frames == math.floor(999 / 60 * 24) + 1 == 400 and out.first_frame == 100
@@ -573,8 +673,10 @@ def test_process_on_real_animface_take(shared_data):
 
 
 def test_importing_the_module_does_not_load_scipy():
-    code = ("import sys; import addon.core.processing, addon.core; "
-            "print(any(m == 'scipy' or m.startswith('scipy.') for m in sys.modules))")
+    code = (
+        "import sys; import addon.core.processing, addon.core; "
+        "print(any(m == 'scipy' or m.startswith('scipy.') for m in sys.modules))"
+    )
     root = Path(__file__).resolve().parents[2]
     res = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
     assert res.stdout.strip() == "False"

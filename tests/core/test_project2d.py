@@ -11,16 +11,15 @@ import math
 import numpy as np
 import pytest
 
-from addon.core import FaceLBSError
-from addon.core import meshgeom
+from addon.core import FaceLBSError, meshgeom
 from addon.core import project2d as P
 from addon.core.track import Track
 
 # ---------------------------------------------------------------- the synthetic face
 
-A, B, C = 1.0, 1.3, 0.6          # half width, half height, depth of the bump (mesh units)
-NX, NZ = 41, 53                  # grid vertices
-ORIGIN = np.array([0.3, -0.2, 1.5])   # the face is not at the origin
+A, B, C = 1.0, 1.3, 0.6  # half width, half height, depth of the bump (mesh units)
+NX, NZ = 41, 53  # grid vertices
+ORIGIN = np.array([0.3, -0.2, 1.5])  # the face is not at the origin
 
 
 def _height(x, z):
@@ -34,7 +33,7 @@ ZS = np.linspace(-B, B, NZ)
 
 def face_mesh():
     """(verts, tris) of the face looking along -Y (Blender's front view), up +Z."""
-    gx, gz = np.meshgrid(XS, ZS, indexing="ij")          # (NX, NZ)
+    gx, gz = np.meshgrid(XS, ZS, indexing="ij")  # (NX, NZ)
     verts = np.stack([gx, -_height(gx, gz), gz], -1).reshape(-1, 3) + ORIGIN
     i, j = np.meshgrid(np.arange(NX - 1), np.arange(NZ - 1), indexing="ij")
     v00 = (i * NZ + j).ravel()
@@ -64,9 +63,17 @@ def grid_point(ix, iz):
 
 # Neutral positions on grid vertices (so the feature points are mesh vertices),
 # the first four are "stable" (forehead, nose bridge: they do not move).
-NEUTRAL_GRID = [(14, 44), (20, 46), (26, 44), (20, 36),      # stable
-                (22, 26), (12, 14), (28, 14), (20, 10),      # moving
-                (22, 30)]                                    # slides across the cheek
+NEUTRAL_GRID = [
+    (14, 44),
+    (20, 46),
+    (26, 44),
+    (20, 36),  # stable
+    (22, 26),
+    (12, 14),
+    (28, 14),
+    (20, 10),  # moving
+    (22, 30),
+]  # slides across the cheek
 STABLE = [0, 1, 2, 3]
 SLIDER = 8
 F = 60
@@ -74,7 +81,7 @@ F = 60
 
 def take_3d():
     """(F, M, 3) true marker positions on the surface, mesh space; frame 0 is the neutral."""
-    n0 = np.array([grid_point(ix, iz) for ix, iz in NEUTRAL_GRID])     # (M, 2) face (x, z)
+    n0 = np.array([grid_point(ix, iz) for ix, iz in NEUTRAL_GRID])  # (M, 2) face (x, z)
     t = np.linspace(0.0, 1.0, F)
     amp = np.zeros((len(n0), 2))
     amp[4:8] = [[0.05, 0.12], [-0.08, -0.06], [0.09, -0.07], [0.0, -0.2]]
@@ -120,6 +127,7 @@ def ray_cast():
 
 # ---------------------------------------------------------------- front plane
 
+
 def test_front_basis_blender_front_view():
     u, v, w = P.front_basis("-Y")
     # Image right is the character's left (+X), up is +Z, the camera sits at -Y looking along +Y = -w.
@@ -146,6 +154,7 @@ def test_front_basis_y_up_mesh_and_bad_axes():
 
 # ---------------------------------------------------------------- 2D similarity
 
+
 def _known_sim(src):
     c, s = math.cos(-1.1), math.sin(-1.1)
     return 0.37 * src @ np.array([[c, -s], [s, c]]).T + [5.0, -2.0]
@@ -168,10 +177,10 @@ def test_fit_similarity_2d_weights_and_gaps():
     rng = np.random.default_rng(4)
     src = rng.normal(size=(10, 2))
     dst = _known_sim(src)
-    dst[0] += [3.0, 3.0]                       # an outlier...
+    dst[0] += [3.0, 3.0]  # an outlier...
     w = np.ones(10)
-    w[0] = 0.0                                 # ...weighted out
-    src[5] = np.nan                            # a gap
+    w[0] = 0.0  # ...weighted out
+    src[5] = np.nan  # a gap
     sim = P.fit_similarity_2d(src, dst, weights=w)
     assert sim.s == pytest.approx(0.37, rel=1e-12)
     assert np.isnan(sim.residuals[0]) and np.isnan(sim.residuals[5])
@@ -188,7 +197,7 @@ def test_fit_similarity_2d_never_reflects_unless_told_y_down():
     mirrored = src * [1.0, -1.0] + [0.0, 1080.0]
     sim = P.fit_similarity_2d(mirrored, dst)
     assert np.linalg.det(sim.R) == pytest.approx(1.0)
-    assert sim.rms > 0.05                     # a proper similarity cannot undo the mirror
+    assert sim.rms > 0.05  # a proper similarity cannot undo the mirror
     fixed = P.fit_similarity_2d(mirrored, dst, y_down=True)
     assert fixed.rms < 1e-12
     assert np.allclose(fixed.apply(mirrored), dst, atol=1e-12)
@@ -211,15 +220,16 @@ def test_flip_y():
     assert np.allclose(P.flip_y(p, 1080)[0, 0], [10.0, 1060.0])
     assert np.allclose(P.flip_y(p)[0, 0], [10.0, -20.0])
     assert np.isnan(P.flip_y(p, 1080)[1, 0, 0])
-    assert p[0, 0, 1] == 20.0                  # the input is not changed
+    assert p[0, 0, 1] == 20.0  # the input is not changed
 
 
 # ---------------------------------------------------------------- the face map and 3D motion
 
+
 def _truth_and_pixels(y_down=False, view_axis="-Y"):
     verts, tris = face_mesh()
     pos = take_3d()
-    px = to_pixels(pos, y_down=y_down)        # projected in the front view before any re-orientation
+    px = to_pixels(pos, y_down=y_down)  # projected in the front view before any re-orientation
     if view_axis == "Z":
         verts, pos = rotate_to_y_up(verts), rotate_to_y_up(pos)
     fp = pos[0].copy()
@@ -249,7 +259,7 @@ def test_zero_depth_reproduces_the_in_plane_motion(y_down, view_axis):
     assert rel_err(out @ v, pos @ v) < 1e-9
     # dF has no w component: every frame keeps the feature point's depth.
     assert np.abs(out @ w - (fp @ w)[None]).max() < 1e-12
-    assert np.array_equal(out[0], fp)                     # the neutral frame lands exactly
+    assert np.array_equal(out[0], fp)  # the neutral frame lands exactly
 
 
 @pytest.mark.parametrize("y_down", [False, True])
@@ -257,8 +267,9 @@ def test_zero_depth_reproduces_the_in_plane_motion(y_down, view_axis):
 def test_surface_depth_follows_the_mesh(y_down, view_axis, ray_cast):
     verts, tris, pos, px, fp = _truth_and_pixels(y_down, view_axis)
     sim = P.face_map_2d(px[0], fp, view_axis, y_down=y_down)
-    out, info = P.motion_3d_from_2d(px, px[0], fp, sim, view_axis=view_axis, depth="SURFACE",
-                                    mesh=(verts, tris), return_info=True)
+    out, info = P.motion_3d_from_2d(
+        px, px[0], fp, sim, view_axis=view_axis, depth="SURFACE", mesh=(verts, tris), return_info=True
+    )
     assert not info.missed.any() and not info.occluded.any()
     size = float(np.ptp(verts, axis=0).max())
     assert np.abs(out - pos).max() < 1e-9 * size
@@ -273,9 +284,9 @@ def test_marker_sliding_across_the_cheek_follows_the_curve(ray_cast):
     verts, tris, pos, px, fp = _truth_and_pixels()
     sim = P.face_map_2d(px[0], fp)
     out = P.motion_3d_from_2d(px, px[0], fp, sim, depth="SURFACE", mesh=(verts, tris))
-    track = out[:, SLIDER] - ORIGIN                       # face coordinates
+    track = out[:, SLIDER] - ORIGIN  # face coordinates
     x = track[:, 0]
-    assert x.max() - x.min() > 0.7                        # it travels most of the way to the edge
+    assert x.max() - x.min() > 0.7  # it travels most of the way to the edge
     # Its depth is the bump's depth wherever it is (analytic surface, up to the mesh's facets)...
     assert np.abs(-track[:, 1] - _height(x, track[:, 2])).max() < 0.02
     # ...so moving outwards it sinks back towards the plate: about half its depth is lost on the way.
@@ -291,13 +302,12 @@ def test_neutral_exact_despite_fit_residuals(ray_cast):
     """A drawn layout that does not quite fit the mesh: residuals are reported, the neutral still lands exactly."""
     verts, tris, pos, px, fp = _truth_and_pixels()
     rng = np.random.default_rng(9)
-    off = rng.normal(scale=4.0, size=px[0].shape)         # pixels
-    px_off = px + off[None]                               # the same motion from a slightly different layout
+    off = rng.normal(scale=4.0, size=px[0].shape)  # pixels
+    px_off = px + off[None]  # the same motion from a slightly different layout
     sim = P.face_map_2d(px_off[0], fp)
-    assert 0.002 < sim.rms < 0.05                         # about 4 px / 412 px per unit
+    assert 0.002 < sim.rms < 0.05  # about 4 px / 412 px per unit
     assert sim.residuals.shape == (len(fp),)
-    out, info = P.motion_3d_from_2d(px_off, px_off[0], fp, sim, depth="SURFACE", mesh=(verts, tris),
-                                    return_info=True)
+    out, info = P.motion_3d_from_2d(px_off, px_off[0], fp, sim, depth="SURFACE", mesh=(verts, tris), return_info=True)
     assert np.array_equal(out[0], fp)
     assert np.allclose(info.residuals, sim.residuals)
     # The motion itself is unchanged by the layout offset (the map's scale/rotation barely move).
@@ -311,12 +321,11 @@ def test_surface_ray_miss_falls_back_to_the_feature_point_depth(ray_cast):
     far = np.array([[1.5 * A + ORIGIN[0], ORIGIN[2] + 0.1]])
     px2[10:15, SLIDER] = to_pixels(np.stack([far[:, 0], [0.0], far[:, 1]], 1))[0]
     sim = P.face_map_2d(px2[0], fp)
-    out, info = P.motion_3d_from_2d(px2, px2[0], fp, sim, depth="SURFACE", mesh=(verts, tris),
-                                    return_info=True)
+    out, info = P.motion_3d_from_2d(px2, px2[0], fp, sim, depth="SURFACE", mesh=(verts, tris), return_info=True)
     assert info.missed[:, SLIDER].sum() == 5 and info.missed[10:15, SLIDER].all()
     assert info.missed.sum() == 5
-    assert np.allclose(out[10:15, SLIDER, 1], fp[SLIDER, 1])           # its feature point's depth
-    assert np.allclose(out[10:15, SLIDER, 0], far[0, 0])               # but still where the image says
+    assert np.allclose(out[10:15, SLIDER, 1], fp[SLIDER, 1])  # its feature point's depth
+    assert np.allclose(out[10:15, SLIDER, 0], far[0, 0])  # but still where the image says
     assert any("fell outside the mesh" in n for n in info.notes())
 
 
@@ -360,6 +369,7 @@ def test_gaps_stay_gaps_and_bad_input_is_refused(ray_cast):
 
 # ---------------------------------------------------------------- stabilization
 
+
 def _head_motion(n):
     """Per-frame image similarity of a head turning, nodding and drifting; identity at frame 0."""
     t = np.linspace(0.0, 1.0, n)
@@ -369,9 +379,12 @@ def _head_motion(n):
     return s, ang, tr
 
 
-def _apply_head(px, s, ang, tr, pivot=np.array([960.0, 540.0])):
+PIVOT = (960.0, 540.0)
+
+
+def _apply_head(px, s, ang, tr, pivot=PIVOT):
     c, sn = np.cos(ang), np.sin(ang)
-    R = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)     # (F, 2, 2)
+    R = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)  # (F, 2, 2)
     return s[:, None, None] * np.einsum("fab,fmb->fma", R, px - pivot) + pivot + tr[:, None, :]
 
 
@@ -379,7 +392,7 @@ def test_stabilize_2d_removes_known_head_motion():
     _v, _t, _pos, px, _fp = _truth_and_pixels()
     s, ang, tr = _head_motion(F)
     moved = _apply_head(px, s, ang, tr)
-    assert np.abs(moved - px).max() > 50                  # the head motion is big
+    assert np.abs(moved - px).max() > 50  # the head motion is big
     out, series, res = P.stabilize_2d(moved, moved[0], STABLE)
     assert rel_err(out, px) < 1e-9
     assert np.allclose(series.s, 1.0 / s, rtol=1e-9)
@@ -392,15 +405,15 @@ def test_stabilize_2d_holds_the_last_good_frame_through_dropouts():
     _v, _t, _pos, px, _fp = _truth_and_pixels()
     s, ang, tr = _head_motion(F)
     moved = _apply_head(px, s, ang, tr)
-    moved[20:24, STABLE[1:]] = np.nan                     # only one stable marker left: no fit
-    moved[0:2, STABLE[:3]] = np.nan                       # leading frames too
+    moved[20:24, STABLE[1:]] = np.nan  # only one stable marker left: no fit
+    moved[0:2, STABLE[:3]] = np.nan  # leading frames too
     out, series, res = P.stabilize_2d(moved, px[0], STABLE)
     held = np.zeros(F, dtype=bool)
     held[20:24] = held[0:2] = True
     assert series.held.tolist() == held.tolist()
     for f in range(20, 24):
         assert series.s[f] == series.s[19] and np.array_equal(series.R[f], series.R[19])
-    assert series.s[0] == series.s[2]                     # leading dropouts take the first good frame
+    assert series.s[0] == series.s[2]  # leading dropouts take the first good frame
     good = ~held
     assert rel_err(out[good], px[good]) < 1e-9
     # Held frames are off by the head motion since the last good frame: reported in the residuals.
@@ -424,14 +437,16 @@ def test_stabilize_2d_refuses_bad_stable_sets():
 
 # ---------------------------------------------------------------- the whole 2D -> 3D lift
 
+
 def test_lift_track_video_pixels_with_head_motion_to_surface_motion(ray_cast):
     verts, tris, pos, px, fp = _truth_and_pixels(y_down=True)
     s, ang, tr = _head_motion(F)
-    moved = _apply_head(px, s, ang, tr)                   # y-down video pixels of a moving head
+    moved = _apply_head(px, s, ang, tr)  # y-down video pixels of a moving head
     names = [f"m{j}" for j in range(len(fp))]
     track = Track(names=names, positions=moved, rate=30.0, units="px", source="take.mp4")
-    out, info = P.lift_track(track, fp, 0, y_down=True, depth="SURFACE", mesh=(verts, tris),
-                             stable=[names[j] for j in STABLE])
+    out, info = P.lift_track(
+        track, fp, 0, y_down=True, depth="SURFACE", mesh=(verts, tris), stable=[names[j] for j in STABLE]
+    )
     assert out.dims == 3 and out.names == names and out.rate == 30.0
     size = float(np.ptp(verts, axis=0).max())
     assert np.abs(out.positions - pos).max() < 1e-8 * size
@@ -450,15 +465,17 @@ def test_lift_track_video_pixels_with_head_motion_to_surface_motion(ray_cast):
 def test_surface_lift_stays_on_a_real_face_mesh(ray_cast, shared_data):
     """The sample take on the MediaPipe face, seen from the front: SURFACE markers lie ON the mesh."""
     from addon.core import meshgeom, sample
+
     verts, tris = meshgeom.load_obj(shared_data / "meshes" / "mediapipe_canonical_face_model.obj")
-    fp = sample.place_markers(verts, front_axis="Z", up_axis="Y")        # Y up, looking along +Z
+    fp = sample.place_markers(verts, front_axis="Z", up_axis="Y")  # Y up, looking along +Z
     take = sample.sample_performance(fp, jitter=0.0, front_axis="Z", up_axis="Y").positions
     u, v, w = P.front_basis("Z")
     px = np.stack([take @ u, take @ v], -1) * 37.0 + [500.0, 400.0]
     sim = P.face_map_2d(px[0], fp, "Z")
-    out, info = P.motion_3d_from_2d(px, px[0], fp, sim, view_axis="Z", depth="SURFACE",
-                                    mesh=(verts, tris), return_info=True)
-    assert not info.occluded.any()                 # place_markers picks vertices the camera sees
+    out, info = P.motion_3d_from_2d(
+        px, px[0], fp, sim, view_axis="Z", depth="SURFACE", mesh=(verts, tris), return_info=True
+    )
+    assert not info.occluded.any()  # place_markers picks vertices the camera sees
     assert np.array_equal(out[0], fp)
     assert np.abs((out - take) @ u).max() < 1e-9 and np.abs((out - take) @ v).max() < 1e-9
     # The mesh ends at the chin: opening the jaw takes Chin_M past its outline, flagged, nothing else.
@@ -468,6 +485,5 @@ def test_surface_lift_stays_on_a_real_face_mesh(ray_cast, shared_data):
     _c, _t, dist = meshgeom.closest_points(out[on], verts, tris)
     assert dist.max() < 1e-9
     # ZERO depth leaves the surface by up to 0.6 cm on this take; that is what SURFACE fixes.
-    _c, _t, dist0 = meshgeom.closest_points(P.motion_3d_from_2d(px, px[0], fp, sim, view_axis="Z")[on],
-                                            verts, tris)
+    _c, _t, dist0 = meshgeom.closest_points(P.motion_3d_from_2d(px, px[0], fp, sim, view_axis="Z")[on], verts, tris)
     assert dist0.max() > 0.3

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[2]
-SHARED_DATA = ROOT.parent / "shared" / "data"   # as tests/conftest.py: referenced in place, never copied
+SHARED_DATA = ROOT.parent / "shared" / "data"  # as tests/conftest.py: referenced in place, never copied
 
 spec = importlib.util.spec_from_file_location("facelbs_quality", ROOT / "scripts" / "quality.py")
 quality = importlib.util.module_from_spec(spec)
@@ -19,12 +19,45 @@ spec.loader.exec_module(quality)
 from addon.core import surface_weights  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 
-FACE_SKIN = np.arange(9409)     # ICT FaceKit: vertices 0-9408 are the face skin
+FACE_SKIN = np.arange(9409)  # ICT FaceKit: vertices 0-9408 are the face skin
 # 33 markers: farthest-point sampling over the surface of the front face skin (face-skin vertices
 # whose normal is within 60 degrees of +Z), starting at the nose tip (the most forward vertex).
 # test_marker_list_is_the_fps_sample re-derives it.
-MARKERS = [4841, 8776, 7964, 7237, 8343, 9305, 3225, 966, 225, 8882, 2661, 2062, 9326, 2208, 8614, 2817, 9107,
-           9134, 7115, 7842, 6297, 1865, 2142, 9069, 8253, 5605, 1606, 5300, 8944, 4836, 3630, 9045, 2464]
+MARKERS = [
+    4841,
+    8776,
+    7964,
+    7237,
+    8343,
+    9305,
+    3225,
+    966,
+    225,
+    8882,
+    2661,
+    2062,
+    9326,
+    2208,
+    8614,
+    2817,
+    9107,
+    9134,
+    7115,
+    7842,
+    6297,
+    1865,
+    2142,
+    9069,
+    8253,
+    5605,
+    1606,
+    5300,
+    8944,
+    4836,
+    3630,
+    9045,
+    2464,
+]
 
 
 @pytest.fixture(scope="module")
@@ -48,7 +81,7 @@ def test_smile_meets_the_goal(ict):
     assert len(rows) == 6
     smooth = rows[("GEODESIC", "SMOOTH")]
     assert smooth["rms"] <= 0.45 and smooth["seam"] <= 2.0
-    assert 0.35 < smooth["rms"]                      # a real measurement, not a degenerate one
+    assert 0.35 < smooth["rms"]  # a real measurement, not a degenerate one
     for (method, falloff), r in rows.items():
         if falloff != "SMOOTH":
             # The hard clusters have seams and do worse.
@@ -66,8 +99,9 @@ def test_marker_list_is_the_fps_sample(ict):
 
 def mirror_map(verts):
     from scipy.spatial import cKDTree
+
     dist, idx = cKDTree(verts).query(verts * [-1.0, 1.0, 1.0])
-    assert dist.max() < 0.05                           # the ICT head is symmetric
+    assert dist.max() < 0.05  # the ICT head is symmetric
     return idx
 
 
@@ -88,15 +122,16 @@ def test_unseen_smooth_fields(ict):
     face = FACE_SKIN
     # A broad smooth bump on the right cheek (straight-line falloff) ...
     c = neutral[face][np.argmin(np.linalg.norm(neutral[face] - [-4.0, -2.0, 9.0], axis=1))]
-    bump = np.exp(-((neutral - c) ** 2).sum(axis=1) / (2 * 3.0 ** 2))[:, None] * [0.3, 0.8, 0.4]
+    bump = np.exp(-((neutral - c) ** 2).sum(axis=1) / (2 * 3.0**2))[:, None] * [0.3, 0.8, 0.4]
     # ... and random bumps that follow the surface (each lip on its own).
     from scipy.sparse import csgraph
+
     g = surface_weights.mesh_graph(neutral, tris=tris)
     centres = ([2, -4.5, 10.5], [-3, 4, 10], [0, -7, 10])
     src = [int(np.argmin(np.linalg.norm(neutral[face] - p, axis=1))) for p in centres]
     d = np.nan_to_num(csgraph.dijkstra(g, indices=src).T, posinf=1e3)
     amp = np.random.default_rng(1).normal(size=(3, 3)) * 0.6
-    surf = sum(np.exp(-(d[:, i] / 3.0) ** 2)[:, None] * amp[i] for i in range(3))
+    surf = sum(np.exp(-((d[:, i] / 3.0) ** 2))[:, None] * amp[i] for i in range(3))
     for name, field, bound in (("cheek bump", bump, 0.35), ("surface bumps", surf, 0.65)):
         rows = by_pair(quality.evaluate(neutral, neutral + field, tris, MARKERS, face))
         smooth = rows[("GEODESIC", "SMOOTH")]
@@ -108,6 +143,7 @@ def test_geodesic_keeps_the_lips_apart(ict):
     # The closed lips touch (< 1 mm) but are connected only at the mouth corners.
     neutral, _, tris, _ = ict
     from addon.core import weights
+
     lower, upper = 5519, 5532
     assert np.linalg.norm(neutral[lower] - neutral[upper]) < 0.1
     mk = MARKERS + [lower]
@@ -123,9 +159,18 @@ def test_geodesic_keeps_the_lips_apart(ict):
 
 def test_cli_prints_every_pair(ict, capsys):
     _, _, _, meshes = ict
-    rc = quality.main([str(meshes / "ictfacekit_generic_neutral_mesh.obj"),
-                       str(meshes / "ictfacekit_mouthSmile_L.obj"), "--region", "0-9408",
-                       "--fps", "33", "--front", "+Z"])
+    rc = quality.main(
+        [
+            str(meshes / "ictfacekit_generic_neutral_mesh.obj"),
+            str(meshes / "ictfacekit_mouthSmile_L.obj"),
+            "--region",
+            "0-9408",
+            "--fps",
+            "33",
+            "--front",
+            "+Z",
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0
     assert "markers: " + ",".join(map(str, MARKERS)) in out

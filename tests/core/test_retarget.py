@@ -10,15 +10,30 @@ from addon.core.errors import FaceLBSError
 
 # An actor's neutral markers (metres, capture space): a 15 x 18 cm face, with a compact mouth.
 LAYOUT = {
-    "ForeHead_L": (0.40, 0.80), "ForeHead_M": (0.00, 0.85), "ForeHead_R": (-0.40, 0.80),
-    "Temple_L": (0.92, 0.45), "Temple_R": (-0.92, 0.45), "Nose_Bridge": (0.00, 0.40),
-    "Nose_Tip": (0.00, 0.05), "Brow_L": (0.35, 0.60), "Brow_R": (-0.35, 0.60),
-    "Eye_L": (0.35, 0.30), "Eye_R": (-0.35, 0.30),
-    "Cheek_L": (0.60, 0.00), "Cheek_R": (-0.60, 0.00),
-    "Mouth_Corner_L": (0.30, -0.45), "Mouth_Corner_R": (-0.30, -0.45),
-    "Lip_Upper_M": (0.00, -0.38), "Lip_Upper_L": (0.14, -0.40), "Lip_Upper_R": (-0.14, -0.40),
-    "Lip_Lower_M": (0.00, -0.55), "Lip_Lower_L": (0.14, -0.53), "Lip_Lower_R": (-0.14, -0.53),
-    "Jaw_L": (0.75, -0.70), "Jaw_R": (-0.75, -0.70), "Chin_M": (0.00, -0.95),
+    "ForeHead_L": (0.40, 0.80),
+    "ForeHead_M": (0.00, 0.85),
+    "ForeHead_R": (-0.40, 0.80),
+    "Temple_L": (0.92, 0.45),
+    "Temple_R": (-0.92, 0.45),
+    "Nose_Bridge": (0.00, 0.40),
+    "Nose_Tip": (0.00, 0.05),
+    "Brow_L": (0.35, 0.60),
+    "Brow_R": (-0.35, 0.60),
+    "Eye_L": (0.35, 0.30),
+    "Eye_R": (-0.35, 0.30),
+    "Cheek_L": (0.60, 0.00),
+    "Cheek_R": (-0.60, 0.00),
+    "Mouth_Corner_L": (0.30, -0.45),
+    "Mouth_Corner_R": (-0.30, -0.45),
+    "Lip_Upper_M": (0.00, -0.38),
+    "Lip_Upper_L": (0.14, -0.40),
+    "Lip_Upper_R": (-0.14, -0.40),
+    "Lip_Lower_M": (0.00, -0.55),
+    "Lip_Lower_L": (0.14, -0.53),
+    "Lip_Lower_R": (-0.14, -0.53),
+    "Jaw_L": (0.75, -0.70),
+    "Jaw_R": (-0.75, -0.70),
+    "Chin_M": (0.00, -0.95),
 }
 NAMES = list(LAYOUT)
 MOUTH = [i for i, n in enumerate(NAMES) if n.startswith(("Mouth", "Lip"))]
@@ -26,7 +41,7 @@ MOUTH = [i for i, n in enumerate(NAMES) if n.startswith(("Mouth", "Lip"))]
 
 def actor_neutral():
     u, v = np.array(list(LAYOUT.values())).T
-    z = 0.06 * np.sqrt(np.clip(1 - u ** 2 - v ** 2, 0.04, None))
+    z = 0.06 * np.sqrt(np.clip(1 - u**2 - v**2, 0.04, None))
     return np.stack([0.075 * u, 0.09 * v, z], axis=1) + np.array([0.1, 1.6, 0.3])
 
 
@@ -36,7 +51,7 @@ def rotation(axis, angle):
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
-S_SIM = 12.5                                    # metres -> a character in decimetre-ish units
+S_SIM = 12.5  # metres -> a character in decimetre-ish units
 R_SIM = rotation([0.2, 1.0, -0.4], 1.1)
 T_SIM = np.array([3.0, -2.0, 0.5])
 CAP = actor_neutral()
@@ -65,6 +80,7 @@ def knn_mouth_only(k):
 
 # ---------------------------------------------------------------- similarity, gains
 
+
 def test_offsets_turn_and_scale_with_the_similarity_translation_ignored():
     d = offsets()
     got = RT.retarget_offsets(d, S_SIM, R_SIM)
@@ -78,7 +94,7 @@ def test_offsets_turn_and_scale_with_the_similarity_translation_ignored():
     a, b = d[0, 0], d[0, 1]
     ga, gb = got[0, 0], got[0, 1]
     assert np.linalg.norm(ga) == pytest.approx(S_SIM * np.linalg.norm(a), rel=1e-12)
-    assert ga @ gb == pytest.approx(S_SIM ** 2 * (a @ b), rel=1e-10)
+    assert ga @ gb == pytest.approx(S_SIM**2 * (a @ b), rel=1e-10)
     # One frame (markers, 3) works too.
     np.testing.assert_allclose(RT.retarget_offsets(d[0], S_SIM, R_SIM), want[0], rtol=0, atol=1e-15)
 
@@ -88,8 +104,9 @@ def test_global_and_per_marker_gains():
     base = RT.retarget_offsets(d, S_SIM, R_SIM)
     np.testing.assert_allclose(RT.retarget_offsets(d, S_SIM, R_SIM, gain=0.5), 0.5 * base, rtol=1e-15)
     g = np.linspace(0.0, 2.0, len(NAMES))
-    np.testing.assert_allclose(RT.retarget_offsets(d, S_SIM, R_SIM, gain=2.0, marker_gains=g),
-                               2.0 * g[None, :, None] * base, rtol=1e-15)
+    np.testing.assert_allclose(
+        RT.retarget_offsets(d, S_SIM, R_SIM, gain=2.0, marker_gains=g), 2.0 * g[None, :, None] * base, rtol=1e-15
+    )
     by_name = RT.retarget_offsets(d, S_SIM, R_SIM, marker_gains={"Jaw_L": 1.5, "Brow_R": 0.0}, names=NAMES)
     want = base.copy()
     want[:, NAMES.index("Jaw_L")] *= 1.5
@@ -100,7 +117,7 @@ def test_global_and_per_marker_gains():
 
 def test_gain_and_similarity_errors():
     d = offsets()
-    with pytest.raises(FaceLBSError, match="Jaw_L"):              # a close match is suggested
+    with pytest.raises(FaceLBSError, match="Jaw_L"):  # a close match is suggested
         RT.retarget_offsets(d, S_SIM, R_SIM, marker_gains={"jaw_l": 2}, names=NAMES)
     with pytest.raises(FaceLBSError, match="need the marker names"):
         RT.retarget_offsets(d, S_SIM, R_SIM, marker_gains={"Jaw_L": 2})
@@ -114,7 +131,7 @@ def test_gain_and_similarity_errors():
     with pytest.raises(FaceLBSError, match="positive"):
         RT.retarget_offsets(d, 0.0, R_SIM)
     with pytest.raises(FaceLBSError, match="not a rotation"):
-        RT.retarget_offsets(d, 1.0, R_SIM * [1, 1, -1])              # a mirror
+        RT.retarget_offsets(d, 1.0, R_SIM * [1, 1, -1])  # a mirror
     with pytest.raises(FaceLBSError, match="not a rotation"):
         RT.retarget_offsets(d, 1.0, 2 * R_SIM)
     with pytest.raises(FaceLBSError, match="3x3"):
@@ -127,6 +144,7 @@ def test_gain_and_similarity_errors():
 
 # ---------------------------------------------------------------- local proportions
 
+
 def test_local_scale_is_one_for_the_actor_itself():
     mesh = to_mesh(CAP)
     notes = []
@@ -136,7 +154,10 @@ def test_local_scale_is_one_for_the_actor_itself():
     d = offsets()
     np.testing.assert_allclose(
         RT.retarget_offsets(d, S_SIM, R_SIM, local_scale=True, capture_neutral=CAP, mesh_points=mesh),
-        RT.retarget_offsets(d, S_SIM, R_SIM), rtol=1e-13, atol=0)
+        RT.retarget_offsets(d, S_SIM, R_SIM),
+        rtol=1e-13,
+        atol=0,
+    )
 
 
 def test_local_scale_follows_a_bigger_mouth():
@@ -146,17 +167,17 @@ def test_local_scale_follows_a_bigger_mouth():
     assert {NAMES[i] for i in outside} >= {"ForeHead_M", "Temple_L", "Brow_R", "Nose_Bridge"}
     mesh = to_mesh(CAP)
     centre = mesh[MOUTH].mean(axis=0)
-    mesh[MOUTH] = centre + 1.6 * (mesh[MOUTH] - centre)      # the character's mouth is 1.6 x the actor's
+    mesh[MOUTH] = centre + 1.6 * (mesh[MOUTH] - centre)  # the character's mouth is 1.6 x the actor's
     r = RT.local_scale_ratios(CAP, mesh, S_SIM, k_neighbours=k)
     np.testing.assert_allclose(r[inside], 1.6, rtol=1e-12)
     np.testing.assert_allclose(r[outside], 1.0, rtol=1e-12)
     mixed = np.setdiff1d(np.arange(len(NAMES)), np.concatenate([inside, outside]))
     assert len(mixed) and np.all(r[mixed] != 1.0) and np.all((r[mixed] > 0.5) & (r[mixed] < 3.0))
     d = offsets()
-    got = RT.retarget_offsets(d, S_SIM, R_SIM, gain=0.8, local_scale=True, capture_neutral=CAP,
-                              mesh_points=mesh, k_neighbours=k)
-    np.testing.assert_allclose(got, 0.8 * r[None, :, None] * RT.retarget_offsets(d, S_SIM, R_SIM),
-                               rtol=1e-14)
+    got = RT.retarget_offsets(
+        d, S_SIM, R_SIM, gain=0.8, local_scale=True, capture_neutral=CAP, mesh_points=mesh, k_neighbours=k
+    )
+    np.testing.assert_allclose(got, 0.8 * r[None, :, None] * RT.retarget_offsets(d, S_SIM, R_SIM), rtol=1e-14)
     lip = NAMES.index("Lip_Lower_M")
     f = 0
     assert np.linalg.norm(got[f, lip]) == pytest.approx(0.8 * 1.6 * S_SIM * np.linalg.norm(d[f, lip]), rel=1e-12)
@@ -172,15 +193,16 @@ def test_local_scale_a_whole_bigger_character():
 def test_local_scale_clamps_and_reports():
     mesh = to_mesh(CAP)
     j = NAMES.index("Chin_M")
-    mesh[j] = to_mesh(CAP[j] + np.array([0.0, -2.0, 0.0]))      # its feature point is 2 m off
+    mesh[j] = to_mesh(CAP[j] + np.array([0.0, -2.0, 0.0]))  # its feature point is 2 m off
     notes = []
     r = RT.local_scale_ratios(CAP, mesh, S_SIM, names=NAMES, notes=notes)
     assert r[j] == 4.0
     assert len(notes) == 1 and "Chin_M" in notes[0] and "clamped to 0.25..4" in notes[0]
     # Python warnings when no notes list is given.
     with pytest.warns(UserWarning, match="Chin_M"):
-        RT.retarget_offsets(offsets(), S_SIM, R_SIM, names=NAMES, local_scale=True, capture_neutral=CAP,
-                            mesh_points=mesh)
+        RT.retarget_offsets(
+            offsets(), S_SIM, R_SIM, names=NAMES, local_scale=True, capture_neutral=CAP, mesh_points=mesh
+        )
     tiny = to_mesh(CAP)
     tiny[MOUTH] = tiny[MOUTH].mean(axis=0) + 0.01 * (tiny[MOUTH] - tiny[MOUTH].mean(axis=0))
     notes = []
@@ -199,8 +221,9 @@ def test_local_scale_missing_markers_keep_one():
     assert any("Brow_L" in n and "missing" in n for n in notes)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        RT.retarget_offsets(offsets(), S_SIM, R_SIM, local_scale=True, capture_neutral=cap, mesh_points=mesh,
-                            notes=[])                              # notes given: no Python warning
+        RT.retarget_offsets(
+            offsets(), S_SIM, R_SIM, local_scale=True, capture_neutral=cap, mesh_points=mesh, notes=[]
+        )  # notes given: no Python warning
 
 
 def test_local_scale_errors():

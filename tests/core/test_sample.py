@@ -3,8 +3,7 @@
 import numpy as np
 import pytest
 
-from addon.core import FaceLBSError
-from addon.core import sample
+from addon.core import FaceLBSError, sample
 from addon.core.sample import FACE_MARKERS_33, place_markers, sample_performance, write_csv
 
 
@@ -16,7 +15,7 @@ def head_cloud(n=6000, front="-Y"):
     """
     k = np.arange(n) + 0.5
     phi = np.arccos(1 - 2 * k / n)
-    theta = np.pi * (1 + 5 ** 0.5) * k
+    theta = np.pi * (1 + 5**0.5) * k
     p = np.stack([7 * np.sin(phi) * np.cos(theta), 9 * np.sin(phi) * np.sin(theta), 11 * np.cos(phi)], 1)
     p += [3.0, -1.0, 5.0]
     if front == "Z":
@@ -39,9 +38,11 @@ def test_33_unique_names_with_sides():
     lefts = [n for n in FACE_MARKERS_33 if sample.side(n) == 1]
     rights = [n for n in FACE_MARKERS_33 if sample.side(n) == -1]
     assert len(lefts) == len(rights) == 13
+
     # Every left marker has its mirror, and the names say which is which.
     def mirror(n):
         return "_".join({"L": "R", "R": "L"}.get(part, part) for part in n.split("_"))
+
     assert sorted(mirror(n) for n in lefts) == sorted(rights)
     assert sample.side("Lip_Lower_M") == 0 and sample.side("Brow_L_In") == 1 and sample.side("Jaw_R") == -1
     for layout in sample.LAYOUTS.values():
@@ -117,8 +118,8 @@ def test_performance_shape_and_expressions():
     k = sample.key_frames(24.0, 8.0)
     assert k["neutral"] < k["smile"] < k["surprise"] < k["jaw_open"] < 191
     pos = tr.positions
-    np.testing.assert_allclose(pos[0], p0, atol=1e-12)     # starts neutral ...
-    np.testing.assert_allclose(pos[-1], p0, atol=1e-12)    # ... and ends there
+    np.testing.assert_allclose(pos[0], p0, atol=1e-12)  # starts neutral ...
+    np.testing.assert_allclose(pos[-1], p0, atol=1e-12)  # ... and ends there
     d = pos - p0
 
     def move(frame, name):
@@ -175,7 +176,9 @@ def test_gap_and_head_motion():
     assert fh > 0.005 * sample.face_size(p0)
     # Rigid: distances between forehead markers are kept in every frame.
     pairs = moving.positions[:, idx("ForeHead_L")] - moving.positions[:, idx("ForeHead_R")]
-    np.testing.assert_allclose(np.linalg.norm(pairs, axis=1), np.linalg.norm(p0[idx("ForeHead_L")] - p0[idx("ForeHead_R")]))
+    np.testing.assert_allclose(
+        np.linalg.norm(pairs, axis=1), np.linalg.norm(p0[idx("ForeHead_L")] - p0[idx("ForeHead_R")])
+    )
     with pytest.raises(FaceLBSError, match="not one of"):
         sample_performance(p0, gap=(40, 0, 1))
     with pytest.raises(FaceLBSError, match="not one of"):
@@ -212,5 +215,5 @@ def test_write_csv_frame_numbers_and_blank_cells(tmp_path):
     assert len(rows) == 1 + 24
     r3 = rows[3].split(",")
     assert r3[0] == "3" and float(r3[1]) == pytest.approx(2 / 24)
-    assert r3[2:5] == ["", "", ""]          # the gap: ForeHead_L on its third frame
+    assert r3[2:5] == ["", "", ""]  # the gap: ForeHead_L on its third frame
     assert all(c != "" for c in rows[2].split(","))

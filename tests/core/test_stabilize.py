@@ -18,36 +18,53 @@ from addon.core.errors import FaceLBSError
 # name: (lateral u, vertical v, extra depth in m); +u is the character's left
 LAYOUT = {  # Nose_Tip first: index order alone would pick it before the hinted markers
     "Nose_Tip": (0.00, 0.05, 0.030),
-    "ForeHead_L": (0.40, 0.80, 0), "ForeHead_M": (0.00, 0.85, 0), "ForeHead_R": (-0.40, 0.80, 0),
-    "Temple_L": (0.92, 0.45, 0), "Temple_R": (-0.92, 0.45, 0),
+    "ForeHead_L": (0.40, 0.80, 0),
+    "ForeHead_M": (0.00, 0.85, 0),
+    "ForeHead_R": (-0.40, 0.80, 0),
+    "Temple_L": (0.92, 0.45, 0),
+    "Temple_R": (-0.92, 0.45, 0),
     "Nose_Bridge": (0.00, 0.40, 0.012),
-    "Brow_L_In": (0.20, 0.60, 0), "Brow_L_Out": (0.55, 0.58, 0),
-    "Brow_R_In": (-0.20, 0.60, 0), "Brow_R_Out": (-0.55, 0.58, 0),
-    "Eye_L_Lower": (0.35, 0.30, 0), "Eye_R_Lower": (-0.35, 0.30, 0),
-    "Nose_L": (0.15, 0.00, 0.01), "Nose_R": (-0.15, 0.00, 0.01),
-    "Cheek_L_Upper": (0.60, 0.10, 0), "Cheek_L_Lower": (0.55, -0.25, 0),
-    "Cheek_R_Upper": (-0.60, 0.10, 0), "Cheek_R_Lower": (-0.55, -0.25, 0),
-    "Mouth_Corner_L": (0.30, -0.45, 0), "Mouth_Corner_R": (-0.30, -0.45, 0),
-    "Lip_Upper_M": (0.00, -0.38, 0), "Lip_Upper_L": (0.14, -0.40, 0), "Lip_Upper_R": (-0.14, -0.40, 0),
-    "Lip_Lower_M": (0.00, -0.58, 0), "Lip_Lower_L": (0.14, -0.56, 0), "Lip_Lower_R": (-0.14, -0.56, 0),
-    "Jaw_L": (0.70, -0.60, 0), "Jaw_R": (-0.70, -0.60, 0),
-    "Chin_M": (0.00, -0.85, 0), "Chin_L": (0.25, -0.80, 0), "Chin_R": (-0.25, -0.80, 0),
+    "Brow_L_In": (0.20, 0.60, 0),
+    "Brow_L_Out": (0.55, 0.58, 0),
+    "Brow_R_In": (-0.20, 0.60, 0),
+    "Brow_R_Out": (-0.55, 0.58, 0),
+    "Eye_L_Lower": (0.35, 0.30, 0),
+    "Eye_R_Lower": (-0.35, 0.30, 0),
+    "Nose_L": (0.15, 0.00, 0.01),
+    "Nose_R": (-0.15, 0.00, 0.01),
+    "Cheek_L_Upper": (0.60, 0.10, 0),
+    "Cheek_L_Lower": (0.55, -0.25, 0),
+    "Cheek_R_Upper": (-0.60, 0.10, 0),
+    "Cheek_R_Lower": (-0.55, -0.25, 0),
+    "Mouth_Corner_L": (0.30, -0.45, 0),
+    "Mouth_Corner_R": (-0.30, -0.45, 0),
+    "Lip_Upper_M": (0.00, -0.38, 0),
+    "Lip_Upper_L": (0.14, -0.40, 0),
+    "Lip_Upper_R": (-0.14, -0.40, 0),
+    "Lip_Lower_M": (0.00, -0.58, 0),
+    "Lip_Lower_L": (0.14, -0.56, 0),
+    "Lip_Lower_R": (-0.14, -0.56, 0),
+    "Jaw_L": (0.70, -0.60, 0),
+    "Jaw_R": (-0.70, -0.60, 0),
+    "Chin_M": (0.00, -0.85, 0),
+    "Chin_L": (0.25, -0.80, 0),
+    "Chin_R": (-0.25, -0.80, 0),
 }
 NAMES = list(LAYOUT)
 RIGID = ["ForeHead_L", "ForeHead_M", "ForeHead_R", "Temple_L", "Temple_R", "Nose_Bridge", "Nose_Tip"]
 HINTED = RIGID[:6]
 IDX = {n: i for i, n in enumerate(NAMES)}
 RIGID_IDX = [IDX[n] for n in RIGID]
-A, B, C = 0.075, 0.09, 0.06           # ellipsoid half width, half height, depth (m)
+A, B, C = 0.075, 0.09, 0.06  # ellipsoid half width, half height, depth (m)
 PIVOT = np.array([0.0, -0.12, -0.08])  # the neck, in face coordinates
 N_FRAMES = 240
-SHORT = range(150, 154)                # all but 2 stable markers gone: interpolated
-LONG = range(200, 220)                 # the same for 20 frames: held
+SHORT = range(150, 154)  # all but 2 stable markers gone: interpolated
+LONG = range(200, 220)  # the same for 20 frames: held
 
 
 def face_neutral():
     u, v, dz = np.array(list(LAYOUT.values())).T
-    z = C * np.sqrt(np.clip(1 - u ** 2 - v ** 2, 0.04, None)) + dz
+    z = C * np.sqrt(np.clip(1 - u**2 - v**2, 0.04, None)) + dz
     return np.stack([A * u, B * v, z], axis=1)
 
 
@@ -78,22 +95,39 @@ def expression(n_frames=N_FRAMES):
     brow = np.sin(np.pi * f / 100) ** 2
     pos = np.repeat(FACE[None], n_frames, axis=0)
     hinge = np.array([0.0, -0.02, -0.05])
-    for name, w in [("Jaw_L", 1), ("Jaw_R", 1), ("Chin_M", 1), ("Chin_L", 1), ("Chin_R", 1),
-                    ("Lip_Lower_M", 0.8), ("Lip_Lower_L", 0.8), ("Lip_Lower_R", 0.8),
-                    ("Mouth_Corner_L", 0.4), ("Mouth_Corner_R", 0.4)]:
+    for name, w in [
+        ("Jaw_L", 1),
+        ("Jaw_R", 1),
+        ("Chin_M", 1),
+        ("Chin_L", 1),
+        ("Chin_R", 1),
+        ("Lip_Lower_M", 0.8),
+        ("Lip_Lower_L", 0.8),
+        ("Lip_Lower_R", 0.8),
+        ("Mouth_Corner_L", 0.4),
+        ("Mouth_Corner_R", 0.4),
+    ]:
         j = IDX[name]
         for k in range(n_frames):
             pos[k, j] = rot_x(np.radians(15) * w * jaw[k]) @ (FACE[j] - hinge) + hinge
     move = {  # per unit of smile / brow: metres
-        "Mouth_Corner_L": ([0.008, 0.006, -0.002], 0), "Mouth_Corner_R": ([-0.008, 0.006, -0.002], 0),
-        "Cheek_L_Upper": ([0.002, 0.005, 0.003], 0), "Cheek_R_Upper": ([-0.002, 0.005, 0.003], 0),
-        "Cheek_L_Lower": ([0.003, 0.006, 0.002], 0), "Cheek_R_Lower": ([-0.003, 0.006, 0.002], 0),
-        "Lip_Upper_M": ([0, 0.004, 0.002], 0), "Lip_Upper_L": ([0.003, 0.005, 0], 0),
+        "Mouth_Corner_L": ([0.008, 0.006, -0.002], 0),
+        "Mouth_Corner_R": ([-0.008, 0.006, -0.002], 0),
+        "Cheek_L_Upper": ([0.002, 0.005, 0.003], 0),
+        "Cheek_R_Upper": ([-0.002, 0.005, 0.003], 0),
+        "Cheek_L_Lower": ([0.003, 0.006, 0.002], 0),
+        "Cheek_R_Lower": ([-0.003, 0.006, 0.002], 0),
+        "Lip_Upper_M": ([0, 0.004, 0.002], 0),
+        "Lip_Upper_L": ([0.003, 0.005, 0], 0),
         "Lip_Upper_R": ([-0.003, 0.005, 0], 0),
-        "Nose_L": ([0.004, 0.003, 0], 0), "Nose_R": ([-0.004, 0.003, 0], 0),
-        "Brow_L_In": ([0, 0.010, 0.002], 1), "Brow_L_Out": ([0.002, 0.012, 0], 1),
-        "Brow_R_In": ([0, 0.010, 0.002], 1), "Brow_R_Out": ([-0.002, 0.012, 0], 1),
-        "Eye_L_Lower": ([0, 0.005, 0.002], 1), "Eye_R_Lower": ([0, 0.005, 0.002], 1),
+        "Nose_L": ([0.004, 0.003, 0], 0),
+        "Nose_R": ([-0.004, 0.003, 0], 0),
+        "Brow_L_In": ([0, 0.010, 0.002], 1),
+        "Brow_L_Out": ([0.002, 0.012, 0], 1),
+        "Brow_R_In": ([0, 0.010, 0.002], 1),
+        "Brow_R_Out": ([-0.002, 0.012, 0], 1),
+        "Eye_L_Lower": ([0, 0.005, 0.002], 1),
+        "Eye_R_Lower": ([0, 0.005, 0.002], 1),
     }
     for name, (vec, which) in move.items():
         amount = brow if which else smile
@@ -108,7 +142,8 @@ def head_poses(n_frames=N_FRAMES):
     ry = np.radians(25) * np.sin(2 * np.pi * f / 110 + 1.1)
     rz = np.radians(20) * np.sin(2 * np.pi * f / 170 + 2.0)
     move = np.array([0.2, 1.5, 0.4]) + 0.05 * np.stack(
-        [np.sin(2 * np.pi * f / 90), np.cos(2 * np.pi * f / 130), np.sin(2 * np.pi * f / 70 + 0.5)], axis=1)
+        [np.sin(2 * np.pi * f / 90), np.cos(2 * np.pi * f / 130), np.sin(2 * np.pi * f / 70 + 0.5)], axis=1
+    )
     g = np.zeros((n_frames, 4, 4))
     for k in range(n_frames):
         r = rot_z(rz[k]) @ rot_y(ry[k]) @ rot_x(rx[k])
@@ -131,7 +166,7 @@ def make_take(noise=0.0, seed=0, gaps=True):
         cap = cap + np.random.default_rng(seed).normal(0, noise, cap.shape)
     if gaps:
         cap[30:40, IDX["Lip_Lower_L"]] = np.nan
-        cap[100:105, IDX["Cheek_R_Upper"], 1] = np.nan          # one axis only: still a gap
+        cap[100:105, IDX["Cheek_R_Upper"], 1] = np.nan  # one axis only: still a gap
         cap[50:61, IDX["ForeHead_M"]] = np.nan
         cap[70:76, IDX["Temple_R"]] = np.nan
         for frames in (SHORT, LONG):
@@ -152,12 +187,13 @@ def gap(cap):
 
 # ---------------------------------------------------------------- neutral pose
 
+
 def test_neutral_pose_single_frame_and_range_average():
     rng = np.random.default_rng(1)
     p = rng.normal(size=(20, 4, 3))
     np.testing.assert_array_equal(S.neutral_pose(p, 7), p[7])
     p[5, 1] = np.nan
-    p[6, 2, 0] = np.nan                                    # one axis missing: the sample is a gap
+    p[6, 2, 0] = np.nan  # one axis missing: the sample is a gap
     got = S.neutral_pose(p, (4, 8))
     np.testing.assert_allclose(got[0], p[4:9, 0].mean(axis=0), rtol=0, atol=1e-15)
     np.testing.assert_allclose(got[1], p[[4, 6, 7, 8], 1].mean(axis=0), rtol=0, atol=1e-15)
@@ -173,13 +209,22 @@ def test_neutral_pose_marker_missing_over_range_is_named():
     msg = str(e.value)
     assert "Jaw_L" in msg and "frames 110-112" in msg and "Brow" not in msg.split(":")[1]
     assert e.value.marker == "Jaw_L"
-    S.neutral_pose(p, (9, 12))                            # seen at frame 9: fine
+    S.neutral_pose(p, (9, 12))  # seen at frame 9: fine
     with pytest.raises(FaceLBSError, match="frame 11"):
         S.neutral_pose(p, 11)
 
 
-@pytest.mark.parametrize("neutral, text", [((5, 2), "empty"), ((0, 30), "outside"), (-1, "outside"),
-                                           (2.5, "frame or a"), ((1, 2, 3), "frame or a"), ("abc", "frame or a")])
+@pytest.mark.parametrize(
+    "neutral, text",
+    [
+        ((5, 2), "empty"),
+        ((0, 30), "outside"),
+        (-1, "outside"),
+        (2.5, "frame or a"),
+        ((1, 2, 3), "frame or a"),
+        ("abc", "frame or a"),
+    ],
+)
 def test_neutral_pose_bad_ranges(neutral, text):
     with pytest.raises(FaceLBSError, match=text):
         S.neutral_pose(np.zeros((30, 2, 3)), neutral)
@@ -187,13 +232,18 @@ def test_neutral_pose_bad_ranges(neutral, text):
 
 # ---------------------------------------------------------------- rigid fit
 
+
 def random_rotation(rng):
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
     w, x, y, z = q
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def test_rigid_fit_recovers_rotation_translation_scale():
@@ -215,8 +265,8 @@ def test_rigid_fit_three_points_nan_rows_and_weights():
     src = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.02, 0.05, 0], [1, 1, 1], [0.3, -0.2, 0.1]])
     r0, t0 = random_rotation(rng), np.array([0.3, -1.0, 2.0])
     dst = src @ r0.T + t0
-    dst[3] = np.nan                                    # dropped
-    dst[4] += 5.0                                      # an outlier, weight 0
+    dst[3] = np.nan  # dropped
+    dst[4] += 5.0  # an outlier, weight 0
     r, t, _ = S.rigid_fit(src, dst, weights=[1, 2, 0.5, 1, 0])
     np.testing.assert_allclose(r, r0, atol=1e-12)
     np.testing.assert_allclose(t, t0, atol=1e-12)
@@ -228,7 +278,7 @@ def test_rigid_fit_three_points_nan_rows_and_weights():
 def test_rigid_fit_reflection_gives_the_best_proper_rotation():
     rng = np.random.default_rng(4)
     src = rng.normal(size=(12, 3)) * [1.0, 0.6, 0.3]
-    dst = src * [1, 1, -1]                             # a mirror image: no rotation reproduces it
+    dst = src * [1, 1, -1]  # a mirror image: no rotation reproduces it
     r, t, _ = S.rigid_fit(src, dst)
     assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-12)
     np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
@@ -236,6 +286,7 @@ def test_rigid_fit_reflection_gives_the_best_proper_rotation():
     def cost(rr):
         a, b = src - src.mean(0), dst - dst.mean(0)
         return float(np.sum((a @ rr.T - b) ** 2))
+
     best = cost(r)
     # The unconstrained SVD answer would be the mirror itself (det -1, cost 0); the proper rotation costs
     # more than that but no other rotation does better.
@@ -256,7 +307,7 @@ def test_rigid_fit_degenerate_inputs():
     with pytest.raises(FaceLBSError, match="at least 3.*got 2"):
         S.rigid_fit(tri, bad)
     with pytest.raises(FaceLBSError, match="line"):
-        S.rigid_fit(tri, np.zeros((3, 3)))             # every target the same point
+        S.rigid_fit(tri, np.zeros((3, 3)))  # every target the same point
     with pytest.raises(FaceLBSError, match="same shape"):
         S.rigid_fit(np.zeros((4, 3)), np.zeros((4, 2)))
     with pytest.raises(FaceLBSError, match="weights"):
@@ -265,11 +316,12 @@ def test_rigid_fit_degenerate_inputs():
 
 # ---------------------------------------------------------------- stable markers
 
+
 def test_choose_stable_markers_picks_the_rigid_ones(take):
     cap, face, _ = take
     neutral = S.neutral_pose(cap, 0)
     chosen = S.choose_stable_markers(cap, neutral, NAMES)
-    assert sorted(chosen) == sorted(RIGID_IDX)         # all 7 rigid markers, nothing that moves
+    assert sorted(chosen) == sorted(RIGID_IDX)  # all 7 rigid markers, nothing that moves
     # Without names no hint or exclusion helps: still only the rigid ones.
     assert set(S.choose_stable_markers(cap, neutral)) <= set(RIGID_IDX)
 
@@ -278,12 +330,13 @@ def test_choose_stable_markers_hints_break_ties_and_counts(take):
     cap, _, _ = take
     neutral = S.neutral_pose(cap, 0)
     # Nose_Tip is as rigid as the rest but has no hinted name: with room for 6 it loses.
-    assert sorted(S.choose_stable_markers(cap, neutral, NAMES, min_count=4, max_count=6)) == \
-        sorted(IDX[n] for n in HINTED)
+    assert sorted(S.choose_stable_markers(cap, neutral, NAMES, min_count=4, max_count=6)) == sorted(
+        IDX[n] for n in HINTED
+    )
     four = S.choose_stable_markers(cap, neutral, NAMES, min_count=3, max_count=4)
     assert len(four) == 4 and set(four) <= set(IDX[n] for n in HINTED)
     pts = neutral[four]
-    assert S._spread(pts, np.full(4, 0.25)) >= 0.2     # well off a line
+    assert S._spread(pts, np.full(4, 0.25)) >= 0.2  # well off a line
     for lo, hi in [(2, 4), (5, 4)]:
         with pytest.raises(FaceLBSError, match="min_count"):
             S.choose_stable_markers(cap, neutral, NAMES, min_count=lo, max_count=hi)
@@ -291,7 +344,7 @@ def test_choose_stable_markers_hints_break_ties_and_counts(take):
 
 def test_choose_stable_markers_never_takes_non_rigid_names():
     face = expression()
-    face[:, IDX["Cheek_L_Upper"]] = FACE[IDX["Cheek_L_Upper"]]    # this cheek marker never moves now
+    face[:, IDX["Cheek_L_Upper"]] = FACE[IDX["Cheek_L_Upper"]]  # this cheek marker never moves now
     cap = apply(head_poses(), face)
     neutral = cap[0]
     by_motion = S.choose_stable_markers(cap, neutral, None, min_count=8, max_count=8)
@@ -305,7 +358,7 @@ def test_choose_stable_markers_never_takes_non_rigid_names():
 
 def test_choose_stable_markers_errors():
     cap = apply(head_poses(), expression())
-    names = ["Jaw_%d" % j if j not in RIGID_IDX[:2] else NAMES[j] for j in range(len(NAMES))]
+    names = [f"Jaw_{j}" if j not in RIGID_IDX[:2] else NAMES[j] for j in range(len(NAMES))]
     with pytest.raises(FaceLBSError, match="at least 3 markers that are not on the jaw.*there are 2"):
         S.choose_stable_markers(cap, cap[0], names)
     with pytest.raises(FaceLBSError, match="shape"):
@@ -321,6 +374,7 @@ def test_choose_stable_markers_errors():
 
 
 # ---------------------------------------------------------------- stabilize
+
 
 def test_stabilize_recovers_expression_and_head_motion(take):
     cap, face, g = take
@@ -378,7 +432,7 @@ def test_stabilize_dropouts_interpolated_or_held(take):
     assert np.abs(hold - pts).max() > 10 * np.abs(got - pts).max()
     # The residual of the held frames shows the head moving away from the held pose.
     assert np.nanmax(stab.residual[list(LONG)]) > 0.01 * SIZE
-    assert np.isfinite(stab.residual).all()            # ForeHead_L/R are seen in every frame
+    assert np.isfinite(stab.residual).all()  # ForeHead_L/R are seen in every frame
     note = " ".join(stab.warnings)
     assert "24 frames" in note and "interpolated in frames 1150-1153" in note
     assert "held at the nearest earlier good pose in frames 1200-1219" in note
@@ -421,9 +475,9 @@ def test_leading_dropout_holds_the_first_good_frame():
 
 
 def test_stabilize_with_noise_reports_the_noise_level():
-    sigma = 2e-4                                       # 0.2 mm
+    sigma = 2e-4  # 0.2 mm
     cap, face, g = make_take(noise=sigma, seed=5, gaps=False)
-    neutral = apply(g[0], face[0])                   # the exact neutral
+    neutral = apply(g[0], face[0])  # the exact neutral
     stable = S.choose_stable_markers(cap, S.neutral_pose(cap, 0), NAMES)
     assert set(stable) <= set(RIGID_IDX) and len(stable) >= 4
     stab = S.stabilize(cap, neutral, stable)
@@ -431,12 +485,12 @@ def test_stabilize_with_noise_reports_the_noise_level():
     # A 6-dof fit to k points with isotropic noise leaves (3k - 6) / k * sigma^2 per point, plus the
     # exact neutral's own noise-free share: the RMS over frames is sigma * sqrt((3k - 6) / k).
     want = sigma * np.sqrt((3 * k - 6) / k)
-    got = float(np.sqrt(np.mean(stab.residual ** 2)))
+    got = float(np.sqrt(np.mean(stab.residual**2)))
     assert got == pytest.approx(want, rel=0.08)
     assert np.all(stab.marker_residual[stable] < 2 * sigma)
     # The expression comes out to within a few noise levels.
     err = np.linalg.norm(stab.positions - apply(g[0], face), axis=2)
-    assert np.sqrt(np.mean(err ** 2)) < 3 * sigma
+    assert np.sqrt(np.mean(err**2)) < 3 * sigma
     assert not stab.warnings
 
 
@@ -465,7 +519,7 @@ def test_stabilize_errors():
     with pytest.raises(FaceLBSError, match="seen at the neutral") as e:
         S.stabilize(cap, bad, RIGID_IDX, names=NAMES)
     assert e.value.marker == "Temple_L"
-    line = [IDX["ForeHead_M"], IDX["Nose_Bridge"], IDX["Nose_Tip"]]     # all on the midline... in x = 0
+    line = [IDX["ForeHead_M"], IDX["Nose_Bridge"], IDX["Nose_Tip"]]  # all on the midline... in x = 0
     flat = neutral.copy()
     flat[line, 2] = flat[line[0], 2]
     flat[line, 0] = 0.0
@@ -489,7 +543,7 @@ def test_head_motion_in_mesh_space(take):
     rng = np.random.default_rng(6)
 
     @dataclass
-    class Sim:                                       # align.Similarity's fields (x -> s R x + t)
+    class Sim:  # align.Similarity's fields (x -> s R x + t)
         s: float
         R: np.ndarray
         t: np.ndarray
@@ -514,8 +568,9 @@ def test_head_motion_in_mesh_space(take):
 
 def test_real_capture_stable_set_and_residual(shared_data):
     from addon.core.track import load_track
+
     tr = load_track(shared_data / "face_mocap" / "AnimFace_EyebrowsMoCap_41markers_60Hz.csv")
-    p = tr.positions                                   # centimetres
+    p = tr.positions  # centimetres
     neutral = S.neutral_pose(p, (0, 9))
     stable = S.choose_stable_markers(p, neutral, tr.names)
     picked = [tr.names[k] for k in stable]
@@ -528,4 +583,4 @@ def test_real_capture_stable_set_and_residual(shared_data):
     assert 0.01 < np.median(stab.residual) < 0.1
     # Stabilizing makes the stable markers hold still much better than the raw capture.
     raw = np.linalg.norm(p[:, stable] - neutral[stable], axis=2)
-    assert np.sqrt(np.mean(raw ** 2)) > 5 * np.sqrt(np.mean(stab.residual ** 2))
+    assert np.sqrt(np.mean(raw**2)) > 5 * np.sqrt(np.mean(stab.residual**2))

@@ -11,7 +11,7 @@ def grid(k, size=1.0, slit=None):
     """A k x k vertex grid in the XY plane (quads as edges). slit=(row, c0, c1): no edges between
     row and row+1 for columns c0..c1, a cut like a closed mouth."""
     u = np.linspace(0.0, size, k)
-    x, y = np.meshgrid(u, u)                       # vertex (r, c) = index r * k + c, y = row
+    x, y = np.meshgrid(u, u)  # vertex (r, c) = index r * k + c, y = row
     verts = np.stack([x.ravel(), y.ravel(), np.zeros(k * k)], axis=1)
     q = np.arange(k * k).reshape(k, k)
     horiz = np.stack([q[:, :-1].ravel(), q[:, 1:].ravel()], axis=1)
@@ -19,7 +19,7 @@ def grid(k, size=1.0, slit=None):
     if slit is not None:
         row, c0, c1 = slit
         cut = np.zeros((k - 1, k), dtype=bool)
-        cut[row, c0:c1 + 1] = True
+        cut[row, c0 : c1 + 1] = True
         vert = vert[~cut.ravel()]
     return verts, np.concatenate([horiz, vert]), q
 
@@ -31,8 +31,9 @@ def with_island(verts, edges, offset=(0.0, 0.0, 0.2)):
     x, y = np.meshgrid(u, u)
     isl = np.stack([x.ravel(), y.ravel(), np.zeros(k * k)], axis=1) + offset
     q = np.arange(k * k).reshape(k, k) + len(verts)
-    e = np.concatenate([np.stack([q[:, :-1].ravel(), q[:, 1:].ravel()], 1),
-                        np.stack([q[:-1].ravel(), q[1:].ravel()], 1)])
+    e = np.concatenate(
+        [np.stack([q[:, :-1].ravel(), q[:, 1:].ravel()], 1), np.stack([q[:-1].ravel(), q[1:].ravel()], 1)]
+    )
     return np.concatenate([verts, isl]), np.concatenate([edges, e]), q.ravel()
 
 
@@ -40,8 +41,21 @@ def markers(q, cells):
     return np.array([q[r, c] for r, c in cells])
 
 
-CELLS = [(5, 5), (5, 20), (5, 35), (20, 5), (20, 20), (20, 35), (35, 5), (35, 20), (35, 35),
-         (12, 12), (28, 28), (12, 28), (28, 12)]
+CELLS = [
+    (5, 5),
+    (5, 20),
+    (5, 35),
+    (20, 5),
+    (20, 20),
+    (20, 35),
+    (35, 5),
+    (35, 20),
+    (35, 35),
+    (12, 12),
+    (28, 28),
+    (12, 28),
+    (28, 12),
+]
 
 
 @pytest.fixture(scope="module")
@@ -59,7 +73,7 @@ def test_range_sum_and_own_feature_point(smooth_grid):
     assert w.shape == (len(verts), len(mk))
     assert w.min() >= 0.0 and w.max() <= 1.0
     assert w.sum(axis=1).max() <= 1.0 + 1e-12
-    np.testing.assert_array_equal(w[mk], np.eye(len(mk)))        # exactly 1 at its own, 0 at the others
+    np.testing.assert_array_equal(w[mk], np.eye(len(mk)))  # exactly 1 at its own, 0 at the others
     np.testing.assert_array_equal(cw.centroid_index, mk)
     np.testing.assert_array_equal(cw.labels[mk], np.arange(len(mk)))
     # Inside the marker net the weights are a partition of unity: a rigid move is reproduced.
@@ -88,9 +102,9 @@ def test_continuity_no_seams(smooth_grid):
 
 def test_locality(smooth_grid):
     verts, edges, q, island, mk, cw = smooth_grid
-    w0 = cw.full[:, 0]                          # the marker at (5, 5)
+    w0 = cw.full[:, 0]  # the marker at (5, 5)
     assert w0[q[35, 35]] == 0.0 and w0[q[40, 40]] == 0.0
-    far = verts[:, 0] + verts[:, 1] > 1.2       # the far half of the "face"
+    far = verts[:, 0] + verts[:, 1] > 1.2  # the far half of the "face"
     assert np.all(w0[far] == 0.0)
     support = np.flatnonzero(w0 > 0)
     assert 0 < len(support) < 0.5 * len(verts)
@@ -104,7 +118,7 @@ def test_unreachable_parts_get_nothing(smooth_grid):
     mk2 = np.append(mk, island[4])
     cw2 = weights.build_clusters(verts, verts[mk2], falloff="SMOOTH", method="GEODESIC", edges=edges)
     np.testing.assert_allclose(cw2.full[island, -1], 1.0)
-    assert np.all(cw2.full[:len(verts) - len(island), -1] == 0.0)
+    assert np.all(cw2.full[: len(verts) - len(island), -1] == 0.0)
     # Hard geodesic clusters: the island has no cluster either.
     hard = weights.build_clusters(verts, verts[mk], falloff="PAPER_AXIS", method="GEODESIC", edges=edges)
     assert np.all(hard.labels[island] == -1) and np.all(hard.dense()[island] == 0.0)
@@ -115,7 +129,7 @@ def test_slit_separates_lips():
     verts, edges, q = grid(41, slit=(19, 5, 35))
     lower, upper = q[18, 20], q[23, 20]
     mk = np.array([lower, upper, q[5, 5], q[35, 35], q[5, 35], q[35, 5], q[20, 0], q[20, 40]])
-    probe = q[20, 20]                      # just above the slit: Euclidean-nearer to the lower marker
+    probe = q[20, 20]  # just above the slit: Euclidean-nearer to the lower marker
     assert np.linalg.norm(verts[probe] - verts[lower]) < np.linalg.norm(verts[probe] - verts[upper])
     geo = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges)
     euc = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="EUCLIDEAN", edges=edges)
@@ -171,7 +185,7 @@ def test_duplicate_feature_points():
     verts, edges, q = grid(21)
     mk = markers(q, [(3, 3), (3, 3), (17, 17), (10, 10)])
     cw = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges)
-    assert np.all(cw.full[:, 0] == 0.0)       # the second one on the vertex owns it, as in fp-NN
+    assert np.all(cw.full[:, 0] == 0.0)  # the second one on the vertex owns it, as in fp-NN
     assert cw.full[q[3, 3], 1] == 1.0
     assert np.isfinite(cw.full).all() and cw.full.sum(axis=1).max() <= 1.0 + 1e-12
 
@@ -203,6 +217,6 @@ def test_smooth_weights_formula():
     np.testing.assert_allclose(radius, [1.0, 1.0])
     w = surface_weights.smooth_weights(dist, radius, np.array([0, 10]))
     x = verts[1:10, 0]
-    p0, p1 = (1 - x) / x ** 2, x / (1 - x) ** 2
+    p0, p1 = (1 - x) / x**2, x / (1 - x) ** 2
     np.testing.assert_allclose(w[1:10, 0], p0 / (p0 + p1), atol=1e-12)
     np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)

@@ -8,18 +8,24 @@ import sys
 
 import numpy as np
 import pytest
+from filehelpers import format_error, write_file
 
 from addon.core import readers
 from addon.core.errors import FaceLBSError, TrackFormatError
 from addon.core.readers import csv_tracks
 from addon.core.track import Track, load_track
-from filehelpers import format_error, write_file
 
 ANIMFACE = {
-    "AnimFace_CheeksMoCap_41markers_60Hz.csv": (1499, (17.925124, 71.320392, 5.767638),
-                                                (13.701833, 84.085211, 3.542926)),
-    "AnimFace_EyebrowsMoCap_41markers_60Hz.csv": (902, (17.568738, 69.921326, 4.653061),
-                                                  (13.626424, 84.494305, 3.44776)),
+    "AnimFace_CheeksMoCap_41markers_60Hz.csv": (
+        1499,
+        (17.925124, 71.320392, 5.767638),
+        (13.701833, 84.085211, 3.542926),
+    ),
+    "AnimFace_EyebrowsMoCap_41markers_60Hz.csv": (
+        902,
+        (17.568738, 69.921326, 4.653061),
+        (13.626424, 84.494305, 3.44776),
+    ),
 }
 
 
@@ -32,6 +38,7 @@ def fails(tmp_path, text, name="take.csv", **kw):
 
 
 # ---------------------------------------------------------------- real AnimFace captures
+
 
 @pytest.mark.parametrize("fname", sorted(ANIMFACE))
 def test_animface_takes(shared_data, fname):
@@ -75,11 +82,15 @@ def test_animface_units_override(shared_data):
 
 # ---------------------------------------------------------------- wide layout
 
+
 def test_wide_3d_with_time(tmp_path):
-    p = write(tmp_path, "Frame,Time (Seconds),Jaw_X,Jaw_Y,Jaw_Z,Lip_L_X,Lip_L_Y,Lip_L_Z\n"
-                        "10,0.0,1,2,3,4,5,6\n"
-                        "11,0.04,1.5,2.5,3.5,4.5,5.5,6.5\n"
-                        "12,0.08,-1e-3,2E2,3,4,5,6\n")
+    p = write(
+        tmp_path,
+        "Frame,Time (Seconds),Jaw_X,Jaw_Y,Jaw_Z,Lip_L_X,Lip_L_Y,Lip_L_Z\n"
+        "10,0.0,1,2,3,4,5,6\n"
+        "11,0.04,1.5,2.5,3.5,4.5,5.5,6.5\n"
+        "12,0.08,-1e-3,2E2,3,4,5,6\n",
+    )
     t = load_track(p, default_rate=60)
     assert t.names == ["Jaw", "Lip_L"]
     assert t.first_frame == 10 and t.n_frames == 3 and t.dims == 3
@@ -111,19 +122,16 @@ def test_single_time_value_falls_back(tmp_path):
 
 
 def test_suffix_case_separators_and_axis_order(tmp_path):
-    p = write(tmp_path, "frame,jaw_z,jaw_x,jaw_y,Lip:X,Lip:Y,Lip:Z,Nose.X,Nose.Y,Nose.Z\n"
-                        "1,3,1,2,4,5,6,7,8,9\n")
+    p = write(tmp_path, "frame,jaw_z,jaw_x,jaw_y,Lip:X,Lip:Y,Lip:Z,Nose.X,Nose.Y,Nose.Z\n1,3,1,2,4,5,6,7,8,9\n")
     t = load_track(p)
     assert t.names == ["jaw", "Lip", "Nose"]
     np.testing.assert_array_equal(t.positions[0], [[1, 2, 3], [4, 5, 6], [7, 8, 9]])
 
 
 def test_gaps_blank_nan_and_partial(tmp_path):
-    p = write(tmp_path, "Frame,A_X,A_Y,A_Z,B_X,B_Y,B_Z\n"
-                        "0,,,,1,2,3\n"
-                        "1,nan,NaN,NAN,4,5,6\n"
-                        "2,7,,9,10,11,12\n"
-                        "3,13,14,15,,,\n")
+    p = write(
+        tmp_path, "Frame,A_X,A_Y,A_Z,B_X,B_Y,B_Z\n0,,,,1,2,3\n1,nan,NaN,NAN,4,5,6\n2,7,,9,10,11,12\n3,13,14,15,,,\n"
+    )
     t = load_track(p)
     pos = t.positions
     assert np.isnan(pos[0, 0]).all() and np.isnan(pos[1, 0]).all()
@@ -194,7 +202,7 @@ def test_tab_delimited_utf16_from_excel(tmp_path):
 
 
 def test_bom_crlf_trailing_comma_and_blank_lines(tmp_path):
-    text = ("\ufeffFrame,Time,A_X,A_Y,\r\n0,0,1,2,\r\n1,0.5,3,4,\r\n\r\n,,,,\r\n\r\n")
+    text = "\ufeffFrame,Time,A_X,A_Y,\r\n0,0,1,2,\r\n1,0.5,3,4,\r\n\r\n,,,,\r\n\r\n"
     t = load_track(write(tmp_path, text))
     assert t.names == ["A"] and t.n_frames == 2 and t.rate == 2.0
     np.testing.assert_array_equal(t.positions[:, 0], [[1, 2], [3, 4]])
@@ -233,6 +241,7 @@ def test_content_not_extension_decides(tmp_path):
 
 # ---------------------------------------------------------------- long layout
 
+
 def test_long_format_shuffled_with_missing_pair(tmp_path):
     rng = np.random.default_rng(7)
     frames, markers = range(5, 9), ["Jaw", "Lip", "Nose"]
@@ -241,7 +250,8 @@ def test_long_format_shuffled_with_missing_pair(tmp_path):
     items = list(truth.items())
     rng.shuffle(items)
     text = "Frame,Marker,Time,X,Y,Z\n" + "".join(
-        f"{f},{m},{(f - 5) / 100:.2f},{x},{y},{z}\n" for (f, m), (x, y, z) in items)
+        f"{f},{m},{(f - 5) / 100:.2f},{x},{y},{z}\n" for (f, m), (x, y, z) in items
+    )
     t = load_track(write(tmp_path, text))
     assert sorted(t.names) == sorted(markers)
     assert t.names[0] == items[0][0][1]  # order of first appearance
@@ -263,6 +273,7 @@ def test_long_format_2d_no_time(tmp_path):
 
 
 # ---------------------------------------------------------------- rejected files
+
 
 def test_x_without_y(tmp_path):
     msg = fails(tmp_path, "Frame,Jaw_X,Jaw_Z,Lip_X,Lip_Y,Lip_Z\n0,1,2,3,4,5\n")
@@ -365,10 +376,15 @@ def test_duplicate_frame(tmp_path):
     assert "line 5, column 1 (Frame): frame 1 appears twice (first on line 3)" in msg
 
 
-@pytest.mark.parametrize("cell, what", [("1.5", "'1.5' is not a whole frame number"),
-                                        ("", "the frame number is blank"),
-                                        ("x", "'x' is not a number"),
-                                        ("nan", "'nan' is not a whole frame number")])
+@pytest.mark.parametrize(
+    "cell, what",
+    [
+        ("1.5", "'1.5' is not a whole frame number"),
+        ("", "the frame number is blank"),
+        ("x", "'x' is not a number"),
+        ("nan", "'nan' is not a whole frame number"),
+    ],
+)
 def test_bad_frame_number(tmp_path, cell, what):
     msg = fails(tmp_path, f"Frame,A_X,A_Y\n0,1,2\n{cell},1,2\n")
     assert f"line 3, column 1 (Frame): {what}" in msg
@@ -453,8 +469,14 @@ def test_missing_file_and_folder(tmp_path):
 
 def test_bad_options_are_programming_errors(tmp_path):
     p = write(tmp_path, "Frame,A_X,A_Y\n0,1,2\n")
-    for kw in ({"default_rate": 0}, {"default_rate": math.nan}, {"default_rate": "30"},
-               {"units": "inches"}, {"up_axis": "X"}, {"delimiter": ",,"}):
+    for kw in (
+        {"default_rate": 0},
+        {"default_rate": math.nan},
+        {"default_rate": "30"},
+        {"units": "inches"},
+        {"up_axis": "X"},
+        {"delimiter": ",,"},
+    ):
         with pytest.raises(ValueError):
             load_track(p, **kw)
     with pytest.raises(TypeError):
@@ -469,10 +491,12 @@ def test_explicit_delimiter(tmp_path):
 
 def test_mutated_bytes_only_give_track_format_errors(tmp_path):
     """Random damage to a valid file: it loads or fails with a message, never another exception."""
-    good = ("Frame,Time,Jaw_X,Jaw_Y,Jaw_Z,Lip_X,Lip_Y,Lip_Z\n"
-            + "".join(f"{i},{i / 60:.4f},{i}.5,-{i},1e-2,,{i},3\n" for i in range(12))).encode()
+    good = (
+        "Frame,Time,Jaw_X,Jaw_Y,Jaw_Z,Lip_X,Lip_Y,Lip_Z\n"
+        + "".join(f"{i},{i / 60:.4f},{i}.5,-{i},1e-2,,{i},3\n" for i in range(12))
+    ).encode()
     rng = np.random.default_rng(1234)
-    alphabet = np.frombuffer(b",;\t\n\r\"\x00 .-eE0123456789abcXYZ_\xff\xc3", dtype=np.uint8)
+    alphabet = np.frombuffer(b',;\t\n\r"\x00 .-eE0123456789abcXYZ_\xff\xc3', dtype=np.uint8)
     outcomes = {"ok": 0, "error": 0}
     for k in range(400):
         data = bytearray(good)
@@ -481,7 +505,7 @@ def test_mutated_bytes_only_give_track_format_errors(tmp_path):
             if op == 0:
                 data[pos] = int(rng.choice(alphabet))
             elif op == 1:
-                del data[pos:pos + int(rng.integers(1, 30))]
+                del data[pos : pos + int(rng.integers(1, 30))]
             else:
                 data[pos:pos] = bytes(rng.choice(alphabet, int(rng.integers(1, 4))))
         p = tmp_path / f"m{k}.csv"
@@ -499,6 +523,7 @@ def test_mutated_bytes_only_give_track_format_errors(tmp_path):
 
 # ---------------------------------------------------------------- registry
 
+
 def test_registry_dispatches_on_content(tmp_path, monkeypatch):
     names = [r.name for r in readers.readers()]
     assert names[-1] == "csv" and {"c3d", "trc", "motive"} <= set(names)  # the generic table is tried last
@@ -509,8 +534,14 @@ def test_registry_dispatches_on_content(tmp_path, monkeypatch):
     def load_magic(path, *, default_rate=None, scale=1.0):
         return Track(names=["m"], positions=np.full((2, 1, 3), scale), rate=default_rate or 10.0)
 
-    magic = readers.Reader(name="magic", description="magic test format", extensions=(".mg",),
-                           sniff=lambda head, path: head.startswith(b"MAGIC1"), load=load_magic, priority=10)
+    magic = readers.Reader(
+        name="magic",
+        description="magic test format",
+        extensions=(".mg",),
+        sniff=lambda head, path: head.startswith(b"MAGIC1"),
+        load=load_magic,
+        priority=10,
+    )
     monkeypatch.setattr(readers, "_REGISTRY", list(readers._REGISTRY))
     readers.register(magic)
     order = readers.readers()
@@ -527,8 +558,9 @@ def test_safety_net_reports_reader_bugs_as_format_errors(tmp_path, monkeypatch):
     def broken(path, *, default_rate=None):
         raise IndexError("list index out of range")
 
-    monkeypatch.setattr(readers, "_REGISTRY", [readers.Reader("broken", "broken format", (), lambda h, p: True,
-                                                              broken)])
+    monkeypatch.setattr(
+        readers, "_REGISTRY", [readers.Reader("broken", "broken format", (), lambda h, p: True, broken)]
+    )
     with pytest.raises(TrackFormatError) as info:
         load_track(write(tmp_path, "x,y\n"))
     assert "take.csv" in str(info.value) and "IndexError" in str(info.value)
@@ -545,17 +577,19 @@ def test_readers_work_without_bpy(shared_data, tmp_path):
     """Import and read in a fresh interpreter where `import bpy` fails."""
     root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     path = shared_data / "face_mocap" / "AnimFace_EyebrowsMoCap_41markers_60Hz.csv"
-    code = ("import sys\n"
-            "class Block:\n"
-            "    def find_spec(self, name, path=None, target=None):\n"
-            "        if name == 'bpy' or name.startswith('bpy.'):\n"
-            "            raise ImportError('bpy blocked')\n"
-            "sys.meta_path.insert(0, Block())\n"
-            f"sys.path.insert(0, {root!r})\n"
-            "from addon.core.track import load_track\n"
-            f"t = load_track({str(path)!r})\n"
-            "assert 'bpy' not in sys.modules\n"
-            "print(t.n_markers, t.n_frames, t.rate)\n")
+    code = (
+        "import sys\n"
+        "class Block:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'bpy' or name.startswith('bpy.'):\n"
+        "            raise ImportError('bpy blocked')\n"
+        "sys.meta_path.insert(0, Block())\n"
+        f"sys.path.insert(0, {root!r})\n"
+        "from addon.core.track import load_track\n"
+        f"t = load_track({str(path)!r})\n"
+        "assert 'bpy' not in sys.modules\n"
+        "print(t.n_markers, t.n_frames, t.rate)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["41", "902", "60.0"]

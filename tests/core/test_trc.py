@@ -4,24 +4,38 @@ import math
 
 import numpy as np
 import pytest
+from filehelpers import format_error, write_file
 
 from addon.core import readers
 from addon.core.errors import TrackFormatError
 from addon.core.readers import trc
 from addon.core.track import Track, load_track
-from filehelpers import format_error, write_file
 
 KEYS = "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames"
 
 
-def trc_text(names=("Jaw", "Lip"), frames=((1, 0.0, (1, 2, 3, 4, 5, 6)), (2, 0.01, (1.5, 2.5, 3.5, 4, 5, 6))),
-             rate="100.00", n_frames=None, n_markers=None, units="mm", keys=KEYS, values=None, nl="\n"):
+def trc_text(
+    names=("Jaw", "Lip"),
+    frames=((1, 0.0, (1, 2, 3, 4, 5, 6)), (2, 0.01, (1.5, 2.5, 3.5, 4, 5, 6))),
+    rate="100.00",
+    n_frames=None,
+    n_markers=None,
+    units="mm",
+    keys=KEYS,
+    values=None,
+    nl="\n",
+):
     n_frames = len(frames) if n_frames is None else n_frames
     n_markers = len(names) if n_markers is None else n_markers
     values = values or f"{rate}\t{rate}\t{n_frames}\t{n_markers}\t{units}\t{rate}\t1\t{n_frames}"
-    lines = ["PathFileType\t4\t(X/Y/Z)\ttake.trc", keys, values,
-             "Frame#\tTime\t" + "".join(f"{nm}\t\t\t" for nm in names),
-             "\t\t" + "\t".join(f"X{k}\tY{k}\tZ{k}" for k in range(1, len(names) + 1)), ""]
+    lines = [
+        "PathFileType\t4\t(X/Y/Z)\ttake.trc",
+        keys,
+        values,
+        "Frame#\tTime\t" + "".join(f"{nm}\t\t\t" for nm in names),
+        "\t\t" + "\t".join(f"X{k}\tY{k}\tZ{k}" for k in range(1, len(names) + 1)),
+        "",
+    ]
     for f, t, xyz in frames:
         lines.append(f"{f}\t{t}\t" + "\t".join("" if v is None else str(v) for v in xyz))
     return nl.join(lines) + nl
@@ -36,6 +50,7 @@ def fails(tmp_path, text, name="take.trc", **kw):
 
 
 # ---------------------------------------------------------------- real files (BTKData)
+
 
 def test_ballet(shared_data):
     path = shared_data / "trc" / "btk_ballet_reduced.trc"
@@ -107,7 +122,7 @@ def test_gait_with_unlabelled_columns(shared_data):
     # Cells read off the text: frame 160 R.Shoulder and PX (file line 166).
     np.testing.assert_allclose(t.positions[159, 0], (1860.02161, 130.71878, 1334.42603), rtol=0, atol=1e-9)
     np.testing.assert_allclose(t.positions[159, 32], (1771.98303, -13.40671, 1083.27441), rtol=0, atol=1e-9)
-    assert np.isnan(t.positions[0]).all()                       # frame 1: every named marker blank
+    assert np.isnan(t.positions[0]).all()  # frame 1: every named marker blank
     # Every named cell against the independent split (blank cells NaN, as BTK's occlusion).
     raw = np.array([[_cell(r, c) for c in range(2, 101)] for r in body]).reshape(487, 33, 3)
     raw[np.isnan(raw).any(axis=-1)] = np.nan
@@ -121,7 +136,7 @@ def test_gait_include_unlabeled(shared_data):
     assert (u.n_markers, u.n_frames) == (33 + 72, 487)
     assert u.names[:33] == t.names and u.names[33:] == [f"Unlabeled{k}" for k in range(1, 73)]
     assert len(u.warnings) == 1 and "218 rows" in u.warnings[0] and "Unlabeled1..Unlabeled72" in u.warnings[0]
-    np.testing.assert_array_equal(u.positions[:, :33], t.positions)   # the named part is the same read
+    np.testing.assert_array_equal(u.positions[:, :33], t.positions)  # the named part is the same read
 
     _, body = _raw_cells(path)
     # Frame 1 (line 7): its only cells are columns 201-206, markers 67 and 68 = Unlabeled34 and 35.
@@ -133,11 +148,12 @@ def test_gait_include_unlabeled(shared_data):
     raw = np.array([[_cell(r, c) for c in range(101, 317)] for r in body]).reshape(487, 72, 3)
     raw[np.isnan(raw).any(axis=-1)] = np.nan
     np.testing.assert_allclose(u.positions[:, 33:], raw, rtol=1e-15, atol=0, equal_nan=True)
-    assert np.isnan(u.positions[:, 33:]).mean() > 0.9            # they come and go
-    assert int(np.isnan(u.positions[:, 33:, 0]).all(axis=0).sum()) == 13   # slots no row fills
+    assert np.isnan(u.positions[:, 33:]).mean() > 0.9  # they come and go
+    assert int(np.isnan(u.positions[:, 33:, 0]).all(axis=0).sum()) == 13  # slots no row fills
 
 
 # ---------------------------------------------------------------- synthetic files
+
 
 def test_basic_layout(tmp_path):
     t = load_track(write(tmp_path, trc_text(), name="take.txt"))  # picked by content, not by name
@@ -155,10 +171,12 @@ def test_sniff():
 
 
 def test_gaps_blank_cells_and_short_rows(tmp_path):
-    frames = ((1, 0.0, (1, 2, 3, 4, 5, 6)),
-              (2, 0.01, (None, None, None, 4, 5, 6)),    # Jaw blank
-              (3, 0.02, (1, 2, 3)),                      # short row: Lip missing
-              (4, 0.03, (1, None, 3, 4, 5, 6)))          # one axis blank: the whole sample is a gap
+    frames = (
+        (1, 0.0, (1, 2, 3, 4, 5, 6)),
+        (2, 0.01, (None, None, None, 4, 5, 6)),  # Jaw blank
+        (3, 0.02, (1, 2, 3)),  # short row: Lip missing
+        (4, 0.03, (1, None, 3, 4, 5, 6)),
+    )  # one axis blank: the whole sample is a gap
     t = load_track(write(tmp_path, trc_text(frames=frames)))
     gap = np.isnan(t.positions[..., 0])
     assert gap.tolist() == [[False, False], [True, False], [False, True], [True, False]]
@@ -177,12 +195,14 @@ def test_units_and_rate_from_header(tmp_path):
 
 
 def test_keys_in_any_order_and_whitespace_separated(tmp_path):
-    text = ("PathFileType 4 (X/Y/Z) take.trc\n"
-            "Units NumMarkers DataRate NumFrames\n"
-            "m 1 60 3\n"
-            "Frame# Time Nose\n"
-            "X1 Y1 Z1\n"
-            "10 0.0 1 2 3\n11 0.0167 4 5 6\n12 0.0333 7 8 9\n")
+    text = (
+        "PathFileType 4 (X/Y/Z) take.trc\n"
+        "Units NumMarkers DataRate NumFrames\n"
+        "m 1 60 3\n"
+        "Frame# Time Nose\n"
+        "X1 Y1 Z1\n"
+        "10 0.0 1 2 3\n11 0.0167 4 5 6\n12 0.0333 7 8 9\n"
+    )
     t = load_track(write(tmp_path, text))
     assert t.names == ["Nose"] and t.rate == 60.0 and t.units == "m" and t.first_frame == 10
     np.testing.assert_array_equal(t.positions[:, 0, 2], [3, 6, 9])
@@ -196,6 +216,7 @@ def test_crlf_and_bom(tmp_path):
 
 def test_claims_are_checked_not_trusted(tmp_path):
     import tracemalloc
+
     t = load_track(write(tmp_path, trc_text(n_frames=5)))
     assert t.n_frames == 2
     assert any("says NumFrames 5" in w and "cut short" in w for w in t.warnings)
@@ -236,54 +257,102 @@ def test_missing_frames_are_gaps_but_jumps_are_refused(tmp_path):
 
 
 def test_two_d_and_unnamed_markers(tmp_path):
-    text = ("PathFileType\t4\t(X/Y)\tt.trc\nDataRate\tNumFrames\tNumMarkers\tUnits\n50\t1\t3\tmm\n"
-            "Frame#\tTime\tA\t\t\t\tC\t\n\t\tX1\tY1\tX2\tY2\tX3\tY3\n1\t0\t1\t2\t3\t4\t5\t6\n")
+    text = (
+        "PathFileType\t4\t(X/Y)\tt.trc\nDataRate\tNumFrames\tNumMarkers\tUnits\n50\t1\t3\tmm\n"
+        "Frame#\tTime\tA\t\t\t\tC\t\n\t\tX1\tY1\tX2\tY2\tX3\tY3\n1\t0\t1\t2\t3\t4\t5\t6\n"
+    )
     t = load_track(write(tmp_path, text))
     assert t.dims == 2 and t.names == ["A", "Marker2", "C"]
     np.testing.assert_array_equal(t.positions[0], [[1, 2], [3, 4], [5, 6]])
     assert any("1 markers have no name" in w for w in t.warnings)
 
 
-@pytest.mark.parametrize("text, where, what", [
-    ("PathFileType\t4\t(X/Y/Z)\tt.trc\n", "line 1", "line 2 should hold the header keys"),
-    ("PathFileType\t4\n\nDataRate\n", "line 2", "a blank line where the header keys"),
-    ("PathFileType\t4\nhello\tworld\n30\n", "line 2", "should name the header values"),
-    ("PathFileType\t4\nDataRate\tDataRate\n30\t30\n", "line 2, column 2", "DataRate appears twice"),
-    ("PathFileType 4\nDataRate NumFrames Units\n30 2\n", "line 3", "2 values for the 3 keys on line 2 "
-                                                                 "(no value for Units)"),
-    ("PathFileType\t4\nDataRate\tUnits\nFrame#\tTime\tA\n", "line 3", "it is the marker-name line"),
-    ("PathFileType\t4\nDataRate\tUnits\nabc\tmm\n", "line 3, column 1 (DataRate)", "DataRate 'abc' is not a number"),
-    ("PathFileType\t4\nDataRate\tUnits\n-30\tmm\n", "line 3, column 1 (DataRate)", "positive number"),
-    ("PathFileType\t4\nDataRate\tNumFrames\n30\t-2\n", "line 3, column 2 (NumFrames)", "whole number"),
-    ("PathFileType\t4\nDataRate\tNumFrames\n30\t1.5\n", "line 3, column 2 (NumFrames)", "whole number"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\n", "line 3", "line 4 should hold the marker names"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nA\tB\tC\n", "line 4", "should start with Frame# and Time"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n", "line 4", "the file ends after the marker"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tQ1\n", "line 5, column 5",
-     "should hold X1 Y1 Z1 X2 ..., not 'Q1'"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tZ1\tY1\n", "line 5, column 4",
-     "expected Y1 here, found 'Z1'"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\tB\n\t\tX1\tY1\tZ1\tX2\n", "line 5",
-     "the last marker has only 1 of its 3 coordinates"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\tB\n\t\tX1\tY1\tZ1\tX2\tY2\tZ2\tX3\tY3\tZ3\n",
-     "line 4", "2 marker names, but line 5 has coordinates for 3 markers"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\t\t\tA\n\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n1\n",
-     "line 4", "marker 'A' appears twice (markers 1 and 2)"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n\n\n", "line 5",
-     "no frames after the header"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\t2\t3\t4\n",
-     "line 6, column 6", "'4' is past the last marker's columns"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\tabc\t3\n",
-     "line 6, column 4 (A Y)", "'abc' is not a number"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\t1e999\t3\n",
-     "line 6, column 4 (A Y)", "'1e999' is not a finite number"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\t2\t3\n1\t0\t1\t2\t3\n",
-     "line 7, column 1 (Frame#)", "frame 1 appears twice (first on line 6)"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n\t0\t1\t2\t3\n",
-     "line 6, column 1 (Frame#)", "the frame number is blank"),
-    ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1.5\t0\t1\t2\t3\n",
-     "line 6, column 1 (Frame#)", "1.5 is not a whole frame number"),
-])
+@pytest.mark.parametrize(
+    "text, where, what",
+    [
+        ("PathFileType\t4\t(X/Y/Z)\tt.trc\n", "line 1", "line 2 should hold the header keys"),
+        ("PathFileType\t4\n\nDataRate\n", "line 2", "a blank line where the header keys"),
+        ("PathFileType\t4\nhello\tworld\n30\n", "line 2", "should name the header values"),
+        ("PathFileType\t4\nDataRate\tDataRate\n30\t30\n", "line 2, column 2", "DataRate appears twice"),
+        (
+            "PathFileType 4\nDataRate NumFrames Units\n30 2\n",
+            "line 3",
+            "2 values for the 3 keys on line 2 (no value for Units)",
+        ),
+        ("PathFileType\t4\nDataRate\tUnits\nFrame#\tTime\tA\n", "line 3", "it is the marker-name line"),
+        (
+            "PathFileType\t4\nDataRate\tUnits\nabc\tmm\n",
+            "line 3, column 1 (DataRate)",
+            "DataRate 'abc' is not a number",
+        ),
+        ("PathFileType\t4\nDataRate\tUnits\n-30\tmm\n", "line 3, column 1 (DataRate)", "positive number"),
+        ("PathFileType\t4\nDataRate\tNumFrames\n30\t-2\n", "line 3, column 2 (NumFrames)", "whole number"),
+        ("PathFileType\t4\nDataRate\tNumFrames\n30\t1.5\n", "line 3, column 2 (NumFrames)", "whole number"),
+        ("PathFileType\t4\nDataRate\tUnits\n30\tmm\n", "line 3", "line 4 should hold the marker names"),
+        ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nA\tB\tC\n", "line 4", "should start with Frame# and Time"),
+        ("PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n", "line 4", "the file ends after the marker"),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tQ1\n",
+            "line 5, column 5",
+            "should hold X1 Y1 Z1 X2 ..., not 'Q1'",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tZ1\tY1\n",
+            "line 5, column 4",
+            "expected Y1 here, found 'Z1'",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\tB\n\t\tX1\tY1\tZ1\tX2\n",
+            "line 5",
+            "the last marker has only 1 of its 3 coordinates",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\tB\n\t\tX1\tY1\tZ1\tX2\tY2\tZ2\tX3\tY3\tZ3\n",
+            "line 4",
+            "2 marker names, but line 5 has coordinates for 3 markers",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\t\t\tA\n\t\tX1\tY1\tZ1\tX2\tY2\tZ2\n1\n",
+            "line 4",
+            "marker 'A' appears twice (markers 1 and 2)",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n\n\n",
+            "line 5",
+            "no frames after the header",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\t2\t3\t4\n",
+            "line 6, column 6",
+            "'4' is past the last marker's columns",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\tabc\t3\n",
+            "line 6, column 4 (A Y)",
+            "'abc' is not a number",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\t1e999\t3\n",
+            "line 6, column 4 (A Y)",
+            "'1e999' is not a finite number",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1\t0\t1\t2\t3\n1\t0\t1\t2\t3\n",
+            "line 7, column 1 (Frame#)",
+            "frame 1 appears twice (first on line 6)",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n\t0\t1\t2\t3\n",
+            "line 6, column 1 (Frame#)",
+            "the frame number is blank",
+        ),
+        (
+            "PathFileType\t4\nDataRate\tUnits\n30\tmm\nFrame#\tTime\tA\n\t\tX1\tY1\tZ1\n1.5\t0\t1\t2\t3\n",
+            "line 6, column 1 (Frame#)",
+            "1.5 is not a whole frame number",
+        ),
+    ],
+)
 def test_malformed(tmp_path, text, where, what):
     msg = fails(tmp_path, text)
     assert msg.startswith(f"take.trc, {where}: "), msg
@@ -298,30 +367,39 @@ def _wide_text(n_markers, rows):
 def test_unlabelled_columns_when_num_markers_says_more(tmp_path):
     named = (1, 2, 3, 4, 5, 6)
     rows = [named, named + (None, None, None, 7, 8, 9), named + (10, 11, 12), (None,) * 6 + (13, 14, 15)]
-    p = write(tmp_path, _wide_text(3, rows))     # NumMarkers 3 < the extras' 4: no bound, as in Gait.trc
+    p = write(tmp_path, _wide_text(3, rows))  # NumMarkers 3 < the extras' 4: no bound, as in Gait.trc
     t = load_track(p)
     assert t.names == ["Jaw", "Lip"] and t.positions.shape == (4, 2, 3)
     np.testing.assert_array_equal(t.positions[2], [[1, 2, 3], [4, 5, 6]])
     assert np.isnan(t.positions[3]).all()
-    assert t.warnings == [("the header says NumMarkers 3 (line 3) but names 2 markers; 3 rows carry unlabelled "
-                           "columns past the 2 named markers (up to 6 columns, 2 markers): only the 2 named "
-                           "markers are read (include_unlabeled=True adds the others)")]
+    assert t.warnings == [
+        (
+            "the header says NumMarkers 3 (line 3) but names 2 markers; 3 rows carry unlabelled "
+            "columns past the 2 named markers (up to 6 columns, 2 markers): only the 2 named "
+            "markers are read (include_unlabeled=True adds the others)"
+        )
+    ]
     u = load_track(p, include_unlabeled=True)
     assert u.names == ["Jaw", "Lip", "Unlabeled1", "Unlabeled2"]
     nan = [np.nan] * 3
-    np.testing.assert_array_equal(u.positions[:, 2:], [[nan, nan], [nan, [7, 8, 9]], [[10, 11, 12], nan],
-                                                       [[13, 14, 15], nan]])
+    np.testing.assert_array_equal(
+        u.positions[:, 2:], [[nan, nan], [nan, [7, 8, 9]], [[10, 11, 12], nan], [[13, 14, 15], nan]]
+    )
     assert len(u.warnings) == 1 and "read as markers Unlabeled1..Unlabeled2" in u.warnings[0]
 
     # A marker already called Unlabeled1 keeps its name; the extra one steps aside.
     text = _wide_text(3, rows).replace("Lip", "Unlabeled1")
-    assert load_track(write(tmp_path, text), include_unlabeled=True).names == \
-        ["Jaw", "Unlabeled1", "Unlabeled1 #2", "Unlabeled2"]
+    assert load_track(write(tmp_path, text), include_unlabeled=True).names == [
+        "Jaw",
+        "Unlabeled1",
+        "Unlabeled1 #2",
+        "Unlabeled2",
+    ]
     # A partial group is a gap with the usual warning; a bad extra cell is named when read.
     u = load_track(write(tmp_path, _wide_text(3, [named + (1, 2)])), include_unlabeled=True)
     assert np.isnan(u.positions[0, 2]).all() and any("1 samples had some" in w for w in u.warnings)
     text = _wide_text(3, [named + (1, "x", 3)])
-    assert load_track(write(tmp_path, text)).n_markers == 2      # left out, so not parsed (as BTK)
+    assert load_track(write(tmp_path, text)).n_markers == 2  # left out, so not parsed (as BTK)
     msg = fails(tmp_path, text, include_unlabeled=True)
     assert "line 7, column 10 (Unlabeled1 Y): 'x' is not a number" in msg, msg
 
@@ -334,8 +412,10 @@ def test_row_wider_than_the_header_allows(tmp_path, n_markers, says):
         text = text.replace("\tNumMarkers", "").replace("\t2\tmm", "\tmm")
     for flag in (False, True):
         msg = fails(tmp_path, text, include_unlabeled=flag)
-        assert msg == (f"take.trc, line 8, column 10: '7.5' is past the last marker's columns: the header names "
-                       f"2 markers ({says}, line 3), 8 columns with Frame# and Time"), msg
+        assert msg == (
+            f"take.trc, line 8, column 10: '7.5' is past the last marker's columns: the header names "
+            f"2 markers ({says}, line 3), 8 columns with Frame# and Time"
+        ), msg
 
 
 def test_include_unlabeled_refuses_a_runaway_row(tmp_path):

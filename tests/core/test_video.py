@@ -17,15 +17,23 @@ from addon.core.readers import OptionError  # noqa: E402
 from addon.core.track import load_track  # noqa: E402
 
 W, H = 320, 240
-SKINS = {"pale": (190, 210, 240), "medium": (110, 150, 200), "dark": (50, 70, 100)}        # BGR
-BACKDROPS = {"black": (0, 0, 0), "white": (255, 255, 255), "green screen": (40, 200, 40),
-             "blue": (200, 100, 20)}
+SKINS = {"pale": (190, 210, 240), "medium": (110, 150, 200), "dark": (50, 70, 100)}  # BGR
+BACKDROPS = {"black": (0, 0, 0), "white": (255, 255, 255), "green screen": (40, 200, 40), "blue": (200, 100, 20)}
 DOTS = {"white": (255, 255, 255), "green": (60, 220, 60), "blue": (220, 120, 30), "yellow": (40, 230, 240)}
-SUB = 8                       # cv2 drawing: coordinates in 1/256 px
+SUB = 8  # cv2 drawing: coordinates in 1/256 px
 
 
-def face(skin=SKINS["medium"], backdrop=(0, 0, 0), *, rng=None, texture=5.0, features=True,
-         centre=(W / 2, H / 2), angle=0.0, size=(W, H)):
+def face(
+    skin=SKINS["medium"],
+    backdrop=(0, 0, 0),
+    *,
+    rng=None,
+    texture=5.0,
+    features=True,
+    centre=(W / 2, H / 2),
+    angle=0.0,
+    size=(W, H),
+):
     """A face: a skin ellipse (with eyes, brows, nostrils, lips) on a backdrop, plus skin texture."""
     w, h = size
     img = np.full((h, w, 3), backdrop, np.uint8)
@@ -36,6 +44,7 @@ def face(skin=SKINS["medium"], backdrop=(0, 0, 0), *, rng=None, texture=5.0, fea
 
         def at(dx, dy):
             return int(round(cx + c * dx - s * dy)), int(round(cy + s * dx + c * dy))
+
         for side in (-1, 1):
             cv2.ellipse(img, at(40 * side, -25), (14, 7), angle, 0, 360, (235, 235, 235), -1, cv2.LINE_AA)
             cv2.circle(img, at(40 * side, -25), 5, (30, 40, 60), -1, cv2.LINE_AA)
@@ -52,8 +61,7 @@ def face(skin=SKINS["medium"], backdrop=(0, 0, 0), *, rng=None, texture=5.0, fea
 def dots(img, pts, colour=(255, 255, 255), radius=4.0):
     """Anti-aliased filled discs at sub-pixel centres (OpenCV pixels: centre of pixel i at i)."""
     for (x, y), c in zip(pts, colour if isinstance(colour, list) else [colour] * len(pts)):
-        cv2.circle(img, (int(round(x * 256)), int(round(y * 256))), int(round(radius * 256)), c, -1,
-                   cv2.LINE_AA, SUB)
+        cv2.circle(img, (int(round(x * 256)), int(round(y * 256))), int(round(radius * 256)), c, -1, cv2.LINE_AA, SUB)
     return img
 
 
@@ -64,8 +72,24 @@ def up(pts, h=H):
 
 
 # Thirteen dot places on the face (away from its outline, eyes and lips).
-FACE_PTS = np.array([[110, 60], [160, 55], [210, 60], [95, 125], [225, 125], [130, 135], [190, 135],
-                     [160, 120], [115, 170], [205, 170], [160, 205], [135, 205], [185, 205]], dtype=np.float64)
+FACE_PTS = np.array(
+    [
+        [110, 60],
+        [160, 55],
+        [210, 60],
+        [95, 125],
+        [225, 125],
+        [130, 135],
+        [190, 135],
+        [160, 120],
+        [115, 170],
+        [205, 170],
+        [160, 205],
+        [135, 205],
+        [185, 205],
+    ],
+    dtype=np.float64,
+)
 
 
 def write_video(path, frames, fps=25.0, fourcc="MJPG"):
@@ -170,8 +194,8 @@ def test_bright_and_dark_modes():
     pts = FACE_PTS + rng.uniform(-0.5, 0.5, FACE_PTS.shape)
     img = face(rng=rng, features=False)
     dots(img, pts[:6], (255, 255, 255))
-    dots(img, pts[6:], (20, 20, 30))                # black eyeliner dots
-    assert len(video.detect_markers(img)) == 6      # the default ignores dark spots
+    dots(img, pts[6:], (20, 20, 30))  # black eyeliner dots
+    assert len(video.detect_markers(img)) == 6  # the default ignores dark spots
     bright = video.detect_markers(img, color="bright")
     dark = video.detect_markers(img, color="dark")
     assert nearest_errors(bright, up(pts[:6]))[0].max() < 0.15 and len(bright) == 6
@@ -186,22 +210,32 @@ def test_radius_threshold_and_region_options():
     faint = np.array([[160.2, 125.3]])
     dots(img, small, radius=2.5)
     dots(img, big, radius=7.0)
-    dots(img, faint, colour=(150, 180, 220), radius=4.0)    # a little brighter than the skin
+    dots(img, faint, colour=(150, 180, 220), radius=4.0)  # a little brighter than the skin
     assert len(video.detect_markers(img, max_radius=8)) == 5
     only_big = video.detect_markers(img, min_radius=6.5, max_radius=8)
     assert nearest_errors(only_big, up(big))[1].max() < 0.2 and len(only_big) == 2
     only_small = video.detect_markers(img, max_radius=3.0)
     assert nearest_errors(only_small, up(small))[1].max() < 0.2 and len(only_small) == 2
-    assert len(video.detect_markers(img, max_radius=8, threshold=60)) == 4      # the faint one drops out
-    roi = video.detect_markers(img, max_radius=8, roi=(180, 40, 140, 80))     # x, y, width, height
+    assert len(video.detect_markers(img, max_radius=8, threshold=60)) == 4  # the faint one drops out
+    roi = video.detect_markers(img, max_radius=8, roi=(180, 40, 140, 80))  # x, y, width, height
     assert nearest_errors(roi, up(small[1:]))[1].max() < 0.2 and len(roi) == 1
 
 
 def test_bad_detection_options_are_programming_errors():
     img = face()
-    for kw in ({"color": "purple"}, {"color": (1, 2)}, {"color": (0, 0, 0)}, {"min_radius": 0},
-               {"min_radius": 5, "max_radius": 3}, {"threshold": -1}, {"roi": (0, 0, 0, 10)},
-               {"roi": "face"}, {"scale": 3}, {"min_roundness": 2}, {"max_radius": math.nan}):
+    for kw in (
+        {"color": "purple"},
+        {"color": (1, 2)},
+        {"color": (0, 0, 0)},
+        {"min_radius": 0},
+        {"min_radius": 5, "max_radius": 3},
+        {"threshold": -1},
+        {"roi": (0, 0, 0, 10)},
+        {"roi": "face"},
+        {"scale": 3},
+        {"min_roundness": 2},
+        {"max_radius": math.nan},
+    ):
         with pytest.raises(OptionError):
             video.detect_markers(img, **kw)
     with pytest.raises(FaceLBSError, match="outside"):
@@ -219,7 +253,7 @@ def test_track_detections_identity_gaps_and_reacquisition():
     base += rng.uniform(-6, 6, base.shape)
     F = 30
     t = np.arange(F, dtype=np.float64)
-    shift = np.stack([120 + 12 * t - 0.2 * t ** 2, 80 + 8 * np.sin(t / 3) * t / 4], -1)
+    shift = np.stack([120 + 12 * t - 0.2 * t**2, 80 + 8 * np.sin(t / 3) * t / 4], -1)
     ang = 0.3 * np.sin(t / 6)
     truth = np.empty((F, len(base), 2))
     frames = []
@@ -244,7 +278,7 @@ def test_track_detections_from_a_middle_neutral_frame_and_a_sudden_jump():
     base = np.array([[0, 0], [40, 5], [80, 0], [20, 40], [60, 45], [40, 80]], dtype=np.float64) + 100
     F = 16
     truth = np.stack([base + [3.0 * k, -2.0 * k] for k in range(F)])
-    truth[10:] += [35.0, 0.0]                      # the camera was bumped: every point jumps a spacing
+    truth[10:] += [35.0, 0.0]  # the camera was bumped: every point jumps a spacing
     frames = [truth[k][::-1].copy() for k in range(F)]
     pos = video.track_detections(frames, 5)
     np.testing.assert_allclose(pos, truth[:, ::-1], atol=1e-9)
@@ -254,8 +288,8 @@ def test_track_detections_ignores_a_stray_dot_beyond_the_gate():
     base = np.array([[0, 0], [30, 0], [0, 30], [30, 30], [15, 60]], dtype=np.float64)
     frames = [base.copy() for _ in range(8)]
     for k in range(3, 6):
-        frames[k] = np.vstack([base[[0, 1, 2, 4]], [[55, 31]]])     # marker 3 hidden, a stray 25 px away
-    pos = video.track_detections(frames, 0, gate=10.0)             # (found again within 2 gates)
+        frames[k] = np.vstack([base[[0, 1, 2, 4]], [[55, 31]]])  # marker 3 hidden, a stray 25 px away
+    pos = video.track_detections(frames, 0, gate=10.0)  # (found again within 2 gates)
     assert np.isnan(pos[3:6, 3]).all() and np.isfinite(pos[6:, 3]).all()
     assert np.isfinite(np.delete(pos, 3, axis=1)).all()
 
@@ -350,7 +384,7 @@ def test_neutral_frame_sets_identities_and_names(tmp_path):
 def test_dots_that_appear_later_are_not_markers(tmp_path):
     frames, truth = moving_face_take(n=12)
     for k in range(6, 12):
-        dots(frames[k], [(40 + 3 * k, 200)])      # a stray bright speck on the backdrop
+        dots(frames[k], [(40 + 3 * k, 200)])  # a stray bright speck on the backdrop
     tr = video.extract_track(write_video(tmp_path / "stray.avi", frames))
     assert tr.n_markers == 13 and np.isfinite(tr.positions).all()
 
@@ -368,7 +402,7 @@ def test_layout_names_the_markers(tmp_path):
     human = sample.LAYOUTS["HUMAN"]
     pts = layout_face(human, scale=230.0, centre=(W / 2 + 0.3, H - 4.7))
     rng = np.random.default_rng(9)
-    pts += rng.uniform(-1.5, 1.5, pts.shape)            # the actor's face is not the layout's
+    pts += rng.uniform(-1.5, 1.5, pts.shape)  # the actor's face is not the layout's
     img = dots(np.full((H + 20, W, 3), SKINS["pale"], np.uint8), pts, radius=2.5)
     path = write_sequence(tmp_path / "one", [img])
     want = {n: up(p, H + 20) for n, p in zip(human, pts)}
@@ -426,21 +460,28 @@ def test_unreadable_files(tmp_path):
         video.extract_track(tmp_path / "nope.mp4")
     text = tmp_path / "notes.mp4"
     text.write_text("hello world\n")
-    with pytest.raises(TrackFormatError, match="notes.mp4: OpenCV cannot read this video: it is not a video "
-                                               "file OpenCV's FFmpeg knows; it looks like text starting 'hello"):
+    with pytest.raises(
+        TrackFormatError,
+        match="notes.mp4: OpenCV cannot read this video: it is not a video "
+        "file OpenCV's FFmpeg knows; it looks like text starting 'hello",
+    ):
         video.extract_track(text)
     good = write_video(tmp_path / "good.avi", [face() for _ in range(4)])
     data = good.read_bytes()
     cut = tmp_path / "cut.avi"
     cut.write_bytes(data[:300])
-    with pytest.raises(TrackFormatError, match="cut.avi: OpenCV cannot read this video: the file is damaged or "
-                                               "incomplete"):
+    with pytest.raises(
+        TrackFormatError, match="cut.avi: OpenCV cannot read this video: the file is damaged or incomplete"
+    ):
         video.extract_track(cut)
     # A container OpenCV's FFmpeg opens, with a codec it has no decoder for.
     odd = tmp_path / "odd.avi"
     odd.write_bytes(data.replace(b"MJPG", b"ZZZZ"))
-    with pytest.raises(TrackFormatError, match=r"odd.avi: OpenCV cannot read this video: its codec \('ZZZZ'\) "
-                                               r"is not one OpenCV's FFmpeg can decode"):
+    with pytest.raises(
+        TrackFormatError,
+        match=r"odd.avi: OpenCV cannot read this video: its codec \('ZZZZ'\) "
+        r"is not one OpenCV's FFmpeg can decode",
+    ):
         video.extract_track(odd)
     png = tmp_path / "broken_0001.png"
     png.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4)
@@ -454,7 +495,7 @@ def test_image_sequence_files(tmp_path):
     (tmp_path / "seq" / "shot.014.png").write_bytes((tmp_path / "seq" / "shot.007.png").read_bytes())
     (tmp_path / "seq" / "other.008.png").write_bytes((tmp_path / "seq" / "shot.007.png").read_bytes())
     files = video.image_sequence(first)
-    assert [f.rsplit("/", 1)[-1] for f in files] == [f"shot.{k:03d}.png" for k in range(7, 13)]   # stops at 013
+    assert [f.rsplit("/", 1)[-1] for f in files] == [f"shot.{k:03d}.png" for k in range(7, 13)]  # stops at 013
     tr = video.extract_track(first)
     assert tr.n_frames == 6 and tr.first_frame == 7 and tr.rate == 24.0 and not tr.rate_from_file
     assert any("image sequence has no frame rate" in w for w in tr.warnings)
@@ -488,6 +529,7 @@ def test_progress_cancel_and_steps(tmp_path):
     def stop(f):
         calls.append(f)
         return False
+
     with pytest.raises(video.ExtractionCancelled, match="take.avi: cancelled"):
         video.extract_track(path, progress=stop)
     assert len(calls) == 1
@@ -505,7 +547,7 @@ def test_progress_cancel_and_steps(tmp_path):
 
 def test_reader_registration():
     r = next(r for r in readers.readers() if r.name == "video")
-    assert readers.readers()[0] is r                      # before the C3D sniffer (PNG's byte 1 is 'P')
+    assert readers.readers()[0] is r  # before the C3D sniffer (PNG's byte 1 is 'P')
     assert {".mp4", ".mov", ".avi", ".mkv", ".png", ".jpg"} <= set(r.extensions)
     mp4 = b"\x00\x00\x00\x20ftypisom" + bytes(64)
     mkv = b"\x1a\x45\xdf\xa3" + bytes(64)
@@ -513,9 +555,9 @@ def test_reader_registration():
     png = b"\x89PNG\r\n\x1a\n" + bytes(64)
     for head in (mp4, mkv, avi, png):
         assert readers.find_reader(head, "x") is r
-    assert readers.find_reader(b"\x00\x01\x02\x03" * 32, "clip.mts") is r      # by extension when binary
-    assert readers.find_reader(b"BMI,height\n1,2\n", "x.csv").name == "csv"     # text starting 'BM'
-    assert readers.find_reader(b"Frame,A_X,A_Y\n", "take.mp4").name == "csv"   # text is never a video
-    ts_like = b"".join(b"G" + b"x,1,2\n" * 30 + b"abcdef\n" for _ in range(3))    # 188-byte rows: "G" at 0, 188, 376
+    assert readers.find_reader(b"\x00\x01\x02\x03" * 32, "clip.mts") is r  # by extension when binary
+    assert readers.find_reader(b"BMI,height\n1,2\n", "x.csv").name == "csv"  # text starting 'BM'
+    assert readers.find_reader(b"Frame,A_X,A_Y\n", "take.mp4").name == "csv"  # text is never a video
+    ts_like = b"".join(b"G" + b"x,1,2\n" * 30 + b"abcdef\n" for _ in range(3))  # 188-byte rows: "G" at 0, 188, 376
     assert ts_like[188:189] == b"G" and ts_like[376:377] == b"G"
     assert readers.find_reader(ts_like, "x.csv").name == "csv"

@@ -1,6 +1,5 @@
 """fp-NN clustering, paper weights and LBS, checked against the seed paper and first principles."""
 
-
 import numpy as np
 import pytest
 

@@ -18,8 +18,17 @@ import struct
 from ..errors import FaceLBSError, TrackFormatError
 from ._common import SNIFF_BYTES, UNITS, OptionError, Reader, check_options, describe_head, head_text, read_bytes
 
-__all__ = ["Reader", "OptionError", "register", "readers", "find_reader", "takes_option", "read_track",
-           "SNIFF_BYTES", "UNITS"]
+__all__ = [
+    "Reader",
+    "OptionError",
+    "register",
+    "readers",
+    "find_reader",
+    "takes_option",
+    "read_track",
+    "SNIFF_BYTES",
+    "UNITS",
+]
 
 _REGISTRY: list = []
 
@@ -49,8 +58,17 @@ def takes_option(reader: Reader, name: str) -> bool:
 
 # Failures a reader's own checks missed on malformed bytes; reported as a bad file
 # instead of a traceback. TypeError is not here: that is a caller's mistake.
-_UNEXPECTED = (ValueError, IndexError, KeyError, OverflowError, ZeroDivisionError,
-               UnicodeError, MemoryError, struct.error, csv.Error)
+_UNEXPECTED = (
+    ValueError,
+    IndexError,
+    KeyError,
+    OverflowError,
+    ZeroDivisionError,
+    UnicodeError,
+    MemoryError,
+    struct.error,
+    csv.Error,
+)
 
 
 def read_track(path, *, default_rate=None, units=None, up_axis=None, **options):
@@ -69,15 +87,18 @@ def read_track(path, *, default_rate=None, units=None, up_axis=None, **options):
     reader = find_reader(head, path)
     if reader is None:
         known = "; ".join(r.description for r in _REGISTRY)
-        raise TrackFormatError(f"not a marker-track file this version can read: it looks like "
-                               f"{describe_head(head)} (readable: {known})", path=path)
+        raise TrackFormatError(
+            f"not a marker-track file this version can read: it looks like {describe_head(head)} (readable: {known})",
+            path=path,
+        )
     try:
         track = reader.load(path, default_rate=default_rate, **options)
     except (FaceLBSError, OptionError):
         raise
     except _UNEXPECTED as e:
-        raise TrackFormatError(f"could not be read as {reader.description} "
-                               f"(unexpected {type(e).__name__}: {e})", path=path) from e
+        raise TrackFormatError(
+            f"could not be read as {reader.description} (unexpected {type(e).__name__}: {e})", path=path
+        ) from e
     if units is not None:
         track.units = units
     if up_axis is not None:

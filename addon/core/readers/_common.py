@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 
@@ -17,11 +17,11 @@ from ..errors import FaceLBSError, TrackFormatError
 class Reader:
     """One file format: how to recognise it and how to read it."""
 
-    name: str                 # short id, e.g. 'csv'
-    description: str          # for messages and file-browser labels
-    extensions: tuple         # typical file endings ('.csv', ...), for file-browser filters only
-    sniff: Callable           # (head: bytes, path: str) -> bool
-    load: Callable            # (path, *, default_rate=None, **options) -> Track
+    name: str  # short id, e.g. 'csv'
+    description: str  # for messages and file-browser labels
+    extensions: tuple  # typical file endings ('.csv', ...), for file-browser filters only
+    sniff: Callable  # (head: bytes, path: str) -> bool
+    load: Callable  # (path, *, default_rate=None, **options) -> Track
     priority: int = 0
 
 
@@ -127,7 +127,7 @@ def text_signature(text: str) -> str | None:
 def describe_head(head: bytes) -> str:
     """A short phrase for an error message: what the file looks like."""
     for offset, magic, what in _MAGIC:
-        if head[offset:offset + len(magic)] == magic:
+        if head[offset : offset + len(magic)] == magic:
             return what
     if len(head) >= 512 and head[1:2] == b"\x50":
         return "a C3D motion-capture file"
@@ -157,12 +157,16 @@ def decode_text(data: bytes, path, expected: str = "CSV text") -> tuple:
         try:
             return data.decode(codec), warnings
         except UnicodeDecodeError as e:
-            raise TrackFormatError(f"not valid {codec.upper()} text (bad bytes at offset {e.start})",
-                                   path=path) from None
+            raise TrackFormatError(
+                f"not valid {codec.upper()} text (bad bytes at offset {e.start})", path=path
+            ) from None
     nul = data.find(b"\x00")
     if nul >= 0:
-        raise TrackFormatError(f"not a text file (byte 0x00 at offset {nul}); expected {expected}",
-                               path=path, line=data.count(b"\n", 0, nul) + 1)
+        raise TrackFormatError(
+            f"not a text file (byte 0x00 at offset {nul}); expected {expected}",
+            path=path,
+            line=data.count(b"\n", 0, nul) + 1,
+        )
     try:
         text = data.decode(codec or "utf-8")
     except UnicodeDecodeError:
@@ -224,7 +228,11 @@ def rate_from_times(frames, times, lines, *, path, column=None) -> tuple:
         i = int(back[0]) + 1
         raise TrackFormatError(
             f"time {t[i]:.10g} is not after {t[i - 1]:.10g} (frame {int(f[i - 1])}, line {int(ln[i - 1])}); "
-            "time must increase with the frame number", path=path, line=int(ln[i]), column=column)
+            "time must increase with the frame number",
+            path=path,
+            line=int(ln[i]),
+            column=column,
+        )
     step = dt / np.diff(f).astype(np.float64)
     median = float(np.median(step))
     warnings = []
@@ -233,15 +241,15 @@ def rate_from_times(frames, times, lines, *, path, column=None) -> tuple:
         period = float(t[-1] - t[0]) / float(f[-1] - f[0])
     else:
         period = median
-        warnings.append(f"time steps vary from {step.min():.6g} to {step.max():.6g} s; "
-                        f"the rate comes from the median step")
+        warnings.append(
+            f"time steps vary from {step.min():.6g} to {step.max():.6g} s; the rate comes from the median step"
+        )
     rate = 1.0 / period if period > 0 else math.inf
     if not math.isfinite(rate):
         raise TrackFormatError(f"time steps of {period:.3g} s give no usable rate", path=path, column=column)
     rate = snap_rate(rate)
     if rate < 1.0:
-        warnings.append(f"the time column gives {rate:.4g} Hz; if it is in milliseconds, "
-                        "name it e.g. 'Time (ms)'")
+        warnings.append(f"the time column gives {rate:.4g} Hz; if it is in milliseconds, name it e.g. 'Time (ms)'")
     return rate, warnings
 
 

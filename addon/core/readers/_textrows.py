@@ -15,9 +15,23 @@ _BLOCK = 256
 # is sized from the frame numbers, so one damaged number must not make it huge.
 _MAX_EXTRA_FRAMES = 100
 
-_UNITS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
-          "cm": "cm", "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
-          "m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m"}
+_UNITS = {
+    "mm": "mm",
+    "millimeter": "mm",
+    "millimeters": "mm",
+    "millimetre": "mm",
+    "millimetres": "mm",
+    "cm": "cm",
+    "centimeter": "cm",
+    "centimeters": "cm",
+    "centimetre": "cm",
+    "centimetres": "cm",
+    "m": "m",
+    "meter": "m",
+    "meters": "m",
+    "metre": "m",
+    "metres": "m",
+}
 
 
 def unit_code(word: str):
@@ -71,20 +85,24 @@ def numeric_lines(lines, cols, line_no, d, *, path, label) -> np.ndarray:
     cols = list(cols)
     out = np.empty((len(lines), len(cols)), dtype=np.float64)
     for a in range(0, len(lines), _BLOCK):
-        block = lines[a:a + _BLOCK]
+        block = lines[a : a + _BLOCK]
         vals = None
         try:
             vals = np.loadtxt(block, delimiter=d, usecols=cols, comments=None, dtype=np.float64, ndmin=2)
         except ValueError:
             pass
         if vals is None or vals.shape != (len(block), len(cols)):
-            vals = _exact(block, cols, line_no[a:a + len(block)], d, path, label)
-        out[a:a + len(block)] = vals
+            vals = _exact(block, cols, line_no[a : a + len(block)], d, path, label)
+        out[a : a + len(block)] = vals
     inf = np.isinf(out)
     if inf.any():
         i, j = (int(k) for k in np.argwhere(inf)[0])
-        raise TrackFormatError(f"{shown(lines[i].split(d)[cols[j]])} is not a finite number", path=path,
-                               line=int(line_no[i]), column=label(cols[j]))
+        raise TrackFormatError(
+            f"{shown(lines[i].split(d)[cols[j]])} is not a finite number",
+            path=path,
+            line=int(line_no[i]),
+            column=label(cols[j]),
+        )
     return out
 
 
@@ -103,8 +121,9 @@ def _exact(block, cols, line_no, d, path, label) -> np.ndarray:
                     raise ValueError
                 out[i, j] = float(s)
             except ValueError:
-                raise TrackFormatError(f"{shown(s)} is not a number", path=path, line=int(line_no[i]),
-                                       column=label(c)) from None
+                raise TrackFormatError(
+                    f"{shown(s)} is not a number", path=path, line=int(line_no[i]), column=label(c)
+                ) from None
     return out
 
 
@@ -116,7 +135,7 @@ def place_frames(values, line_no, *, path, column, warnings) -> tuple:
     """
     v = np.asarray(values, dtype=np.float64)
     line_no = np.asarray(line_no)
-    bad = ~np.isfinite(v) | (v != np.round(v)) | (np.abs(v) > 2.0 ** 53)
+    bad = ~np.isfinite(v) | (v != np.round(v)) | (np.abs(v) > 2.0**53)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
         msg = "the frame number is blank" if np.isnan(v[i]) else f"{v[i]:.10g} is not a whole frame number"
@@ -127,18 +146,27 @@ def place_frames(values, line_no, *, path, column, warnings) -> tuple:
     dup = np.flatnonzero(np.diff(fs) == 0)
     if dup.size:
         k = int(dup[np.argmin(order[dup + 1])])  # the repeat nearest the top of the file
-        raise TrackFormatError(f"frame {int(fs[k])} appears twice (first on line {int(line_no[order[k]])})",
-                               path=path, line=int(line_no[order[k + 1]]), column=column)
+        raise TrackFormatError(
+            f"frame {int(fs[k])} appears twice (first on line {int(line_no[order[k]])})",
+            path=path,
+            line=int(line_no[order[k + 1]]),
+            column=column,
+        )
     first = int(fs[0])
     n = int(fs[-1] - fs[0]) + 1
     if n > 2 * len(fs) + _MAX_EXTRA_FRAMES:
         k = int(np.argmax(np.diff(fs)))
-        raise TrackFormatError(f"frame numbers jump from {int(fs[k])} (line {int(line_no[order[k]])}) to "
-                               f"{int(fs[k + 1])}: {n} frames for {len(fs)} rows", path=path,
-                               line=int(line_no[order[k + 1]]), column=column)
+        raise TrackFormatError(
+            f"frame numbers jump from {int(fs[k])} (line {int(line_no[order[k]])}) to "
+            f"{int(fs[k + 1])}: {n} frames for {len(fs)} rows",
+            path=path,
+            line=int(line_no[order[k + 1]]),
+            column=column,
+        )
     if n > len(fs):
-        warnings.append(f"{n - len(fs)} frame numbers are missing between {first} and {int(fs[-1])}; "
-                        "those frames are gaps")
+        warnings.append(
+            f"{n - len(fs)} frame numbers are missing between {first} and {int(fs[-1])}; those frames are gaps"
+        )
     return first, n, frames - first
 
 

@@ -34,14 +34,31 @@ BLOCK = 512
 KEY = 0x50
 PROCESSORS = {84: "intel", 85: "dec", 86: "sgi"}
 _PROCESSOR_CODES = {"intel": 84, "dec": 85, "sgi": 86, "mips": 86}
-_UNIT_WORDS = {"mm": "mm", "millimeter": "mm", "millimeters": "mm", "millimetre": "mm", "millimetres": "mm",
-               "cm": "cm", "centimeter": "cm", "centimeters": "cm", "centimetre": "cm", "centimetres": "cm",
-               "m": "m", "meter": "m", "meters": "m", "metre": "m", "metres": "m", "px": "px", "pixels": "px"}
+_UNIT_WORDS = {
+    "mm": "mm",
+    "millimeter": "mm",
+    "millimeters": "mm",
+    "millimetre": "mm",
+    "millimetres": "mm",
+    "cm": "cm",
+    "centimeter": "cm",
+    "centimeters": "cm",
+    "centimetre": "cm",
+    "centimetres": "cm",
+    "m": "m",
+    "meter": "m",
+    "meters": "m",
+    "metre": "m",
+    "metres": "m",
+    "px": "px",
+    "pixels": "px",
+}
 # Labels per POINT:LABELS/LABELS2/... parameter (a dimension is one byte).
 _LABELS_PER_PARAM = 255
 
 
 # ---------------------------------------------------------------- subject prefixes
+
 
 def split_subject(name: str) -> tuple:
     """('Subject', 'Marker') of a 'Subject:Marker' label; ('', name) without a prefix."""
@@ -57,6 +74,7 @@ def strip_subject(name: str) -> str:
 
 
 # ---------------------------------------------------------------- number formats
+
 
 def dec_to_ieee(raw) -> np.ndarray:
     """float32 values of DEC (VAX F) floats given as their raw bytes or little-endian uint32 words.
@@ -99,14 +117,15 @@ class _Format:
     def floats(self, raw: bytes) -> np.ndarray:
         n = len(raw) // 4
         if self.code == 85:
-            return dec_to_ieee(raw[:4 * n])
+            return dec_to_ieee(raw[: 4 * n])
         return np.frombuffer(raw, dtype=self.f4, count=n)
 
     def float_at(self, raw: bytes, offset: int) -> float:
-        return float(self.floats(raw[offset:offset + 4])[0])
+        return float(self.floats(raw[offset : offset + 4])[0])
 
 
 # ---------------------------------------------------------------- parameter section
+
 
 class _Params:
     """The parameters of a C3D file: 'GROUP:NAME' -> (type, dims, data bytes)."""
@@ -157,7 +176,7 @@ class _Params:
             return [_text(data)]
         width = dims[0]
         count = len(data) // width if width else 0
-        return [_text(data[i * width:(i + 1) * width]) for i in range(count)]
+        return [_text(data[i * width : (i + 1) * width]) for i in range(count)]
 
     def string(self, key):
         s = self.strings(key)
@@ -195,7 +214,7 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
         if off_at + 2 > limit:
             problem = f"item at byte {pos} runs past the end of the parameter section"
             break
-        name = buf[pos + 2:off_at].decode("latin-1").strip().upper()
+        name = buf[pos + 2 : off_at].decode("latin-1").strip().upper()
         offset = struct.unpack_from(fmt.endian + "H", buf, off_at)[0]  # unsigned: items may exceed 32 KB
         nxt = off_at + offset if offset else None
         end = limit if nxt is None else min(nxt, limit)
@@ -209,8 +228,10 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
             body = off_at + 2
             item = _parse_item(buf, body, end, fmt)
             if item is None:
-                warnings.append(f"C3D parameter {_shown(name)} (group {gid}) at byte {pos} of the parameter "
-                                "section does not fit its space; ignored")
+                warnings.append(
+                    f"C3D parameter {_shown(name)} (group {gid}) at byte {pos} of the parameter "
+                    "section does not fit its space; ignored"
+                )
             else:
                 raw.append((gid, name, item))
                 extent = max(extent, body + 2 + len(item[1]) + len(item[2]))
@@ -238,15 +259,16 @@ def _parse_item(buf: bytes, body: int, end: int, fmt: _Format):
     ndims = buf[body + 1]
     if kind not in (-1, 1, 2, 4) or body + 2 + ndims > end:
         return None
-    dims = tuple(buf[body + 2:body + 2 + ndims])
+    dims = tuple(buf[body + 2 : body + 2 + ndims])
     size = abs(kind) * math.prod(dims)
     start = body + 2 + ndims
     if start + size > end:  # the description after it is never trusted, the data must fit
         return None
-    return kind, dims, bytes(buf[start:start + size])
+    return kind, dims, bytes(buf[start : start + size])
 
 
 # ---------------------------------------------------------------- reading
+
 
 class _Header:
     def __init__(self, head: bytes, fmt: _Format):
@@ -298,13 +320,17 @@ def _load(path, default_rate) -> Track:
     pblock = head[0]
     pstart = (pblock - 1) * BLOCK
     if pblock < 2 or pstart + 4 > size:
-        raise _fail(path, f"the C3D header points at parameter block {pblock}, but the file has "
-                          f"{max(size // BLOCK, 1)} blocks")
+        raise _fail(
+            path, f"the C3D header points at parameter block {pblock}, but the file has {max(size // BLOCK, 1)} blocks"
+        )
     first4 = _open_read(path, pstart, 4)
     code = first4[3]
     if code not in PROCESSORS:
-        raise _fail(path, f"unknown C3D processor type {code} (byte 4 of parameter block {pblock}; "
-                          "84 Intel, 85 DEC and 86 SGI/MIPS are defined)")
+        raise _fail(
+            path,
+            f"unknown C3D processor type {code} (byte 4 of parameter block {pblock}; "
+            "84 Intel, 85 DEC and 86 SGI/MIPS are defined)",
+        )
     fmt = _Format(code)
     hdr = _Header(head, fmt)
     nblocks = first4[2] or 1
@@ -316,9 +342,11 @@ def _load(path, default_rate) -> Track:
     params = _parse_params(pbuf, fmt, warnings)
     if params.extent > nblocks * BLOCK:
         counted = f"{nblocks} block{'s' * (nblocks > 1)}"
-        warnings.append(f"the C3D parameter section's header counts {counted} but its items run on to block "
-                        f"{pblock + (params.extent - 1) // BLOCK} (the data starts at block {hdr.data_block}); "
-                        "all of them were read")
+        warnings.append(
+            f"the C3D parameter section's header counts {counted} but its items run on to block "
+            f"{pblock + (params.extent - 1) // BLOCK} (the data starts at block {hdr.data_block}); "
+            "all of them were read"
+        )
 
     # ---- points
     used = params.number("POINT:USED")
@@ -351,8 +379,11 @@ def _load(path, default_rate) -> Track:
     if scale is None or scale == 0:
         scale, scale_src = hdr.scale, "the header scale"
     if not math.isfinite(scale) or scale == 0:
-        raise _fail(path, f"the C3D point scale is {scale:g} (POINT:SCALE and the header), so the "
-                          "storage (integer or float) and the units of the points are unknown")
+        raise _fail(
+            path,
+            f"the C3D point scale is {scale:g} (POINT:SCALE and the header), so the "
+            "storage (integer or float) and the units of the points are unknown",
+        )
     is_float = scale < 0
     scale = abs(scale)
     header_float = hdr.scale < 0 if math.isfinite(hdr.scale) and hdr.scale != 0 else is_float
@@ -377,40 +408,54 @@ def _load(path, default_rate) -> Track:
     claimed, claim_src = _claimed_frames(params, hdr)
     is_float, analog_words, choice = _pick_layout(layouts, n_points, claimed, data_bytes)
     if choice != layouts[0][2]:
-        warnings.append(f"the C3D parameters and header disagree about the data layout; "
-                        f"{choice} fits the file and is used")
+        warnings.append(
+            f"the C3D parameters and header disagree about the data layout; {choice} fits the file and is used"
+        )
     word = 4 if is_float else 2
     stride = 4 * n_points + analog_words
     frame_bytes = stride * word
     available = data_bytes // frame_bytes
     if available == 0:
-        raise _fail(path, f"the C3D data section (from byte {data_off}, {data_bytes} bytes) is shorter than "
-                          f"one frame ({frame_bytes} bytes: {n_points} points"
-                          f"{f' and {analog_words} analog samples' if analog_words else ''}, "
-                          f"{'float' if is_float else 'int16'})")
+        raise _fail(
+            path,
+            f"the C3D data section (from byte {data_off}, {data_bytes} bytes) is shorter than "
+            f"one frame ({frame_bytes} bytes: {n_points} points"
+            f"{f' and {analog_words} analog samples' if analog_words else ''}, "
+            f"{'float' if is_float else 'int16'})",
+        )
     if claimed is None or claimed <= 0:
         n_frames = available
         warnings.append(f"the C3D gives no usable frame count; read the {available} frames the file holds")
     elif claimed > available:
         n_frames = available
-        warnings.append(f"the C3D claims {claimed} frames ({claim_src}) but the file holds only "
-                        f"{available} (cut short?); read {available}")
+        warnings.append(
+            f"the C3D claims {claimed} frames ({claim_src}) but the file holds only "
+            f"{available} (cut short?); read {available}"
+        )
     else:
         n_frames = claimed
 
     positions, n_bad = _read_points(path, data_off, n_frames, stride, n_points, fmt, is_float, scale)
     if positions.shape[0] < n_frames:
-        raise _fail(path, f"the C3D data section could not be read in full "
-                          f"({positions.shape[0]} of {n_frames} frames)")
+        raise _fail(path, f"the C3D data section could not be read in full ({positions.shape[0]} of {n_frames} frames)")
     if n_bad:
         warnings.append(f"{n_bad} samples have non-finite coordinates; they are gaps")
 
     names = _names(params, n_points, warnings)
     first = params.word32("TRIAL:ACTUAL_START_FIELD")
     first_frame = first if first is not None and (first > 0 or hdr.first == 0) else hdr.first
-    return Track(names=names, positions=positions, rate=rate, first_frame=int(first_frame),
-                 units=_units(params, warnings), up_axis=_up_axis(params, warnings),
-                 source=os.fspath(path), rate_from_file=rate_from_file, warnings=warnings, format="c3d")
+    return Track(
+        names=names,
+        positions=positions,
+        rate=rate,
+        first_frame=int(first_frame),
+        units=_units(params, warnings),
+        up_axis=_up_axis(params, warnings),
+        source=os.fspath(path),
+        rate_from_file=rate_from_file,
+        warnings=warnings,
+        format="c3d",
+    )
 
 
 def _tidy_rate(rate: float) -> float:
@@ -434,13 +479,16 @@ def _analog_words(params: _Params, hdr: _Header, rate: float, warnings: list) ->
             return int(used) * k
     if hdr.analog_samples and hdr.analog_samples * int(used) == hdr.analog_per_frame:
         return hdr.analog_per_frame
-    warnings.append(f"the C3D analog rate ({arate}) is not a whole multiple of the point rate ({rate:g}); "
-                    "the header's analog count is used")
+    warnings.append(
+        f"the C3D analog rate ({arate}) is not a whole multiple of the point rate ({rate:g}); "
+        "the header's analog count is used"
+    )
     return hdr.analog_per_frame
 
 
 def _data_block(params: _Params, hdr: _Header, pblock: int, nblocks: int, size: int) -> tuple:
     """(first data block, warning or '') from POINT:DATA_START, else header word 9; (None, error) if neither works."""
+
     def in_file(b):
         return b is not None and b >= 2 and b != pblock and (b - 1) * BLOCK < size
 
@@ -455,12 +503,18 @@ def _data_block(params: _Params, hdr: _Header, pblock: int, nblocks: int, size: 
         if test(hdr.data_block):
             if ds is None:
                 return hdr.data_block, ""
-            return hdr.data_block, (f"POINT:DATA_START ({ds}) points outside the data; "
-                                    f"used the header's data block {hdr.data_block}")
-    shown = f"POINT:DATA_START = {ds}, header block {hdr.data_block}" if ds is not None \
+            return hdr.data_block, (
+                f"POINT:DATA_START ({ds}) points outside the data; used the header's data block {hdr.data_block}"
+            )
+    shown = (
+        f"POINT:DATA_START = {ds}, header block {hdr.data_block}"
+        if ds is not None
         else f"header block {hdr.data_block}"
-    return None, (f"the C3D data section start ({shown}) is not in the file "
-                  f"({max(size // BLOCK, 1)} blocks, parameters in blocks {pblock}-{pblock + nblocks - 1})")
+    )
+    return None, (
+        f"the C3D data section start ({shown}) is not in the file "
+        f"({max(size // BLOCK, 1)} blocks, parameters in blocks {pblock}-{pblock + nblocks - 1})"
+    )
 
 
 def _claimed_frames(params: _Params, hdr: _Header) -> tuple:
@@ -473,7 +527,7 @@ def _claimed_frames(params: _Params, hdr: _Header) -> tuple:
         return end - start + 1, "TRIAL:ACTUAL_START/END_FIELD"
     long_frames = params.number("POINT:LONG_FRAMES")
     if long_frames is not None and long_frames >= 1:
-        return int(min(long_frames, 2 ** 62)), "POINT:LONG_FRAMES"
+        return int(min(long_frames, 2**62)), "POINT:LONG_FRAMES"
     if frames is not None:
         return int(frames), "POINT:FRAMES"
     if hdr.last >= hdr.first and (hdr.last or hdr.first):
@@ -500,10 +554,10 @@ def _read_points(path, offset, n_frames, stride, n_points, fmt, is_float, scale)
     except OSError as e:
         raise FaceLBSError(f"cannot read {os.fspath(path)}: {e.strerror or e}", path=path) from None
     frames = data.size // stride
-    data = data[:frames * stride].reshape(frames, stride)
+    data = data[: frames * stride].reshape(frames, stride)
     if is_float and fmt.code == 85:
-        data = dec_to_ieee(data[:, :4 * n_points]).reshape(frames, 4 * n_points)
-    pts = data[:, :4 * n_points].reshape(frames, n_points, 4)  # a view: x, y, z, residual
+        data = dec_to_ieee(data[:, : 4 * n_points]).reshape(frames, 4 * n_points)
+    pts = data[:, : 4 * n_points].reshape(frames, n_points, 4)  # a view: x, y, z, residual
     positions = pts[..., :3].astype(np.float64)
     gap = pts[..., 3] < 0
     x, y, z = positions[..., 0], positions[..., 1], positions[..., 2]
@@ -598,18 +652,25 @@ def sniff(head: bytes, path: str = "") -> bool:
     """
     if len(head) < 2 or head[1] != KEY or head[0] < 1 or not looks_binary(head):
         return False
-    if any(head[at:at + len(magic)] == magic for at, magic, _ in _MAGIC):
+    if any(head[at : at + len(magic)] == magic for at, magic, _ in _MAGIC):
         return False
     at = (head[0] - 1) * BLOCK
     # Beyond the sniffed bytes (or a file cut short): claim it, so the error is about the C3D.
     return at + 3 >= len(head) or head[at + 3] in PROCESSORS or head[at + 1] == KEY
 
 
-READER = Reader(name="c3d", description="C3D motion capture (Intel, DEC or SGI; integer or float)",
-                extensions=(".c3d",), sniff=sniff, load=load, priority=5)
+READER = Reader(
+    name="c3d",
+    description="C3D motion capture (Intel, DEC or SGI; integer or float)",
+    extensions=(".c3d",),
+    sniff=sniff,
+    load=load,
+    priority=5,
+)
 
 
 # ---------------------------------------------------------------- writing
+
 
 def _item_bytes(name: str, gid: int, payload: bytes, fmt: _Format, last: bool) -> bytes:
     nm = name.encode("ascii")
@@ -654,16 +715,18 @@ class _ParamWriter:
         self.items.append((name, gid, _param_payload(-1, (len(enc),), enc)))
 
     def section(self) -> bytes:
-        return b"".join(_item_bytes(n, g, p, self.fmt, i == len(self.items) - 1)
-                        for i, (n, g, p) in enumerate(self.items))
+        return b"".join(
+            _item_bytes(n, g, p, self.fmt, i == len(self.items) - 1) for i, (n, g, p) in enumerate(self.items)
+        )
 
 
 def _ints_to_words(v: int) -> list:
     return [v & 0xFFFF, (v >> 16) & 0xFFFF]
 
 
-def write_c3d(path, track, *, processor="intel", storage="float", analog_channels=0,
-              analog_samples_per_frame=2, gap_blocks=0):
+def write_c3d(
+    path, track, *, processor="intel", storage="float", analog_channels=0, analog_samples_per_frame=2, gap_blocks=0
+):
     """Write a Track as a C3D file.
 
     processor: 'intel', 'dec' or 'sgi' ('mips'): byte order and float encoding.
@@ -680,9 +743,11 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
         raise OptionError(f"processor must be 'intel', 'dec' or 'sgi', got {processor!r}")
     if storage not in ("float", "int"):
         raise OptionError(f"storage must be 'float' or 'int', got {storage!r}")
-    for label, v, top in (("analog_channels", analog_channels, 255),
-                          ("analog_samples_per_frame", analog_samples_per_frame, 1000),
-                          ("gap_blocks", gap_blocks, 10000)):
+    for label, v, top in (
+        ("analog_channels", analog_channels, 255),
+        ("analog_samples_per_frame", analog_samples_per_frame, 1000),
+        ("gap_blocks", gap_blocks, 10000),
+    ):
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not 0 <= v <= top:
             raise OptionError(f"{label} must be an integer from 0 to {top}, got {v!r}")
     if analog_channels and not analog_samples_per_frame:
@@ -693,8 +758,9 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
         raise FaceLBSError(f"C3D stores 3D points; the track's positions have shape {pos.shape}")
     n_frames, n_points = pos.shape[:2]
     if not 1 <= n_points <= 65535 or n_frames < 1:
-        raise FaceLBSError(f"a C3D holds 1 to 65535 points and at least one frame; "
-                           f"the track has {n_points} markers, {n_frames} frames")
+        raise FaceLBSError(
+            f"a C3D holds 1 to 65535 points and at least one frame; the track has {n_points} markers, {n_frames} frames"
+        )
     if len(track.names) != n_points:
         raise FaceLBSError(f"the track has {len(track.names)} names for {n_points} markers")
     first = int(track.first_frame)
@@ -716,7 +782,7 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
     n_analog = analog_channels * analog_samples_per_frame
     stride = 4 * n_points + n_analog
     frame = np.zeros((n_frames, stride), dtype=np.float32 if is_float else np.int16)
-    pts = frame[:, :4 * n_points].reshape(n_frames, n_points, 4)
+    pts = frame[:, : 4 * n_points].reshape(n_frames, n_points, 4)
     xyz = np.where(gap[..., None], 0.0, pos)
     if is_float:
         pts[..., :3] = xyz
@@ -727,7 +793,7 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
         # Numbers unlike the points: a reader that gets the stride wrong reads them as coordinates.
         f = np.arange(n_frames)[:, None]
         c = np.arange(n_analog)[None, :]
-        frame[:, 4 * n_points:] = (f * 31 + c * 7) % 2001 - 1000 + 0.5 * is_float
+        frame[:, 4 * n_points :] = (f * 31 + c * 7) % 2001 - 1000 + 0.5 * is_float
 
     if is_float:
         if proc == 85:
@@ -751,7 +817,7 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
     width = max([4] + [len(n.encode("utf-8")) for n in names])
     per = max(1, min(_LABELS_PER_PARAM, 32000 // width))
     for k in range(0, n_points, per):
-        pw.strings(1, "LABELS" if k == 0 else f"LABELS{k // per + 1}", names[k:k + per], width)
+        pw.strings(1, "LABELS" if k == 0 else f"LABELS{k // per + 1}", names[k : k + per], width)
     if track.units in ("m", "cm", "mm", "px"):
         pw.string(1, "UNITS", track.units)
     if track.up_axis in ("Y", "Z"):
@@ -780,7 +846,7 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
         raise FaceLBSError("the C3D data section would start beyond block 65535")
     ds_name = b"DATA_START"
     at = body.index(struct.pack("bb", len(ds_name), 1) + ds_name) + 2 + len(ds_name) + 2 + 2
-    body = body[:at] + struct.pack(fmt.endian + "H", data_block) + body[at + 2:]
+    body = body[:at] + struct.pack(fmt.endian + "H", data_block) + body[at + 2 :]
     psec = (bytes([1, KEY, nblocks, proc]) + body).ljust(nblocks * BLOCK, b"\x00")
 
     # ---- header
@@ -795,7 +861,7 @@ def write_c3d(path, track, *, processor="intel", storage="float", analog_channel
     struct.pack_into(e + "H", h, 18, per_frame)
     for at, value in ((12, -scale if is_float else scale), (20, rate)):
         v = np.array([value], dtype=np.float32)
-        h[at:at + 4] = ieee_to_dec(v).tobytes() if proc == 85 else v.astype(fmt.f4).tobytes()
+        h[at : at + 4] = ieee_to_dec(v).tobytes() if proc == 85 else v.astype(fmt.f4).tobytes()
 
     pad = (-len(data)) % BLOCK
     try:

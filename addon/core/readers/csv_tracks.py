@@ -21,18 +21,46 @@ import numpy as np
 
 from ..errors import TrackFormatError
 from ..track import Track
-from ._common import (OptionError, Reader, decode_text, fallback_rate, first_line, head_text, is_number,
-                      rate_from_times, read_bytes, text_signature)
+from ._common import (
+    OptionError,
+    Reader,
+    decode_text,
+    fallback_rate,
+    first_line,
+    head_text,
+    is_number,
+    rate_from_times,
+    read_bytes,
+    text_signature,
+)
 
 DELIMITERS = (",", ";", "\t")
 _AXES = "XYZ"
 _FRAME = re.compile(r"^frames?\s*(#|[ _]?(no\.?|nr\.?|num(ber)?|index|idx|id))?$", re.I)
-_TIME = re.compile(r"^(time|times|timestamp|time[ _]stamp)\s*"
-                   r"(\(\s*(?P<u1>[^)]*?)\s*\)|\[\s*(?P<u2>[^\]]*?)\s*\]|[ _](?P<u3>\w+))?$", re.I)
-_TIME_UNITS = {"": 1.0, "s": 1.0, "sec": 1.0, "secs": 1.0, "second": 1.0, "seconds": 1.0,
-               "ms": 1e-3, "msec": 1e-3, "millisecond": 1e-3, "milliseconds": 1e-3,
-               "us": 1e-6, "µs": 1e-6, "microsecond": 1e-6, "microseconds": 1e-6,
-               "min": 60.0, "minute": 60.0, "minutes": 60.0}
+_TIME = re.compile(
+    r"^(time|times|timestamp|time[ _]stamp)\s*"
+    r"(\(\s*(?P<u1>[^)]*?)\s*\)|\[\s*(?P<u2>[^\]]*?)\s*\]|[ _](?P<u3>\w+))?$",
+    re.I,
+)
+_TIME_UNITS = {
+    "": 1.0,
+    "s": 1.0,
+    "sec": 1.0,
+    "secs": 1.0,
+    "second": 1.0,
+    "seconds": 1.0,
+    "ms": 1e-3,
+    "msec": 1e-3,
+    "millisecond": 1e-3,
+    "milliseconds": 1e-3,
+    "us": 1e-6,
+    "µs": 1e-6,
+    "microsecond": 1e-6,
+    "microseconds": 1e-6,
+    "min": 60.0,
+    "minute": 60.0,
+    "minutes": 60.0,
+}
 _COORD = re.compile(r"^(?P<name>.*\S)\s*[_:. ](?P<axis>[xyz])$", re.I)
 _LONG_MARKER = {"marker", "markers", "name", "label", "marker name", "marker_name", "markername"}
 _NAN_WORDS = {"nan", "+nan", "-nan"}
@@ -72,7 +100,7 @@ class _Table:
         self.n = len(header)
         self.d = d
         self.line_no = np.asarray(line_no, dtype=np.int64)
-        self.rows = None    # cells per row: only for quoted files
+        self.rows = None  # cells per row: only for quoted files
         self.lines = lines  # text rows splittable by d into n cells (None if quoting forbids it)
         if any('"' in line for line in lines):
             self.rows = [self._split_quoted(line, ln) for line, ln in zip(lines, line_no)]
@@ -97,8 +125,11 @@ class _Table:
 
     def _ragged(self, i, count):
         few = "too few" if count < self.n else "too many"
-        raise TrackFormatError(f"{few} cells: {count}, expected {self.n} as in the header (line {self.header_line})",
-                               path=self.path, line=int(self.line_no[i]))
+        raise TrackFormatError(
+            f"{few} cells: {count}, expected {self.n} as in the header (line {self.header_line})",
+            path=self.path,
+            line=int(self.line_no[i]),
+        )
 
     def _fit_rows(self):
         n, d = self.n, self.d
@@ -188,7 +219,7 @@ class _Table:
 
     def frame_numbers(self, v, c) -> np.ndarray:
         """int64 frame numbers from the parsed column v, or an error at the first bad one."""
-        bad = ~np.isfinite(v) | (v != np.round(v)) | (np.abs(v) > 2.0 ** 53)
+        bad = ~np.isfinite(v) | (v != np.round(v)) | (np.abs(v) > 2.0**53)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             text = self.cell(i, c)
@@ -201,9 +232,12 @@ class _Table:
         n = int(sorted_frames[-1] - sorted_frames[0]) + 1
         if n > 2 * len(sorted_frames) + _MAX_EXTRA_FRAMES:
             k = int(np.argmax(np.diff(sorted_frames)))
-            raise self.error(int(order[k + 1]), c,
-                             f"frame numbers jump from {int(sorted_frames[k])} to {int(sorted_frames[k + 1])} "
-                             f"(line {int(self.line_no[order[k]])}): {n} frames for {len(sorted_frames)} rows")
+            raise self.error(
+                int(order[k + 1]),
+                c,
+                f"frame numbers jump from {int(sorted_frames[k])} to {int(sorted_frames[k + 1])} "
+                f"(line {int(self.line_no[order[k]])}): {n} frames for {len(sorted_frames)} rows",
+            )
         return n
 
 
@@ -229,13 +263,16 @@ class _Header:
         self.frame = self.time = None
         self.time_scale = 1.0
         self.time_ignored = False
-        self.coords = {}        # marker name -> {axis: column}
-        self.long = {}          # 'marker' / 'x' / 'y' / 'z' -> column (long layout)
-        self.ignored = []       # columns nobody understood
+        self.coords = {}  # marker name -> {axis: column}
+        self.long = {}  # 'marker' / 'x' / 'y' / 'z' -> column (long layout)
+        self.ignored = []  # columns nobody understood
         self.warnings = []
         if all(is_number(c) for c in cells if c):
-            raise self._err(None, f"the first line holds numbers, not column names; it must be a header "
-                                  f"like Frame,Time,NAME_X,NAME_Y,NAME_Z")
+            raise self._err(
+                None,
+                "the first line holds numbers, not column names; it must be a header "
+                "like Frame,Time,NAME_X,NAME_Y,NAME_Z",
+            )
         for c, name in enumerate(cells):
             if not name:
                 raise self._err(c, "the column has no name")
@@ -247,8 +284,11 @@ class _Header:
                 mk, axis = m.group("name").strip(), m.group("axis").upper()
                 axes = self.coords.setdefault(mk, {})
                 if axis in axes:
-                    raise self._err(c, f"marker {mk!r} appears twice: this column repeats column "
-                                       f"{axes[axis] + 1} ({cells[axes[axis]]})")
+                    raise self._err(
+                        c,
+                        f"marker {mk!r} appears twice: this column repeats column "
+                        f"{axes[axis] + 1} ({cells[axes[axis]]})",
+                    )
                 axes[axis] = c
                 continue
             low = name.lower()
@@ -299,20 +339,27 @@ class _Header:
         have = dict(self.long, frame=self.frame)
         missing = [k for k in ("frame", "marker", "x", "y") if have.get(k) is None]
         if missing:
-            raise self._err(None, f"a long-format table needs columns frame, marker, x, y[, z]; "
-                                  f"missing: {', '.join(missing)}")
+            raise self._err(
+                None, f"a long-format table needs columns frame, marker, x, y[, z]; missing: {', '.join(missing)}"
+            )
         self.dims = 3 if "z" in self.long else 2
 
     def _check_wide(self):
         if self.frame is None:
-            raise self._err(None, "no Frame column; the header must be like Frame,Time,NAME_X,NAME_Y,NAME_Z "
-                                  "(or frame,marker,x,y,z for one row per marker)")
+            raise self._err(
+                None,
+                "no Frame column; the header must be like Frame,Time,NAME_X,NAME_Y,NAME_Z "
+                "(or frame,marker,x,y,z for one row per marker)",
+            )
         if not self.coords:
-            raise self._err(None, "no marker columns: expected columns named NAME_X, NAME_Y[, NAME_Z] "
-                                  "(or frame,marker,x,y,z for one row per marker)")
+            raise self._err(
+                None,
+                "no marker columns: expected columns named NAME_X, NAME_Y[, NAME_Z] "
+                "(or frame,marker,x,y,z for one row per marker)",
+            )
         self.dims = 3 if any("Z" in axes for axes in self.coords.values()) else 2
         for mk, axes in self.coords.items():
-            lacking = [a for a in _AXES[:self.dims] if a not in axes]
+            lacking = [a for a in _AXES[: self.dims] if a not in axes]
             if lacking:
                 first = min(axes.values())
                 have = ", ".join(self.cells[axes[a]] for a in _AXES if a in axes)
@@ -336,8 +383,9 @@ def _timing(times, frames, lines, table, header, default_rate, warnings):
     """(rate, rate_from_file) with the reasons in warnings."""
     rate = None
     if header.time is not None:
-        rate, w = rate_from_times(frames, times * header.time_scale, lines, path=table.path,
-                                  column=table.label(header.time))
+        rate, w = rate_from_times(
+            frames, times * header.time_scale, lines, path=table.path, column=table.label(header.time)
+        )
         warnings += w
         if rate is None:
             reason = "the Time column has fewer than two values"
@@ -352,7 +400,7 @@ def _timing(times, frames, lines, table, header, default_rate, warnings):
 
 def _read_wide(table: _Table, h: _Header, default_rate, warnings) -> Track:
     names = list(h.coords)
-    coord_cols = [h.coords[mk][a] for mk in names for a in _AXES[:h.dims]]
+    coord_cols = [h.coords[mk][a] for mk in names for a in _AXES[: h.dims]]
     cols = [h.frame] + ([h.time] if h.time is not None else []) + coord_cols
     vals = table.numeric(cols)
     frames = table.frame_numbers(vals[:, 0], h.frame)
@@ -361,24 +409,29 @@ def _read_wide(table: _Table, h: _Header, default_rate, warnings) -> Track:
     dup = np.flatnonzero(np.diff(fs) == 0)
     if dup.size:
         k = int(dup[np.argmin(order[dup + 1])])  # report the repeat nearest the top of the file
-        raise table.error(int(order[k + 1]), h.frame,
-                          f"frame {int(fs[k])} appears twice (first on line {int(table.line_no[order[k]])})")
+        raise table.error(
+            int(order[k + 1]),
+            h.frame,
+            f"frame {int(fs[k])} appears twice (first on line {int(table.line_no[order[k]])})",
+        )
     n = table.frame_span(fs, order, h.frame)
     first = int(fs[0])
     if n > len(fs):
-        warnings.append(f"{n - len(fs)} frame numbers are missing between {first} and {int(fs[-1])}; "
-                        "those frames are gaps")
-    samples = _gaps(vals[:, -len(coord_cols):].reshape(len(table), len(names), h.dims), warnings)
+        warnings.append(
+            f"{n - len(fs)} frame numbers are missing between {first} and {int(fs[-1])}; those frames are gaps"
+        )
+    samples = _gaps(vals[:, -len(coord_cols) :].reshape(len(table), len(names), h.dims), warnings)
     positions = np.full((n, len(names), h.dims), np.nan)
     positions[frames - first] = samples
     times = vals[order, 1] if h.time is not None else None
     rate, from_file = _timing(times, fs, table.line_no[order], table, h, default_rate, warnings)
-    return Track(names=names, positions=positions, rate=rate, first_frame=first,
-                 rate_from_file=from_file, warnings=warnings)
+    return Track(
+        names=names, positions=positions, rate=rate, first_frame=first, rate_from_file=from_file, warnings=warnings
+    )
 
 
 def _read_long(table: _Table, h: _Header, default_rate, warnings) -> Track:
-    axes = ["x", "y", "z"][:h.dims]
+    axes = ["x", "y", "z"][: h.dims]
     cols = [h.frame] + ([h.time] if h.time is not None else []) + [h.long[a] for a in axes]
     vals = table.numeric(cols)
     frames = table.frame_numbers(vals[:, 0], h.frame)
@@ -404,44 +457,58 @@ def _read_long(table: _Table, h: _Header, default_rate, warnings) -> Track:
     if dup.size:
         k = int(dup[np.argmin(korder[dup + 1])])  # the repeat nearest the top of the file
         a, b = int(korder[k]), int(korder[k + 1])
-        raise TrackFormatError(f"this frame and marker were already given on line {int(table.line_no[a])}",
-                               path=table.path, line=int(table.line_no[b]), frame=int(frames[b]),
-                               marker=names[b])
+        raise TrackFormatError(
+            f"this frame and marker were already given on line {int(table.line_no[a])}",
+            path=table.path,
+            line=int(table.line_no[b]),
+            frame=int(frames[b]),
+            marker=names[b],
+        )
     if n > len(uframes):
-        warnings.append(f"{n - len(uframes)} frame numbers are missing between {first} and {int(uframes[-1])}; "
-                        "those frames are gaps")
+        warnings.append(
+            f"{n - len(uframes)} frame numbers are missing between {first} and {int(uframes[-1])}; "
+            "those frames are gaps"
+        )
     listed = len(names)
     if listed < n * m:
         warnings.append(f"{n * m - listed} (frame, marker) pairs are not listed; they are gaps")
 
     positions = np.full((n, m, h.dims), np.nan)
-    positions[frames - first, mi] = _gaps(vals[:, -h.dims:].copy(), warnings)
+    positions[frames - first, mi] = _gaps(vals[:, -h.dims :].copy(), warnings)
 
     times = None
     if h.time is not None:
         t = vals[order, 1]
-        lo = np.fmin.reduceat(t, starts)   # fmin/fmax skip NaN: a blank time says nothing
+        lo = np.fmin.reduceat(t, starts)  # fmin/fmax skip NaN: a blank time says nothing
         hi = np.fmax.reduceat(t, starts)
         clash = np.flatnonzero(hi - lo > 1e-9 * np.maximum(1.0, np.abs(hi)))
         if clash.size:
             g = int(clash[0])
             end = starts[g + 1] if g + 1 < len(starts) else len(t)
-            grp = order[starts[g]:end]
-            ref = grp[np.flatnonzero(np.isfinite(t[starts[g]:end]))[0]]
+            grp = order[starts[g] : end]
+            ref = grp[np.flatnonzero(np.isfinite(t[starts[g] : end]))[0]]
             other = next(r for r in grp if np.isfinite(vals[r, 1]) and vals[r, 1] != vals[ref, 1])
-            raise table.error(int(other), h.time,
-                              f"frame {int(frames[other])} has time {vals[other, 1]:.10g} here but "
-                              f"{vals[ref, 1]:.10g} on line {int(table.line_no[ref])}")
+            raise table.error(
+                int(other),
+                h.time,
+                f"frame {int(frames[other])} has time {vals[other, 1]:.10g} here but "
+                f"{vals[ref, 1]:.10g} on line {int(table.line_no[ref])}",
+            )
         times = lo
     rate, from_file = _timing(times, uframes, table.line_no[order[starts]], table, h, default_rate, warnings)
-    return Track(names=marker_names, positions=positions, rate=rate, first_frame=first,
-                 rate_from_file=from_file, warnings=warnings)
+    return Track(
+        names=marker_names,
+        positions=positions,
+        rate=rate,
+        first_frame=first,
+        rate_from_file=from_file,
+        warnings=warnings,
+    )
 
 
 def parse_text(text: str, path="", *, default_rate=None, delimiter=None, warnings=None) -> Track:
     """A Track from CSV text (``path`` only names the file in messages)."""
-    if delimiter is not None and (not isinstance(delimiter, str) or len(delimiter) != 1
-                                  or delimiter in '"\r\n'):
+    if delimiter is not None and (not isinstance(delimiter, str) or len(delimiter) != 1 or delimiter in '"\r\n'):
         raise OptionError(f"delimiter must be one character such as ',', ';' or '\\t', got {delimiter!r}")
     warnings = list(warnings or [])
     lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
@@ -490,6 +557,11 @@ def sniff(head: bytes, path: str = "") -> bool:
     return any(d in line for d in DELIMITERS) or line.lower().startswith("frame")
 
 
-READER = Reader(name="csv", description="CSV marker table (Frame,Time,NAME_X,NAME_Y[,NAME_Z] "
-                                        "or frame,marker,x,y[,z])",
-                extensions=(".csv", ".tsv", ".txt"), sniff=sniff, load=load, priority=0)
+READER = Reader(
+    name="csv",
+    description="CSV marker table (Frame,Time,NAME_X,NAME_Y[,NAME_Z] or frame,marker,x,y[,z])",
+    extensions=(".csv", ".tsv", ".txt"),
+    sniff=sniff,
+    load=load,
+    priority=0,
+)

@@ -28,16 +28,32 @@ import numpy as np
 from ..errors import TrackFormatError
 from ..track import Track
 from ._common import OptionError, Reader, decode_text, first_line, head_text, header_or_time_rate, read_bytes
-from ._textrows import (fill_blanks, fit_line, numeric_lines, place_frames, shown, split_lines, unit_code,
-                        whole_gaps)
+from ._textrows import fill_blanks, fit_line, numeric_lines, place_frames, shown, split_lines, unit_code, whole_gaps
 
 # Header keys this reader uses (matched without regard to case).
-_META = ("Format Version", "Capture Frame Rate", "Export Frame Rate", "Total Exported Frames",
-         "Length Units", "Coordinate Space", "Rotation Type")
+_META = (
+    "Format Version",
+    "Capture Frame Rate",
+    "Export Frame Rate",
+    "Total Exported Frames",
+    "Length Units",
+    "Coordinate Space",
+    "Rotation Type",
+)
 _MARKER_TYPES = {"marker": "Marker", "rigid body marker": "Rigid Body Marker"}
 # Types whose columns are not marker positions; anything else is reported as ignored.
-_OTHER_TYPES = {"rigid body", "bone", "bone marker", "skeleton", "force plate", "analog", "device",
-                "trained markerset", "trained markerset marker", "camera"}
+_OTHER_TYPES = {
+    "rigid body",
+    "bone",
+    "bone marker",
+    "skeleton",
+    "force plate",
+    "analog",
+    "device",
+    "trained markerset",
+    "trained markerset marker",
+    "camera",
+}
 _ROW_LABELS = ("type", "name", "id", "parent")
 _UNLABELED = re.compile(r"^unlabeled[\s:_-]*\d+$", re.I)
 # Rows between the header line and the Frame line: a blank line and at most five descriptors.
@@ -66,9 +82,10 @@ class _Header:
         self.meta_line = h + 1
         cells = [c.strip() for c in _split(lines[h], h + 1, path)]
         if cells[0].lower() != "format version":
-            raise TrackFormatError(f"a Motive CSV export starts with 'Format Version', not {shown(lines[h])}",
-                                   path=path, line=h + 1)
-        self.meta = {}    # key -> (value, column index)
+            raise TrackFormatError(
+                f"a Motive CSV export starts with 'Format Version', not {shown(lines[h])}", path=path, line=h + 1
+            )
+        self.meta = {}  # key -> (value, column index)
         known = {k.lower(): k for k in _META}
         for j, c in enumerate(cells):
             k = known.get(c.lower())
@@ -80,8 +97,10 @@ class _Header:
     def version_note(self):
         v = self.meta.get("Format Version", ("", 0))[0]
         if not re.match(r"^1\.[12]\d*$", v):
-            self.warnings.append(f"Motive CSV format version {shown(v)}: this reader knows {_KNOWN_VERSIONS}; "
-                                 "the layout matched, so it was read the same way")
+            self.warnings.append(
+                f"Motive CSV format version {shown(v)}: this reader knows {_KNOWN_VERSIONS}; "
+                "the layout matched, so it was read the same way"
+            )
 
     def _find_rows(self, lines, h):
         path = self.path
@@ -99,13 +118,18 @@ class _Header:
         if self.axis_line is None:
             end = min(len(lines), h + 1 + _MAX_HEADER_ROWS)
             ver = self.meta.get("Format Version", ("?", 0))[0]
-            raise TrackFormatError(f"no 'Frame,Time,...' line in lines {h + 2}-{end}: a Motive CSV export "
-                                   f"(format {ver}) has the rows Type, Name, ID and Position/Rotation there, "
-                                   "then Frame,Time,X,Y,Z,...", path=path, line=h + 1)
+            raise TrackFormatError(
+                f"no 'Frame,Time,...' line in lines {h + 2}-{end}: a Motive CSV export "
+                f"(format {ver}) has the rows Type, Name, ID and Position/Rotation there, "
+                "then Frame,Time,X,Y,Z,...",
+                path=path,
+                line=h + 1,
+            )
         if len(self.axis) < 2 or not self.axis[1].lower().startswith("time"):
             got = shown(self.axis[1]) if len(self.axis) > 1 else "nothing"
-            raise TrackFormatError(f"the second column should be Time, not {got}", path=path,
-                                   line=self.axis_line, column=2)
+            raise TrackFormatError(
+                f"the second column should be Time, not {got}", path=path, line=self.axis_line, column=2
+            )
         self.width = len(self.axis)
 
         rows = {}
@@ -114,29 +138,39 @@ class _Header:
             label = next((c.lower() for c in cells[:2] if c), "")
             if label in _ROW_LABELS:
                 if label in rows:
-                    raise TrackFormatError(f"a second {label.capitalize()} row (the first is line "
-                                           f"{rows[label][0]})", path=path, line=ln)
+                    raise TrackFormatError(
+                        f"a second {label.capitalize()} row (the first is line {rows[label][0]})", path=path, line=ln
+                    )
                 rows[label] = (ln, cells)
             else:
                 unlabelled.append((ln, cells))
         # The data-kind row (Rotation/Position) is the unlabelled one right above Frame.
         self.kind = None
-        if unlabelled and unlabelled[-1][0] == descriptors[-1][0] and \
-                any(c.lower() in ("position", "rotation") for c in unlabelled[-1][1][2:]):
+        if (
+            unlabelled
+            and unlabelled[-1][0] == descriptors[-1][0]
+            and any(c.lower() in ("position", "rotation") for c in unlabelled[-1][1][2:])
+        ):
             self.kind = unlabelled.pop()
         free = [k for k in _ROW_LABELS if k not in rows]
         if len(unlabelled) > len(free):
             ln = unlabelled[len(free)][0]
-            raise TrackFormatError(f"one row too many: a Motive CSV export has only the rows Type, Name, ID, "
-                                   f"(Parent) and Position/Rotation above the Frame line (line {self.axis_line})",
-                                   path=path, line=ln)
+            raise TrackFormatError(
+                f"one row too many: a Motive CSV export has only the rows Type, Name, ID, "
+                f"(Parent) and Position/Rotation above the Frame line (line {self.axis_line})",
+                path=path,
+                line=ln,
+            )
         for (ln, cells), k in zip(unlabelled, free):
             rows[k] = (ln, cells)
         for need in ("type", "name"):
             if need not in rows:
-                raise TrackFormatError(f"no {need.capitalize()} row above the Frame line: a Motive CSV export "
-                                       "has the rows Type, Name, ID and Position/Rotation there",
-                                       path=path, line=self.axis_line)
+                raise TrackFormatError(
+                    f"no {need.capitalize()} row above the Frame line: a Motive CSV export "
+                    "has the rows Type, Name, ID and Position/Rotation there",
+                    path=path,
+                    line=self.axis_line,
+                )
         self.rows = rows
 
     def _cell(self, what, c):
@@ -147,7 +181,7 @@ class _Header:
         path = self.path
         type_line, name_line = self.rows["type"][0], self.rows["name"][0]
         kinds = self.kind[1] if self.kind else []
-        groups = {}     # (type, name, id) -> {axis: column}
+        groups = {}  # (type, name, id) -> {axis: column}
         ignored_types = {}
         for c in range(2, self.width):
             t = self._cell("type", c)
@@ -164,13 +198,18 @@ class _Header:
                 continue  # marker quality, error or rotation columns
             name = self._cell("name", c)
             if not name:
-                raise TrackFormatError(f"the {mtype} in this column has no name", path=path, line=name_line,
-                                       column=c + 1)
+                raise TrackFormatError(
+                    f"the {mtype} in this column has no name", path=path, line=name_line, column=c + 1
+                )
             key = (mtype, name, self._cell("id", c))
             axes = groups.setdefault(key, {})
             if axis in axes:
-                raise TrackFormatError(f"{mtype} {name!r} has a second {axis} column (the first is column "
-                                       f"{axes[axis] + 1})", path=path, line=self.axis_line, column=c + 1)
+                raise TrackFormatError(
+                    f"{mtype} {name!r} has a second {axis} column (the first is column {axes[axis] + 1})",
+                    path=path,
+                    line=self.axis_line,
+                    column=c + 1,
+                )
             axes[axis] = c
         if ignored_types:
             shown_t = ", ".join(f"{t!r} (column {c + 1})" for t, c in ignored_types.items())
@@ -179,18 +218,26 @@ class _Header:
         for (mtype, name, _), axes in groups.items():
             missing = [a for a in "XYZ" if a not in axes]
             if missing:
-                raise TrackFormatError(f"{mtype} {name!r} has no {', '.join(missing)} position column",
-                                       path=path, line=self.axis_line, column=min(axes.values()) + 1)
+                raise TrackFormatError(
+                    f"{mtype} {name!r} has no {', '.join(missing)} position column",
+                    path=path,
+                    line=self.axis_line,
+                    column=min(axes.values()) + 1,
+                )
             (unlabeled if mtype == "Marker" and _UNLABELED.match(name) else markers).append((mtype, name, axes))
         if unlabeled and not include_unlabeled:
             names = ", ".join(n for _, n, _ in unlabeled[:4]) + (", ..." if len(unlabeled) > 4 else "")
-            self.warnings.append(f"left out {len(unlabeled)} unlabeled markers ({names}); "
-                                 "include_unlabeled=True keeps them")
+            self.warnings.append(
+                f"left out {len(unlabeled)} unlabeled markers ({names}); include_unlabeled=True keeps them"
+            )
         else:
             markers += unlabeled
         if not markers:
-            what = f"only {len(unlabeled)} unlabeled markers (include_unlabeled=True reads them)" if unlabeled \
+            what = (
+                f"only {len(unlabeled)} unlabeled markers (include_unlabeled=True reads them)"
+                if unlabeled
                 else "no Marker or Rigid Body Marker position columns"
+            )
             raise TrackFormatError(f"no markers to read: the file has {what}", path=path, line=type_line)
         markers.sort(key=lambda m: m[2]["X"])
         self.names, self.cols, self.col_name = [], [], {}
@@ -261,8 +308,12 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
         fitted, padded, bad = fit_line(line, ",", width)
         if fitted is None:
             cell = line.split(",")[bad - 1]
-            raise TrackFormatError(f"{shown(cell)} is past the last column of the header ({width} columns, "
-                                   f"line {hd.axis_line})", path=path, line=i + 1, column=bad)
+            raise TrackFormatError(
+                f"{shown(cell)} is past the last column of the header ({width} columns, line {hd.axis_line})",
+                path=path,
+                line=i + 1,
+                column=bad,
+            )
         short += padded
         rows.append(fill_blanks(fitted, ","))
         line_no.append(i + 1)
@@ -284,12 +335,19 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
     claim = hd.number("Total Exported Frames", count=True)
     if claim is not None and claim != len(vals):
         cut = ": it may be cut short" if claim > len(vals) else "; all are read"
-        warnings.append(f"the header says Total Exported Frames {claim} but the file has {len(vals)} "
-                        f"frame rows{cut}")
+        warnings.append(f"the header says Total Exported Frames {claim} but the file has {len(vals)} frame rows{cut}")
 
-    rate, from_file = header_or_time_rate(hd.number("Export Frame Rate") or hd.number("Capture Frame Rate"),
-                                          index, vals[:, 1], line_no, path=path, column=hd.label(1),
-                                          default_rate=default_rate, what="frame rate", warnings=warnings)
+    rate, from_file = header_or_time_rate(
+        hd.number("Export Frame Rate") or hd.number("Capture Frame Rate"),
+        index,
+        vals[:, 1],
+        line_no,
+        path=path,
+        column=hd.label(1),
+        default_rate=default_rate,
+        what="frame rate",
+        warnings=warnings,
+    )
 
     units_word = hd.meta.get("Length Units", ("", 0))[0]
     units = unit_code(units_word) if units_word else None
@@ -300,8 +358,18 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
     space = hd.meta.get("Coordinate Space", ("", 0))[0]
     if space and space.lower() != "global":
         warnings.append(f"Coordinate Space is {space}: positions are not in the capture volume's global space")
-    return Track(names=hd.names, positions=positions, rate=float(rate), first_frame=first, units=units,
-                 up_axis="Y", source=str(path), rate_from_file=from_file, warnings=warnings, format="motive")
+    return Track(
+        names=hd.names,
+        positions=positions,
+        rate=float(rate),
+        first_frame=first,
+        units=units,
+        up_axis="Y",
+        source=str(path),
+        rate_from_file=from_file,
+        warnings=warnings,
+        format="motive",
+    )
 
 
 def load(path, *, default_rate=None, include_unlabeled=False) -> Track:
@@ -309,8 +377,7 @@ def load(path, *, default_rate=None, include_unlabeled=False) -> Track:
     if not isinstance(include_unlabeled, bool):
         raise OptionError(f"include_unlabeled must be True or False, got {include_unlabeled!r}")
     text, warnings = decode_text(read_bytes(path), path, expected="Motive CSV text")
-    return parse_text(text, path, default_rate=default_rate, include_unlabeled=include_unlabeled,
-                      warnings=warnings)
+    return parse_text(text, path, default_rate=default_rate, include_unlabeled=include_unlabeled, warnings=warnings)
 
 
 def sniff(head: bytes, path: str = "") -> bool:
@@ -318,5 +385,11 @@ def sniff(head: bytes, path: str = "") -> bool:
     return text is not None and first_line(text).lstrip('"').lower().startswith("format version")
 
 
-READER = Reader(name="motive", description="OptiTrack Motive CSV export (format 1.1x-1.2x)",
-                extensions=(".csv",), sniff=sniff, load=load, priority=10)
+READER = Reader(
+    name="motive",
+    description="OptiTrack Motive CSV export (format 1.1x-1.2x)",
+    extensions=(".csv",),
+    sniff=sniff,
+    load=load,
+    priority=10,
+)

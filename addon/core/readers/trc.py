@@ -33,12 +33,19 @@ import numpy as np
 
 from ..errors import TrackFormatError
 from ..track import Track
-from ._common import OptionError, Reader, decode_text, first_line, header_or_time_rate, head_text, is_number, read_bytes
-from ._textrows import (fill_blanks, fit_line, numeric_lines, place_frames, shown, split_lines, unit_code,
-                        whole_gaps)
+from ._common import OptionError, Reader, decode_text, first_line, head_text, header_or_time_rate, is_number, read_bytes
+from ._textrows import fill_blanks, fit_line, numeric_lines, place_frames, shown, split_lines, unit_code, whole_gaps
 
-_KEYS = ("DataRate", "CameraRate", "NumFrames", "NumMarkers", "Units",
-         "OrigDataRate", "OrigDataStartFrame", "OrigNumFrames")
+_KEYS = (
+    "DataRate",
+    "CameraRate",
+    "NumFrames",
+    "NumMarkers",
+    "Units",
+    "OrigDataRate",
+    "OrigDataStartFrame",
+    "OrigNumFrames",
+)
 _COORD = re.compile(r"^([XYZ])(\d*)$", re.I)
 _AXES = "XYZ"
 # Cells always allowed for include_unlabeled's dense table, however small the file.
@@ -61,8 +68,9 @@ class _Header:
             raise TrackFormatError("the file is empty", path=path)
         first = _cells(lines[h])
         if not first or first[0].strip().lower() != "pathfiletype":
-            raise TrackFormatError(f"a TRC file starts with 'PathFileType', not {shown(lines[h])}",
-                                   path=path, line=h + 1)
+            raise TrackFormatError(
+                f"a TRC file starts with 'PathFileType', not {shown(lines[h])}", path=path, line=h + 1
+            )
         self.dims_hint = 2 if "(x/y)" in lines[h].lower() else 3
         self._read_values(lines, h)
         self._read_layout(lines, h + 3)
@@ -80,27 +88,42 @@ class _Header:
         while keys and not keys[-1]:
             keys.pop()
         known = {k.lower(): k for k in _KEYS}
-        self.key_col = {}   # canonical key -> index in the values line
+        self.key_col = {}  # canonical key -> index in the values line
         for i, k in enumerate(keys):
             canon = known.get(k.lower())
             if canon is None:
                 continue
             if canon in self.key_col:
-                raise TrackFormatError(f"{canon} appears twice (also column {self.key_col[canon] + 1})",
-                                       path=self.path, line=h + 2, column=i + 1)
+                raise TrackFormatError(
+                    f"{canon} appears twice (also column {self.key_col[canon] + 1})",
+                    path=self.path,
+                    line=h + 2,
+                    column=i + 1,
+                )
             self.key_col[canon] = i
         if not self.key_col:
-            raise TrackFormatError(f"line {h + 2} should name the header values (DataRate CameraRate NumFrames "
-                                   f"NumMarkers Units ...), not {shown(key_line)}", path=self.path, line=h + 2)
+            raise TrackFormatError(
+                f"line {h + 2} should name the header values (DataRate CameraRate NumFrames "
+                f"NumMarkers Units ...), not {shown(key_line)}",
+                path=self.path,
+                line=h + 2,
+            )
         value_line = self._line(lines, h + 2, f"the values of the header keys on line {h + 2} (DataRate ...)")
         values = [c.strip() for c in _cells(value_line)]
         if values and values[0].lower().startswith("frame"):
-            raise TrackFormatError(f"line {h + 3} should hold the values of the keys on line {h + 2} "
-                                   "(DataRate ...), but it is the marker-name line", path=self.path, line=h + 3)
+            raise TrackFormatError(
+                f"line {h + 3} should hold the values of the keys on line {h + 2} "
+                "(DataRate ...), but it is the marker-name line",
+                path=self.path,
+                line=h + 3,
+            )
         if "\t" not in value_line and len(values) < len(keys):
             # Without tabs a blank value cannot be told from a missing one.
-            raise TrackFormatError(f"{len(values)} values for the {len(keys)} keys on line {h + 2} "
-                                   f"(no value for {keys[len(values)]})", path=self.path, line=h + 3)
+            raise TrackFormatError(
+                f"{len(values)} values for the {len(keys)} keys on line {h + 2} (no value for {keys[len(values)]})",
+                path=self.path,
+                line=h + 3,
+            )
         self.values_line = h + 3
         self.values = {k: (values[i] if i < len(values) else "") for k, i in self.key_col.items()}
 
@@ -131,8 +154,9 @@ class _Header:
     def _positive(self, key):
         v = self._number(key)
         if v is not None and not (math.isfinite(v) and v > 0):
-            raise TrackFormatError(f"{key} must be a positive number of frames per second, not {v:g}",
-                                   **self._where(key))
+            raise TrackFormatError(
+                f"{key} must be a positive number of frames per second, not {v:g}", **self._where(key)
+            )
         return v
 
     def _count(self, key):
@@ -146,8 +170,11 @@ class _Header:
         cells = _cells(name_line)
         heads = [c.strip().lower() for c in cells[:2]]
         if len(heads) < 2 or not heads[0].startswith("frame") or not heads[1].startswith("time"):
-            raise TrackFormatError(f"line {i + 1} should start with Frame# and Time and then name the markers, "
-                                   f"not {shown(name_line)}", path=self.path, line=i + 1)
+            raise TrackFormatError(
+                f"line {i + 1} should start with Frame# and Time and then name the markers, not {shown(name_line)}",
+                path=self.path,
+                line=i + 1,
+            )
         tabs = "\t" in name_line
         named = [(j, c.strip()) for j, c in enumerate(cells[2:]) if c.strip()]
         coord_line = lines[i + 1] if i + 1 < len(lines) else ""
@@ -159,18 +186,25 @@ class _Header:
             # No coordinate line: the frames follow the names directly.
             self.data_start = i + 1
             self.dims, self.n = self.dims_hint, len(named)
-            self.warnings.append(f"no coordinate line (X1 Y1 Z1 ...) after the marker names; "
-                                 f"read as {self.dims}D")
+            self.warnings.append(f"no coordinate line (X1 Y1 Z1 ...) after the marker names; read as {self.dims}D")
         elif not coord_line.strip():
-            if not any(x.strip() for x in lines[i + 1:]):
-                raise TrackFormatError(f"the file ends after the marker names (line {i + 1}): no coordinate "
-                                       "line and no frames", path=self.path, line=i + 1)
-            raise TrackFormatError("a blank line where the coordinate line (X1 Y1 Z1 X2 ...) belongs",
-                                   path=self.path, line=i + 2)
+            if not any(x.strip() for x in lines[i + 1 :]):
+                raise TrackFormatError(
+                    f"the file ends after the marker names (line {i + 1}): no coordinate line and no frames",
+                    path=self.path,
+                    line=i + 1,
+                )
+            raise TrackFormatError(
+                "a blank line where the coordinate line (X1 Y1 Z1 X2 ...) belongs", path=self.path, line=i + 2
+            )
         else:
             j, bad = next((j, c) for j, c in labels if not _COORD.match(c))
-            raise TrackFormatError(f"the coordinate line should hold X1 Y1 Z1 X2 ..., not {shown(bad)}",
-                                   path=self.path, line=i + 2, column=j + 1)
+            raise TrackFormatError(
+                f"the coordinate line should hold X1 Y1 Z1 X2 ..., not {shown(bad)}",
+                path=self.path,
+                line=i + 2,
+                column=j + 1,
+            )
         if self.n == 0:
             raise TrackFormatError("the header names no markers", path=self.path, line=i + 1)
         if len(named) == self.n:
@@ -180,36 +214,51 @@ class _Header:
             self.names = [f"Marker{k + 1}" for k in range(self.n)]
             for j, c in named:
                 self.names[j // self.dims] = c
-            self.warnings.append(f"{self.n - len(named)} markers have no name on line {i + 1}; "
-                                 "they are named Marker<N> by their position")
+            self.warnings.append(
+                f"{self.n - len(named)} markers have no name on line {i + 1}; "
+                "they are named Marker<N> by their position"
+            )
         else:
-            raise TrackFormatError(f"{len(named)} marker names, but line {i + 2} has coordinates for {self.n} "
-                                   "markers", path=self.path, line=i + 1)
+            raise TrackFormatError(
+                f"{len(named)} marker names, but line {i + 2} has coordinates for {self.n} markers",
+                path=self.path,
+                line=i + 1,
+            )
         seen = {}
         for k, nm in enumerate(self.names):
             if nm in seen:
-                raise TrackFormatError(f"marker {nm!r} appears twice (markers {seen[nm] + 1} and {k + 1})",
-                                       path=self.path, line=i + 1)
+                raise TrackFormatError(
+                    f"marker {nm!r} appears twice (markers {seen[nm] + 1} and {k + 1})", path=self.path, line=i + 1
+                )
             seen[nm] = k
-        self.markers_note = None   # index of the NumMarkers warning, reworded when unlabelled columns turn up
+        self.markers_note = None  # index of the NumMarkers warning, reworded when unlabelled columns turn up
         if self.claim_markers is not None and self.claim_markers != self.n:
             self.markers_note = len(self.warnings)
-            self.warnings.append(f"the header says NumMarkers {self.claim_markers} (line {self.values_line}) "
-                                 f"but names {self.n} markers; the {self.n} named ones are read")
+            self.warnings.append(
+                f"the header says NumMarkers {self.claim_markers} (line {self.values_line}) "
+                f"but names {self.n} markers; the {self.n} named ones are read"
+            )
 
     def _coordinates(self, labels, line):
         letters = "".join(c[0].upper() for _, c in labels)
         self.dims = 3 if "Z" in letters else 2
-        pattern = _AXES[:self.dims]
+        pattern = _AXES[: self.dims]
         for k, (j, c) in enumerate(labels):
             want = pattern[k % self.dims]
             if c[0].upper() != want:
-                raise TrackFormatError(f"expected {want}{k // self.dims + 1} here, found {shown(c)}: each marker "
-                                       f"needs {', '.join(pattern)} columns in that order",
-                                       path=self.path, line=line, column=j + 1)
+                raise TrackFormatError(
+                    f"expected {want}{k // self.dims + 1} here, found {shown(c)}: each marker "
+                    f"needs {', '.join(pattern)} columns in that order",
+                    path=self.path,
+                    line=line,
+                    column=j + 1,
+                )
         if len(labels) % self.dims:
-            raise TrackFormatError(f"the last marker has only {len(labels) % self.dims} of its "
-                                   f"{self.dims} coordinates", path=self.path, line=line)
+            raise TrackFormatError(
+                f"the last marker has only {len(labels) % self.dims} of its {self.dims} coordinates",
+                path=self.path,
+                line=line,
+            )
         self.n = len(labels) // self.dims
 
 
@@ -242,7 +291,7 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
 
     rows, line_no = [], []
     short = 0
-    wide = 0        # rows with non-blank cells past the named markers
+    wide = 0  # rows with non-blank cells past the named markers
     widest = width  # cells up to the last non-blank one, over all rows
     for i in range(hd.data_start, len(lines)):
         line = lines[i]
@@ -255,9 +304,14 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
             if not extras_ok:
                 cell = line.split("\t")[bad - 1]
                 says = "no NumMarkers" if hd.claim_markers is None else f"NumMarkers {hd.claim_markers}"
-                raise TrackFormatError(f"{shown(cell)} is past the last marker's columns: the header names {n} "
-                                       f"markers ({says}, line {hd.values_line}), {width} columns with Frame# "
-                                       "and Time", path=path, line=i + 1, column=bad)
+                raise TrackFormatError(
+                    f"{shown(cell)} is past the last marker's columns: the header names {n} "
+                    f"markers ({says}, line {hd.values_line}), {width} columns with Frame# "
+                    "and Time",
+                    path=path,
+                    line=i + 1,
+                    column=bad,
+                )
             full = line.rstrip("\t ")
             wide += 1
             if full.count("\t") + 1 > widest:
@@ -270,26 +324,33 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
         raise TrackFormatError("no frames after the header", path=path, line=hd.data_start)
 
     names = list(hd.names)
-    n_extra = -(-(widest - width) // dims)   # whole X/Y/Z groups up to the widest row
+    n_extra = -(-(widest - width) // dims)  # whole X/Y/Z groups up to the widest row
     if wide:
-        some = f"{wide} rows carry unlabelled columns past the {n} named markers (up to {widest - width} " \
-               f"columns, {n_extra} markers)"
+        some = (
+            f"{wide} rows carry unlabelled columns past the {n} named markers (up to {widest - width} "
+            f"columns, {n_extra} markers)"
+        )
         if include_unlabeled:
             names += _unlabeled_names(set(names), n_extra)
             tail = f"read as markers {names[n]}..{names[-1]}, gaps where a row lacks them"
         else:
             tail = f"only the {n} named markers are read (include_unlabeled=True adds the others)"
         # One warning for both facts: the NumMarkers claim and the columns behind it.
-        warnings[hd.markers_note] = f"the header says NumMarkers {hd.claim_markers} (line {hd.values_line}) " \
-                                    f"but names {n} markers; {some}: {tail}"
+        warnings[hd.markers_note] = (
+            f"the header says NumMarkers {hd.claim_markers} (line {hd.values_line}) "
+            f"but names {n} markers; {some}: {tail}"
+        )
     if include_unlabeled and wide:
         width += n_extra * dims
         if len(rows) * width > 2 * len(text) + _DENSE_FREE:
             # Every row gets the widest row's columns: one damaged row must not make that huge.
-            raise TrackFormatError(f"line {widest_line} is {widest} columns wide: its unlabelled columns for all "
-                                   f"{len(rows)} rows would be {len(rows) * width} cells from "
-                                   f"{len(text)} characters of text; read it without include_unlabeled",
-                                   path=path, line=widest_line)
+            raise TrackFormatError(
+                f"line {widest_line} is {widest} columns wide: its unlabelled columns for all "
+                f"{len(rows)} rows would be {len(rows) * width} cells from "
+                f"{len(text)} characters of text; read it without include_unlabeled",
+                path=path,
+                line=widest_line,
+            )
         rows = [r + "\t" * (width - 1 - r.count("\t")) for r in rows]
     rows = [fill_blanks(r, "\t") for r in rows]
     m = len(names)
@@ -297,11 +358,15 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
         warnings.append(f"{short} rows end early; their missing markers are gaps")
     if hd.claim_frames is not None and hd.claim_frames != len(rows):
         if hd.claim_frames > len(rows):
-            warnings.append(f"the header says NumFrames {hd.claim_frames} (line {hd.values_line}) but the file "
-                            f"has {len(rows)} frame rows: it may be cut short")
+            warnings.append(
+                f"the header says NumFrames {hd.claim_frames} (line {hd.values_line}) but the file "
+                f"has {len(rows)} frame rows: it may be cut short"
+            )
         else:
-            warnings.append(f"the header says NumFrames {hd.claim_frames} (line {hd.values_line}) but the file "
-                            f"has {len(rows)} frame rows; all are read")
+            warnings.append(
+                f"the header says NumFrames {hd.claim_frames} (line {hd.values_line}) but the file "
+                f"has {len(rows)} frame rows; all are read"
+            )
 
     def label(c):
         if c < 2:
@@ -318,19 +383,36 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
     positions = np.full((n_frames, m, dims), np.nan)
     positions[index] = samples
 
-    rate, from_file = header_or_time_rate(hd.rate, index, vals[:, 1], line_no, path=path, column=label(1),
-                                          default_rate=default_rate, what="DataRate", warnings=warnings)
-    return Track(names=names, positions=positions, rate=float(rate), first_frame=first,
-                 units=hd.units, up_axis=None, source=str(path), rate_from_file=from_file,
-                 warnings=warnings, format="trc")
+    rate, from_file = header_or_time_rate(
+        hd.rate,
+        index,
+        vals[:, 1],
+        line_no,
+        path=path,
+        column=label(1),
+        default_rate=default_rate,
+        what="DataRate",
+        warnings=warnings,
+    )
+    return Track(
+        names=names,
+        positions=positions,
+        rate=float(rate),
+        first_frame=first,
+        units=hd.units,
+        up_axis=None,
+        source=str(path),
+        rate_from_file=from_file,
+        warnings=warnings,
+        format="trc",
+    )
 
 
 def load(path, *, default_rate=None, include_unlabeled=False) -> Track:
     """Read a TRC file (see the module docstring). Problems raise TrackFormatError."""
     _check_flag(include_unlabeled)
     text, warnings = decode_text(read_bytes(path), path, expected="TRC text")
-    return parse_text(text, path, default_rate=default_rate, include_unlabeled=include_unlabeled,
-                      warnings=warnings)
+    return parse_text(text, path, default_rate=default_rate, include_unlabeled=include_unlabeled, warnings=warnings)
 
 
 def sniff(head: bytes, path: str = "") -> bool:
@@ -338,5 +420,11 @@ def sniff(head: bytes, path: str = "") -> bool:
     return text is not None and first_line(text).lower().startswith("pathfiletype")
 
 
-READER = Reader(name="trc", description="TRC marker file (PathFileType 4, Motion Analysis / OpenSim)",
-                extensions=(".trc",), sniff=sniff, load=load, priority=10)
+READER = Reader(
+    name="trc",
+    description="TRC marker file (PathFileType 4, Motion Analysis / OpenSim)",
+    extensions=(".trc",),
+    sniff=sniff,
+    load=load,
+    priority=10,
+)

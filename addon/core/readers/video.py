@@ -19,8 +19,26 @@ from ._common import OptionError, Reader, looks_binary
 
 # addon.core.video imports these (and this registry), so it is imported here only when a file is read.
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".jp2")
-VIDEO_EXTENSIONS = (".mp4", ".m4v", ".mov", ".avi", ".mkv", ".webm", ".mpg", ".mpeg", ".mts", ".m2ts", ".ts",
-                    ".wmv", ".flv", ".ogv", ".3gp", ".mxf", ".dv", ".y4m")
+VIDEO_EXTENSIONS = (
+    ".mp4",
+    ".m4v",
+    ".mov",
+    ".avi",
+    ".mkv",
+    ".webm",
+    ".mpg",
+    ".mpeg",
+    ".mts",
+    ".m2ts",
+    ".ts",
+    ".wmv",
+    ".flv",
+    ".ogv",
+    ".3gp",
+    ".mxf",
+    ".dv",
+    ".y4m",
+)
 _IMAGE_MAGIC = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff", b"II*\x00", b"MM\x00*")
 
 
@@ -37,19 +55,19 @@ _ASF = bytes.fromhex("3026B2758E66CF11A6D900AA0062CE6C")
 
 def video_magic(head: bytes) -> bool:
     """The first bytes of a video container (see the module notes)."""
-    if head[4:8] == b"ftyp":                                   # MP4, MOV, M4V, 3GP
+    if head[4:8] == b"ftyp":  # MP4, MOV, M4V, 3GP
         return True
-    if head[:4] == b"\x1a\x45\xdf\xa3":                         # Matroska, WebM
+    if head[:4] == b"\x1a\x45\xdf\xa3":  # Matroska, WebM
         return True
     if head[:4] == b"RIFF" and head[8:12] in (b"AVI ", b"AVIX"):
         return True
     if head[:4] in (b"\x00\x00\x01\xba", b"\x00\x00\x01\xb3"):  # MPEG program stream, MPEG video
         return True
-    if len(head) > 376 and head[0] == 0x47 and head[188] == 0x47 and head[376] == 0x47:   # MPEG-TS
+    if len(head) > 376 and head[0] == 0x47 and head[188] == 0x47 and head[376] == 0x47:  # MPEG-TS
         return True
     if head[:4] == b"OggS" or head[:3] == b"FLV" or head[:16] == _ASF:
         return True
-    if head[:4] == b"\x06\x0e\x2b\x34" or head[:9] == b"YUV4MPEG2":   # MXF, Y4M
+    if head[:4] == b"\x06\x0e\x2b\x34" or head[:9] == b"YUV4MPEG2":  # MXF, Y4M
         return True
     # Older QuickTime files start with another atom than ftyp (a big-endian size, then the type).
     return head[4:8] in (b"moov", b"mdat", b"wide", b"free", b"skip", b"pnot") and int.from_bytes(head[:4], "big") >= 8
@@ -70,6 +88,7 @@ def sniff(head: bytes, path: str = "") -> bool:
 
 def load(path, *, default_rate=None, **options):
     from .. import video
+
     known = [p for p in inspect.signature(video.extract_track).parameters if p not in ("path", "default_rate")]
     unknown = sorted(set(options) - set(known))
     if unknown:
@@ -77,5 +96,11 @@ def load(path, *, default_rate=None, **options):
     return video.extract_track(path, default_rate=default_rate, **options)
 
 
-READER = Reader(name="video", description="video or image sequence of face marker dots (OpenCV)",
-                extensions=VIDEO_EXTENSIONS + IMAGE_EXTENSIONS, sniff=sniff, load=load, priority=20)
+READER = Reader(
+    name="video",
+    description="video or image sequence of face marker dots (OpenCV)",
+    extensions=VIDEO_EXTENSIONS + IMAGE_EXTENSIONS,
+    sniff=sniff,
+    load=load,
+    priority=20,
+)
