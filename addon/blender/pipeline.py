@@ -391,7 +391,7 @@ def _stable_indices(stable_markers, names, src):
         return None
     unknown = [m for m in picked if m not in names]
     if unknown:
-        raise processing._unknown(unknown, names, "stable marker")
+        raise processing.unknown_names(unknown, names, "stable marker")
     return [names.index(m) for m in picked]
 
 
@@ -925,13 +925,6 @@ def import_track(
     )
 
 
-def _runs(mask):
-    """(starts, lengths) of the runs of True in a 1-D bool array."""
-    d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
-    starts = np.flatnonzero(d == 1)
-    return starts, np.flatnonzero(d == -1) - starts
-
-
 def _named(items) -> str:
     shown = ", ".join(items[:_SHOWN_MARKERS])
     return shown + (f" and {len(items) - _SHOWN_MARKERS} more" if len(items) > _SHOWN_MARKERS else "")
@@ -1137,7 +1130,7 @@ def import_track_data(
         item.gap_fraction = float(gaps[:, j].mean())
         item.filled = int(filled.get(m, 0))
         item.gain = old_gains.get(m, 1.0)
-        starts, lengths = _runs(gaps[:, j])
+        starts, lengths = processing.runs(gaps[:, j])
         for _ in range(len(starts)):
             item.gaps.add()
         if len(starts):

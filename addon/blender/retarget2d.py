@@ -143,7 +143,7 @@ def _front_region(verts, basis):
     """(lo (2,), hi (2,)) of the front part of the mesh in (u, v), and the seen-vertex mask."""
     u, v, w = basis
     local = verts @ np.stack([u, v, w], axis=1)
-    vis = sample._visible(local)
+    vis = sample.visible_from_front(local)
     d = local[:, 2]
     dmin, dmax = d[vis].min(), d[vis].max()
     face = vis & (d >= dmax - _FRONT_DEPTH * (dmax - dmin))
@@ -198,7 +198,7 @@ def _layout_positions(
     Each of sample.LAYOUTS is placed on the mesh; the one whose positions (with the
     already known feature points) the neutral pixels fit best by a similarity wins.
     """
-    up = project2d._default_up(view_axis) if up_axis is None else up_axis
+    up = project2d.default_up(view_axis) if up_axis is None else up_axis
     index = {n: i for i, n in enumerate(sample.FACE_MARKERS_33)}
     best = None
     for name in sample.LAYOUTS:

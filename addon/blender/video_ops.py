@@ -17,7 +17,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 from ..core import mapping as core_mapping
 from ..core import video
 from ..core.errors import FaceLBSError
-from ..core.readers._common import OptionError
+from ..core.readers.common import OptionError
 from ..core.readers.video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from . import clip as clipmod
 from . import pipeline

@@ -55,7 +55,7 @@ import numpy as np
 
 from .errors import FaceLBSError
 from .meshgeom import MeshIndex
-from .stabilize import weighted_umeyama
+from .transforms import weighted_umeyama
 
 _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 _NO_UNITS = ("", "unknown", "px", "none")

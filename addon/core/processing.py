@@ -84,7 +84,7 @@ def _derive(track: Track, positions=None, **changes) -> Track:
     )
 
 
-def _runs(mask: np.ndarray):
+def runs(mask: np.ndarray):
     """(starts, lengths) of the runs of True in a 1-D bool array."""
     d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
     starts = np.flatnonzero(d == 1)
@@ -236,7 +236,7 @@ def fill_gaps(track: Track, max_gap: int = 10, method: str = "cubic"):
     report = GapReport(max_gap=max_gap, method=method)
     missing = gap_mask(track)
     for j, name in enumerate(track.names):
-        starts, lengths = _runs(missing[:, j])
+        starts, lengths = runs(missing[:, j])
         fill_runs = []
         # Segments of the take between unfilled gaps: each gets its own interpolant, so
         # samples beyond a long gap do not steer the curve in a short one.
@@ -262,10 +262,10 @@ def fill_gaps(track: Track, max_gap: int = 10, method: str = "cubic"):
         if fill_runs:
             bounds = [0] + [b for s, n in cuts for b in (s, s + n)] + [n_frames]
             for lo, hi in zip(bounds[::2], bounds[1::2]):
-                runs = [(s, n) for s, n in fill_runs if lo <= s < hi]
-                if not runs:
+                here = [(s, n) for s, n in fill_runs if lo <= s < hi]
+                if not here:
                     continue
-                idx = np.concatenate([np.arange(s, s + n) for s, n in runs])
+                idx = np.concatenate([np.arange(s, s + n) for s, n in here])
                 for a in range(track.dims):
                     x = pos[lo:hi, j, a]
                     valid = np.isfinite(x)
@@ -310,7 +310,7 @@ def _lowpass_runs(pos: np.ndarray, sos) -> int:
         )
     skipped = 0
     for j in np.flatnonzero(missing.any(axis=0)):
-        starts, lengths = _runs(~missing[:, j])
+        starts, lengths = runs(~missing[:, j])
         for s, n in zip(starts.tolist(), lengths.tolist()):
             if n < _MIN_FILTER_RUN:
                 skipped += 1
@@ -473,7 +473,7 @@ def resample(track: Track, rate: float, method: str = "linear") -> Track:
 
         missing = np.isnan(p).any(axis=2)
         for j in range(track.n_markers):
-            starts, lengths = _runs(~missing[:, j])
+            starts, lengths = runs(~missing[:, j])
             for st, n in zip(starts.tolist(), lengths.tolist()):
                 if n < 4:
                     continue  # too short for a cubic: the linear values stand
@@ -541,7 +541,8 @@ def _suggest(name: str, names) -> str:
     return f" (did you mean {', '.join(repr(h) for h in hits)}?)" if hits else ""
 
 
-def _unknown(names: list, available, what="marker") -> FaceLBSError:
+def unknown_names(names: list, available, what="marker") -> FaceLBSError:
+    """The error for names not in ``available``, each with its nearest match suggested."""
     parts = [f"{n!r}{_suggest(n, available)}" for n in names]
     s = "s" if len(names) > 1 else ""
     shown = ", ".join(list(available)[:12]) + (", ..." if len(available) > 12 else "")
@@ -559,7 +560,7 @@ def select_markers(track: Track, names=None, exclude=None) -> Track:
     have = set(track.names)
     bad = [n for n in dict.fromkeys(names + exclude) if n not in have]
     if bad:
-        raise _unknown(bad, track.names)
+        raise unknown_names(bad, track.names)
     drop = set(exclude)
     keep = [n for n in dict.fromkeys(names) if n not in drop]
     if not keep:
@@ -618,7 +619,7 @@ def rename_markers(track: Track, mapping: dict) -> Track:
     """
     bad = [k for k in mapping if k not in set(track.names)]
     if bad:
-        raise _unknown(bad, track.names)
+        raise unknown_names(bad, track.names)
     new = [str(mapping.get(n, n)) for n in track.names]
     empty = [k for k, v in mapping.items() if not str(v).strip()]
     if empty:

@@ -29,13 +29,14 @@ How a 2D take becomes 3D marker motion (``lift_track`` does all of it):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import FaceLBSError
 from .sample import face_frame
 from .track import Track
+from .transforms import Sim2D, Sim2DSeries, as_points, fit_similarity_2d, fit_similarity_2d_batch
 
 __all__ = [
     "DEPTH_MODES",
@@ -53,12 +54,8 @@ __all__ = [
 
 DEPTH_MODES = ("SURFACE", "ZERO")
 
-# A fit needs the source points spread out; below this (relative to their
-# squared magnitude) the rotation and scale are round-off.
-_DEGENERATE = 1e-12
 
-
-def _default_up(view_axis: str) -> str:
+def default_up(view_axis: str) -> str:
     s = str(view_axis).upper().strip().lstrip("+-")
     # Looking along Z means a Y-up mesh (the usual OBJ convention); otherwise Blender's Z up.
     return "Y" if s == "Z" else "Z"
@@ -70,7 +67,7 @@ def front_basis(view_axis: str = "-Y", up_axis: str | None = None):
     u = image right (the character's left), v = image up, w = towards the camera;
     right-handed (u x v = w). ``up_axis`` defaults to Z, or Y when the face looks along +-Z.
     """
-    up = _default_up(view_axis) if up_axis is None else up_axis
+    up = default_up(view_axis) if up_axis is None else up_axis
     left, upv, front = face_frame(view_axis, up)
     return left, upv, front
 
@@ -88,169 +85,6 @@ def flip_y(positions2d, height=None) -> np.ndarray:
     return p
 
 
-def _rot(angle):
-    c, s = np.cos(angle), np.sin(angle)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-
-
-# eq=False: fields are arrays, and == on them is elementwise.
-@dataclass(frozen=True, eq=False)
-class Sim2D:
-    """x -> s R F x + t, with R a proper rotation and F = diag(1, -1) if ``y_down`` else I.
-
-    ``y_down`` lets a map from y-down pixels be a similarity of y-up ones (the
-    flip is a reflection no proper rotation can undo). ``residuals``: per-point
-    distance left by the fit that made it (target units, NaN for points not
-    used), or None.
-    """
-
-    s: float
-    R: np.ndarray
-    t: np.ndarray
-    y_down: bool = False
-    residuals: np.ndarray | None = None
-
-    @property
-    def angle(self) -> float:
-        """Rotation in radians, counter-clockwise in y-up coordinates."""
-        return float(np.arctan2(self.R[1, 0], self.R[0, 0]))
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """The (2, 2) linear part s R F."""
-        A = self.s * np.asarray(self.R, dtype=np.float64)
-        return A * np.array([1.0, -1.0]) if self.y_down else A
-
-    @property
-    def rms(self) -> float:
-        if self.residuals is None:
-            return float("nan")
-        r = np.asarray(self.residuals)
-        r = r[np.isfinite(r)]
-        return float(np.sqrt(np.mean(r * r))) if r.size else float("nan")
-
-    def apply(self, points) -> np.ndarray:
-        p = np.asarray(points, dtype=np.float64)
-        return p @ self.matrix.T + self.t
-
-    def apply_vectors(self, vectors) -> np.ndarray:
-        """Displacements: the linear part only."""
-        return np.asarray(vectors, dtype=np.float64) @ self.matrix.T
-
-    def inverse(self) -> Sim2D:
-        Ai = np.linalg.inv(self.matrix)
-        # F R^T F is a proper rotation again, so the inverse is a Sim2D with the same flip.
-        Ri = self.R.T if not self.y_down else np.diag([1.0, -1.0]) @ self.R.T @ np.diag([1.0, -1.0])
-        return Sim2D(1.0 / self.s, Ri, -(Ai @ self.t), self.y_down)
-
-    @staticmethod
-    def identity() -> Sim2D:
-        return Sim2D(1.0, np.eye(2), np.zeros(2))
-
-
-@dataclass(frozen=True, eq=False)
-class Sim2DSeries:
-    """One Sim2D per frame: s (F,), R (F, 2, 2), t (F, 2).
-
-    fitted[f]: frame f had enough stable markers for its own fit; held[f]: it
-    did not and reuses the nearest earlier good frame (the first good one
-    before any).
-    """
-
-    s: np.ndarray
-    R: np.ndarray
-    t: np.ndarray
-    fitted: np.ndarray
-    held: np.ndarray
-
-    def __len__(self) -> int:
-        return int(len(self.s))
-
-    def __getitem__(self, f) -> Sim2D:
-        return Sim2D(float(self.s[f]), self.R[f].copy(), self.t[f].copy())
-
-    @property
-    def angle(self) -> np.ndarray:
-        return np.arctan2(self.R[:, 1, 0], self.R[:, 0, 0])
-
-    def apply(self, positions) -> np.ndarray:
-        """(F, M, 2) -> (F, M, 2), frame f through its own similarity."""
-        p = np.asarray(positions, dtype=np.float64)
-        return self.s[:, None, None] * np.einsum("fab,fmb->fma", self.R, p) + self.t[:, None, :]
-
-
-def _as_points(a, what, dims=2) -> np.ndarray:
-    p = np.asarray(a, dtype=np.float64)
-    if p.ndim != 2 or p.shape[1] != dims:
-        raise FaceLBSError(f"{what} must be an (n, {dims}) array, got shape {p.shape}")
-    return p
-
-
-def _fit_batch(src, dst, w):
-    """Weighted proper 2D similarity per leading index: src, dst (..., M, 2), w (..., M) >= 0.
-
-    Closed form of Umeyama in 2D: with centred points, a = sum w x.y and
-    b = sum w x^y (2D cross), the rotation is atan2(b, a) and the scale
-    hypot(a, b) / sum w |x|^2 -- a proper rotation by construction, never a
-    reflection. Returns s, angle, t, ok (spread of src large enough).
-    """
-    wsum = w.sum(-1)
-    safe = np.where(wsum > 0, wsum, 1.0)
-    mx = (w[..., None] * src).sum(-2) / safe[..., None]
-    my = (w[..., None] * dst).sum(-2) / safe[..., None]
-    xc = src - mx[..., None, :]
-    yc = dst - my[..., None, :]
-    a = (w * (xc[..., 0] * yc[..., 0] + xc[..., 1] * yc[..., 1])).sum(-1)
-    b = (w * (xc[..., 0] * yc[..., 1] - xc[..., 1] * yc[..., 0])).sum(-1)
-    vx = (w * (xc * xc).sum(-1)).sum(-1)
-    # Spread relative to the points' own magnitude: coincident points leave only round-off.
-    mag = (w * (src * src).sum(-1)).sum(-1)
-    ok = (wsum > 0) & (vx > 0) & (vx > _DEGENERATE * mag)
-    angle = np.arctan2(b, a)
-    s = np.hypot(a, b) / np.where(ok, vx, 1.0)
-    R = _rot(angle)
-    t = my - s[..., None] * np.einsum("...ab,...b->...a", R, mx)
-    return s, R, t, ok
-
-
-def _valid_weights(src, dst, weights):
-    n = len(src)
-    w = np.ones(n) if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
-    if w.shape != (n,):
-        raise FaceLBSError(f"weights must have one value per point ({n}), got {w.shape[0]}")
-    if not np.all(np.isfinite(w)) or (w < 0).any():
-        raise FaceLBSError("weights must be finite and not negative")
-    good = np.isfinite(src).all(1) & np.isfinite(dst).all(1) & (w > 0)
-    return np.where(good, w, 0.0), good
-
-
-def fit_similarity_2d(src, dst, weights=None, *, y_down=False) -> Sim2D:
-    """The least-squares similarity (scale, proper rotation, translation) taking src (M, 2) onto dst (M, 2).
-
-    Points with NaN in either array (or weight 0) are left out. Never returns a
-    reflection; if src is mirrored relative to dst (y-down pixels), say
-    ``y_down=True`` and the flip becomes part of the map. The result's
-    ``residuals`` are |sim(src) - dst| per point (NaN for points left out).
-    """
-    src = _as_points(src, "source points")
-    dst = _as_points(dst, "target points")
-    if src.shape != dst.shape:
-        raise FaceLBSError(f"source and target points differ in shape: {src.shape} vs {dst.shape}")
-    w, good = _valid_weights(src, dst, weights)
-    if good.sum() < 2:
-        raise FaceLBSError(f"a 2D similarity needs at least 2 points seen in both sets, got {int(good.sum())}")
-    flip = np.array([1.0, -1.0]) if y_down else np.ones(2)
-    s_ = np.where(good[:, None], src * flip, 0.0)
-    d_ = np.where(good[:, None], dst, 0.0)
-    s, R, t, ok = _fit_batch(s_, d_, w)
-    if not ok:
-        raise FaceLBSError("the source points all sit on one spot; a 2D similarity needs them spread out")
-    sim = Sim2D(float(s), R, t, bool(y_down))
-    res = np.full(len(src), np.nan)
-    res[good] = np.linalg.norm(sim.apply(src[good]) - dst[good], axis=1)
-    return replace(sim, residuals=res)
-
-
 def _plane(points3d, basis):
     u, v, w = basis
     p = np.asarray(points3d, dtype=np.float64)
@@ -266,8 +100,8 @@ def face_map_2d(neutral_2d, feature_points, view_axis="-Y", *, up_axis=None, y_d
     pixel lands from its feature point; ``motion_3d_from_2d`` moves feature
     points by displacements, so the neutral frame still lands exactly on them.
     """
-    n2 = _as_points(neutral_2d, "neutral 2D positions")
-    fp = _as_points(feature_points, "feature points", 3)
+    n2 = as_points(neutral_2d, "neutral 2D positions")
+    fp = as_points(feature_points, "feature points", 3)
     if len(n2) != len(fp):
         raise FaceLBSError(f"{len(n2)} neutral 2D positions but {len(fp)} feature points")
     if not np.isfinite(fp).all():
@@ -303,7 +137,7 @@ def stabilize_2d(positions2d, neutral_2d, stable_idx, *, min_markers=2):
     p = np.asarray(positions2d, dtype=np.float64)
     if p.ndim != 3 or p.shape[2] != 2:
         raise FaceLBSError(f"2D positions must be (frames, markers, 2), got shape {p.shape}")
-    n2 = _as_points(neutral_2d, "neutral 2D positions")
+    n2 = as_points(neutral_2d, "neutral 2D positions")
     F, M, _ = p.shape
     if len(n2) != M:
         raise FaceLBSError(f"{M} markers in the take but {len(n2)} neutral positions")
@@ -325,7 +159,7 @@ def stabilize_2d(positions2d, neutral_2d, stable_idx, *, min_markers=2):
     src = p[:, idx]  # (F, K, 2)
     seen = np.isfinite(src).all(2)
     w = seen.astype(np.float64)
-    s, R, t, ok = _fit_batch(np.where(seen[..., None], src, 0.0), np.broadcast_to(ref, src.shape), w)
+    s, R, t, ok = fit_similarity_2d_batch(np.where(seen[..., None], src, 0.0), np.broadcast_to(ref, src.shape), w)
     ok &= seen.sum(1) >= int(min_markers)
     if not ok.any():
         raise FaceLBSError(
@@ -396,7 +230,7 @@ def _check_mesh(mesh):
         verts, tris = mesh
     except (TypeError, ValueError):
         raise FaceLBSError("mesh must be a (vertices, triangles) pair") from None
-    verts = _as_points(verts, "mesh vertices", 3)
+    verts = as_points(verts, "mesh vertices", 3)
     tris = np.asarray(tris)
     if tris.ndim != 2 or tris.shape[1] != 3 or len(tris) == 0:
         raise FaceLBSError(f"mesh triangles must be a non-empty (n, 3) index array, got shape {tris.shape}")
@@ -465,8 +299,8 @@ def motion_3d_from_2d(
     if p.ndim != 3 or p.shape[2] != 2:
         raise FaceLBSError(f"2D positions must be (frames, markers, 2), got shape {p.shape}")
     F, M, _ = p.shape
-    n2 = _as_points(neutral_2d, "neutral 2D positions")
-    fp = _as_points(feature_points, "feature points", 3)
+    n2 = as_points(neutral_2d, "neutral 2D positions")
+    fp = as_points(feature_points, "feature points", 3)
     if len(n2) != M or len(fp) != M:
         raise FaceLBSError(f"{M} markers in the take, {len(n2)} neutral positions, {len(fp)} feature points")
     missing = np.flatnonzero(~np.isfinite(n2).all(1))

@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 
 from .errors import FaceLBSError
-from .processing import _unknown
+from .processing import unknown_names
 
 __all__ = ["retarget_offsets", "local_scale_ratios", "marker_gain_array", "LOCAL_SCALE_RANGE"]
 
@@ -62,7 +62,7 @@ def marker_gain_array(marker_gains, m, names=None) -> np.ndarray:
         names = [str(n) for n in names]
         bad = [k for k in marker_gains if str(k) not in names]
         if bad:
-            raise _unknown(bad, names)
+            raise unknown_names(bad, names)
         g = np.ones(m)
         for k, v in marker_gains.items():
             try:

@@ -169,7 +169,7 @@ def face_frame(front_axis="-Y", up_axis="Z"):
     return np.cross(u, f), u, f
 
 
-def _visible(local: np.ndarray, cells: int = 48) -> np.ndarray:
+def visible_from_front(local: np.ndarray, cells: int = 48) -> np.ndarray:
     """Vertices on the surface seen from the front: a coarse depth buffer.
 
     local columns: lateral, vertical, depth (larger = more to the front). A
@@ -208,7 +208,7 @@ def place_markers(verts, front_axis="-Y", up_axis="Z", layout="HUMAN") -> np.nda
         raise FaceLBSError(f"the mesh has {len(v)} vertices; {len(FACE_MARKERS_33)} markers need at least that many")
     left, up, front = face_frame(front_axis, up_axis)
     local = v @ np.stack([left, up, front], axis=1)
-    vis = _visible(local)
+    vis = visible_from_front(local)
     d = local[:, 2]
     dmin, dmax = d[vis].min(), d[vis].max()
     face = vis & (d >= dmax - 0.4 * (dmax - dmin))

@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import FaceLBSError
-from .processing import _runs
+from .processing import runs
+from .transforms import weighted_umeyama
 
 __all__ = [
     "Stabilization",
@@ -151,32 +152,6 @@ def _spread(points: np.ndarray, weights: np.ndarray) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         r = np.sqrt(np.clip(lam[..., 1], 0.0, None) / top)
     return np.where(top > 0, r, 0.0)
-
-
-def weighted_umeyama(src, dst, wn):
-    """The shared core of the weighted Umeyama fits dst ~ s R src + t (here and align._umeyama).
-
-    src (F, K, 3) or (K, 3), dst (F, K, 3); wn (F, K) weights summing to 1 per set. Returns the best
-    PROPER rotation R (F, 3, 3) of the centred src onto the centred dst, the centroids of src and dst
-    (F, 3), tr (F,) = the sum of singular values (the last one signed like the rotation's reflection
-    fix), and the weighted variances of src and dst (F,). Callers pick their scale from tr and the
-    variances and take t = c_dst - s R c_src.
-    """
-    src = np.broadcast_to(src, dst.shape)
-    cs = np.einsum("fk,fka->fa", wn, src)
-    cd = np.einsum("fk,fka->fa", wn, dst)
-    a = src - cs[:, None]
-    b = dst - cd[:, None]
-    h = np.einsum("fk,fka,fkb->fab", wn, a, b)
-    u, sig, vt = np.linalg.svd(h)
-    # R = V D U^T with D = diag(1, 1, det(V U^T)): the best PROPER rotation, never a reflection.
-    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
-    dd = np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)
-    rot = np.swapaxes(vt, -1, -2) @ (dd[..., :, None] * np.swapaxes(u, -1, -2))
-    tr = (sig * dd).sum(axis=-1)
-    var_src = np.einsum("fk,fka,fka->f", wn, a, a)
-    var_dst = np.einsum("fk,fka,fka->f", wn, b, b)
-    return rot, cs, cd, tr, var_src, var_dst
 
 
 def _fit_batch(src, dst, w, with_scale, min_spread):
@@ -511,7 +486,7 @@ def _fill_bad_frames(rot, t, good, max_gap):
     n = len(good)
     interp = np.zeros(n, dtype=bool)
     lo, hi, tau = [], [], []
-    starts, lengths = _runs(~good)
+    starts, lengths = runs(~good)
     for s, k in zip(starts.tolist(), lengths.tolist()):
         if s > 0 and s + k < n and k <= max_gap:
             interp[s : s + k] = True

@@ -76,7 +76,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import FaceLBSError, TrackFormatError
-from .readers._common import OptionError, describe_head, fallback_rate, read_bytes, snap_rate
+from .readers.common import OptionError, describe_head, fallback_rate, read_bytes, snap_rate
 from .readers.video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, image_magic, video_magic
 from .track import Track
 
@@ -1016,7 +1016,7 @@ def _neighbour_prediction(last, seen_pos, cur, nbrs):
     matched). A similarity per marker from its neighbours then to now (translation if only one
     neighbour is usable). NaN where none is.
     """
-    from .project2d import _fit_batch
+    from .transforms import fit_similarity_2d_batch
 
     dst = cur[nbrs]  # (N, k, 2)
     w = (np.isfinite(seen_pos).all(-1) & np.isfinite(dst).all(-1)).astype(np.float64)
@@ -1026,7 +1026,7 @@ def _neighbour_prediction(last, seen_pos, cur, nbrs):
     out = np.full_like(last, np.nan)
     if not n.any():
         return out
-    s, R, t, ok = _fit_batch(src0, dst0, w)
+    s, R, t, ok = fit_similarity_2d_batch(src0, dst0, w)
     sim = s[:, None] * np.einsum("nab,nb->na", R, last) + t
     # A scale far from 1 between consecutive frames is a bad fit (two neighbours close together).
     good = (n >= 2) & ok & (s > 0.5) & (s < 2.0)
@@ -1234,7 +1234,7 @@ def match_layout(xy_up, layout_xy, *, iterations=30):
     """
     from scipy.optimize import linear_sum_assignment
 
-    from .project2d import fit_similarity_2d
+    from .transforms import fit_similarity_2d
 
     P = np.asarray(xy_up, dtype=np.float64)
     L = np.asarray(layout_xy, dtype=np.float64)

@@ -16,7 +16,7 @@ import os
 import struct
 
 from ..errors import FaceLBSError, TrackFormatError
-from ._common import SNIFF_BYTES, UNITS, OptionError, Reader, check_options, describe_head, head_text, read_bytes
+from .common import SNIFF_BYTES, UNITS, OptionError, Reader, check_options, describe_head, head_text, read_bytes
 
 __all__ = [
     "Reader",

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..errors import FaceLBSError, TrackFormatError
 from ..track import Track
-from ._common import _MAGIC, UNITS, OptionError, Reader, fallback_rate, looks_binary, read_bytes
+from .common import MAGIC, UNITS, OptionError, Reader, fallback_rate, looks_binary, read_bytes
 
 BLOCK = 512
 KEY = 0x50
@@ -652,7 +652,7 @@ def sniff(head: bytes, path: str = "") -> bool:
     """
     if len(head) < 2 or head[1] != KEY or head[0] < 1 or not looks_binary(head):
         return False
-    if any(head[at : at + len(magic)] == magic for at, magic, _ in _MAGIC):
+    if any(head[at : at + len(magic)] == magic for at, magic, _ in MAGIC):
         return False
     at = (head[0] - 1) * BLOCK
     # Beyond the sniffed bytes (or a file cut short): claim it, so the error is about the C3D.

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..errors import TrackFormatError
 from ..track import Track
-from ._common import (
+from .common import (
     OptionError,
     Reader,
     decode_text,

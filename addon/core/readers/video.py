@@ -15,7 +15,7 @@ from __future__ import annotations
 import inspect
 import os
 
-from ._common import OptionError, Reader, looks_binary
+from .common import OptionError, Reader, looks_binary
 
 # addon.core.video imports these (and this registry), so it is imported here only when a file is read.
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".webp", ".jp2")

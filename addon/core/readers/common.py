@@ -40,7 +40,7 @@ FALLBACK_RATE = 24.0
 _CONTROL = bytes(range(0, 9)) + bytes(range(14, 32)) + b"\x7f"
 
 # First bytes of files people pick by mistake, so the error can say what it got.
-_MAGIC = (
+MAGIC = (
     (0, b"\x89PNG", "a PNG image"),
     (0, b"\xff\xd8\xff", "a JPEG image"),
     (0, b"GIF8", "a GIF image"),
@@ -126,7 +126,7 @@ def text_signature(text: str) -> str | None:
 
 def describe_head(head: bytes) -> str:
     """A short phrase for an error message: what the file looks like."""
-    for offset, magic, what in _MAGIC:
+    for offset, magic, what in MAGIC:
         if head[offset : offset + len(magic)] == magic:
             return what
     if len(head) >= 512 and head[1:2] == b"\x50":
