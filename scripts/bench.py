@@ -34,7 +34,8 @@ import numpy as np  # noqa: E402
 
 import addon  # noqa: E402
 from addon.blender import pipeline, vgroups  # noqa: E402
-from addon.core import sample, weights  # noqa: E402
+from addon.core.capture import sample  # noqa: E402
+from addon.core.deform import weights  # noqa: E402
 
 NAIVE_BAKE_FRAMES = 1000  # keyframe_insert is timed on this many frames, then scaled
 NAIVE_BAKE_CO_MARKERS = 3  # per-vertex key co writes timed on this many markers' keys, then scaled
@@ -283,7 +284,7 @@ def bench_bake(ctx):
 
 def bench_c3d_load(ctx):
     """Issue 3: a 100-marker x 100,000-frame float C3D (160 MB) loads in <= 1 s."""
-    from addon.core.readers import c3d
+    from addon.core.capture.readers import c3d
     from addon.core.track import Track, load_track
 
     rng = np.random.default_rng(1)
@@ -344,7 +345,7 @@ def bench_video(ctx):
     """Issue 5: face markers from video, decoding included, >= 200 frames/s for 33 dots in 720p."""
     import cv2
 
-    from addon.core import video
+    from addon.core.capture import video
 
     n = 300
     path = ctx.tmp / "bench_720p_33dots.mp4"

@@ -38,7 +38,7 @@ import bpy  # noqa: E402
 import facelbs as cli  # noqa: E402  (scripts/facelbs.py: the pipeline run, camera and render helpers)
 import numpy as np  # noqa: E402
 
-from addon.core import mapping, sample  # noqa: E402
+from addon.core.capture import mapping, sample  # noqa: E402
 
 FPS = 24
 SECONDS = 8.0
@@ -88,7 +88,7 @@ def vertex_coords(ob) -> np.ndarray:
 def write_take(take, out: Path) -> Path:
     """The take as a capture file: C3D in millimetres (CSV in metres if this build has no C3D writer)."""
     try:
-        from addon.core.readers.c3d import write_c3d
+        from addon.core.capture.readers.c3d import write_c3d
     except ImportError:
         path = out / "demo_take.csv"
         sample.write_csv(dataclasses.replace(take, units="m"), path)

@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from addon.core import lbs, surface_weights, weights  # noqa: E402
+from addon.core.deform import lbs, surface_weights, weights  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 
 AXIS = {"X": 0, "Y": 1, "Z": 2}
@@ -44,7 +44,7 @@ AXIS = {"X": 0, "Y": 1, "Z": 2}
 def load_obj(path):
     """(verts (N, 3), tris (T, 3)) of an OBJ: ``v`` lines are the vertices, polygons fan-triangulated."""
     try:
-        from addon.core.meshgeom import load_obj as _load
+        from addon.core.deform.meshgeom import load_obj as _load
     except ImportError:
         _load = None
     if _load is not None:

@@ -24,8 +24,8 @@ import os
 import bpy
 from bpy.props import BoolProperty, CollectionProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
 
-from ..core import mapping as core_mapping
 from ..core import track as core_track
+from ..core.capture import mapping as core_mapping
 from ..core.errors import FaceLBSError
 from . import pipeline
 from .operators import _active_mesh, _FaceOperator

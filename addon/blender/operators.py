@@ -3,7 +3,7 @@
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..core import readers
+from ..core.capture import readers
 from ..core.errors import FaceLBSError
 from . import pipeline
 from .props import (

@@ -42,8 +42,9 @@ import numpy as np
 from bpy_extras import anim_utils
 from mathutils import Matrix, Vector
 
-from ..core import lbs, processing, readers, weights
 from ..core import track as core_track
+from ..core.capture import processing, readers
+from ..core.deform import lbs, weights
 from ..core.errors import FaceLBSError
 from . import anim, vgroups
 from .progress import Progress
@@ -366,7 +367,7 @@ def neutral_positions(p, rng, names=None) -> np.ndarray:
     A marker missing over the whole range gets the value linearly interpolated from the samples around
     it (as the bake reads its curve); one with no samples at all stays NaN.
     """
-    from ..core import stabilize
+    from ..core.retarget import stabilize
 
     lo, hi = rng
     m = p.shape[1]
@@ -408,7 +409,7 @@ def mesh_triangles(ob):
 
 
 def _safe_units(units):
-    from ..core import align as core_align
+    from ..core.retarget import align as core_align
 
     try:
         core_align.unit_scale(units)
@@ -445,8 +446,8 @@ def mesh_frames(ob, mesh_up="AUTO") -> list:
 
 def _fit(neutral, rest, tris, names, units, up_axis, orientation, frames):
     """align.auto_align in the first mesh frame of ``frames`` that gives a clean fit (else the best)."""
-    from ..core import align as core_align
-    from ..core.meshgeom import MeshIndex
+    from ..core.deform.meshgeom import MeshIndex
+    from ..core.retarget import align as core_align
 
     index = MeshIndex(rest, tris)
     orient = None if orientation in (None, "", "AUTO") else orientation
@@ -500,9 +501,9 @@ def retarget_3d(
     or the identity (NONE: coordinates already face-local). mesh_frames: the mesh's (up, front)
     axes to try (mesh_frames()).
     """
-    from ..core import align as core_align
-    from ..core import retarget as core_retarget
-    from ..core import stabilize as core_stab
+    from ..core.retarget import align as core_align
+    from ..core.retarget import proportions as core_retarget
+    from ..core.retarget import stabilize as core_stab
 
     warnings, summary = [], []
     m = p.shape[1]
@@ -592,7 +593,7 @@ def retarget_3d(
 
 
 def _check_retarget_options(head_motion, up_axis, mesh_up, orientation, gain):
-    from ..core import align as core_align
+    from ..core.retarget import align as core_align
 
     _pick(head_motion, HEAD_MOTION_MODES, "head motion")
     _pick(up_axis, tuple(UP_AXES), "up axis")

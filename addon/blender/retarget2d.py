@@ -37,9 +37,10 @@ import numpy as np
 from mathutils import Vector
 from mathutils.bvhtree import BVHTree
 
-from ..core import mapping as core_mapping
-from ..core import project2d, sample
+from ..core.capture import mapping as core_mapping
+from ..core.capture import sample
 from ..core.errors import FaceLBSError
+from ..core.retarget import project2d
 from ..core.track import Track
 from . import pipeline
 

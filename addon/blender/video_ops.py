@@ -14,11 +14,11 @@ import os
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
 
-from ..core import mapping as core_mapping
-from ..core import video
+from ..core.capture import mapping as core_mapping
+from ..core.capture import video
+from ..core.capture.media import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
+from ..core.capture.readers.common import OptionError
 from ..core.errors import FaceLBSError
-from ..core.readers.common import OptionError
-from ..core.readers.video import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from . import clip as clipmod
 from . import pipeline
 from .operators import _active_mesh, _FaceOperator

@@ -1,73 +1,7 @@
-"""Marker tracks: the in-memory form every reader produces."""
+"""Marker tracks: ``Track`` (the array every reader produces) and ``load_track`` (any file, format picked
+by content). They live in the capture stage; this is their public address."""
 
-from __future__ import annotations
+from .capture import Track, load_track
+from .errors import FaceLBSError, TrackFormatError
 
-from dataclasses import dataclass, field
-
-import numpy as np
-
-from .errors import FaceLBSError, TrackFormatError  # noqa: F401
-
-
-@dataclass
-class Track:
-    """A marker capture.
-
-    positions: float64 array (frames, markers, 2|3); NaN marks a gap.
-    rate: samples per second. rate_from_file says whether the file gave it
-    (False: the caller's default, e.g. the scene fps, was used).
-    first_frame: the file's number of its first sample (kept for reports and
-    frame offsets; index 0 of ``positions`` is that frame).
-    units: 'm', 'cm', 'mm', 'px' or 'unknown'. up_axis: 'Y', 'Z' or None.
-    source: the file it was read from. format: the reader that read it ('csv', ...).
-    warnings: things the user should know (assumed rate, gaps filled in, ignored columns).
-    """
-
-    names: list
-    positions: np.ndarray
-    rate: float
-    first_frame: int = 0
-    units: str = "unknown"
-    up_axis: str | None = None
-    source: str = ""
-    rate_from_file: bool = True
-    warnings: list = field(default_factory=list)
-    format: str = ""
-
-    @property
-    def n_frames(self) -> int:
-        return int(self.positions.shape[0])
-
-    @property
-    def n_markers(self) -> int:
-        return int(self.positions.shape[1])
-
-    @property
-    def dims(self) -> int:
-        return int(self.positions.shape[2])
-
-    @property
-    def gap_fraction(self) -> float:
-        if self.positions.size == 0:
-            return 0.0
-        return float(np.isnan(self.positions[..., 0]).mean())
-
-    def summary(self) -> str:
-        return (
-            f"{self.n_markers} markers, {self.n_frames} frames at {self.rate:g} Hz, "
-            f"{self.dims}D, units {self.units}, {100 * self.gap_fraction:.1f}% gaps"
-        )
-
-
-def load_track(path, *, default_rate=None, **options) -> Track:
-    """Read a marker-track file, whatever its format (picked by content, not by name).
-
-    default_rate: the scene fps, used when the file has no timing; the Track then
-    has rate_from_file=False and says so in its warnings (24 fps if None).
-    options: units= / up_axis= override what the file says; the rest go to the
-    reader (CSV: delimiter=). Any problem with the file raises FaceLBSError
-    (TrackFormatError for bad content) saying what and where.
-    """
-    from .readers import read_track  # the readers import Track from this module
-
-    return read_track(path, default_rate=default_rate, **options)
+__all__ = ["Track", "load_track", "FaceLBSError", "TrackFormatError"]

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core import sample
+from addon.core.capture import sample
 from addon.core.track import load_track
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -22,7 +22,7 @@ bpy = pytest.importorskip("bpy")
 from blhelpers import make_suzanne, mesh_coords  # noqa: E402
 
 from addon.blender import pipeline  # noqa: E402
-from addon.core import sample  # noqa: E402
+from addon.core.capture import sample  # noqa: E402
 
 RATE, SECONDS = 24.0, 1.0
 N_FRAMES = int(RATE * SECONDS)

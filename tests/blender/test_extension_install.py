@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core import lbs, weights
+from addon.core.deform import lbs, weights
 
 ROOT = Path(__file__).resolve().parents[2]
 BUILD = ROOT / "scripts" / "build_extension.py"

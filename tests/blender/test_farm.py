@@ -30,7 +30,7 @@ sys.path[:0] = [str(root), str(root / "scripts")]
 import bpy
 import numpy as np
 import facelbs as cli
-from addon.core import sample
+from addon.core.capture import sample
 
 bpy.ops.wm.read_factory_settings(use_empty=True)
 api = cli.load_addon()

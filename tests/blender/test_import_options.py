@@ -23,9 +23,10 @@ from blhelpers import (  # noqa: E402
 )
 
 from addon.blender import anim, operators, panel, pipeline  # noqa: E402
-from addon.core import lbs, processing  # noqa: E402
+from addon.core.capture import processing  # noqa: E402
+from addon.core.capture.readers.c3d import write_c3d  # noqa: E402
+from addon.core.deform import lbs  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
-from addon.core.readers.c3d import write_c3d  # noqa: E402
 from addon.core.track import Track, load_track  # noqa: E402
 
 
@@ -145,7 +146,7 @@ def test_frame_range_offset_and_neutral_frame_index_the_processed_take(scene, tm
         np.testing.assert_allclose(v, pos[5:15, j, 2], atol=1e-6)
     assert "(105-114)" in s.summary
     # The neutral frame is sample 2 of the kept range: file frame 107.
-    from addon.core import weights
+    from addon.core.deform import weights
 
     idx = weights.nearest_vertices(rest, pos[7])
     fp = pipeline.feature_points(ob)
@@ -395,7 +396,7 @@ def test_neutral_frame_inside_a_gap_is_flagged_and_still_rests(scene, tmp_path):
     res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, neutral_frame=3)
     assert any("missing at the neutral frame 3" in w and "M00" in w for w in res.warnings)
     # Its feature point sits where its curve is at the neutral frame (held from its first key).
-    from addon.core import weights
+    from addon.core.deform import weights
 
     vi = weights.nearest_vertices(rest, pos[15, 0][None])[0]
     np.testing.assert_allclose(pipeline.feature_points(ob)["M00"].location, rest[vi], atol=1e-6)

@@ -24,7 +24,7 @@ from test_retarget2d import (  # noqa: E402
 )
 
 from addon.blender import anim, mapping_ui, pipeline, retarget2d  # noqa: E402
-from addon.core import mapping, sample  # noqa: E402
+from addon.core.capture import mapping, sample  # noqa: E402
 
 OPERATORS = [c for c in mapping_ui.CLASSES if issubclass(c, bpy.types.Operator)]
 

@@ -23,7 +23,7 @@ from bpy_extras import anim_utils  # noqa: E402
 from mathutils import Euler, Matrix, Vector  # noqa: E402
 
 from addon.blender import anim, operators, pipeline, vgroups  # noqa: E402
-from addon.core import lbs, weights  # noqa: E402
+from addon.core.deform import lbs, weights  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 
 FRAMES = (0, 3, 7, 11)  # source samples checked on the evaluated mesh

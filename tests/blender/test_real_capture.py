@@ -18,7 +18,7 @@ bpy = pytest.importorskip("bpy")
 from blhelpers import activate, evaluated_coords  # noqa: E402
 
 from addon.blender import pipeline  # noqa: E402
-from addon.core import align  # noqa: E402
+from addon.core.retarget import align  # noqa: E402
 
 TAKE = "face_mocap/AnimFace_CheeksMoCap_41markers_60Hz.csv"
 MESH = "meshes/mediapipe_canonical_face_model.obj"

@@ -25,8 +25,10 @@ from mathutils.bvhtree import BVHTree  # noqa: E402
 
 from addon.blender import anim, pipeline, retarget2d  # noqa: E402
 from addon.blender import clip as clipmod  # noqa: E402
-from addon.core import meshgeom, project2d, sample  # noqa: E402
+from addon.core.capture import sample  # noqa: E402
+from addon.core.deform import meshgeom  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
+from addon.core.retarget import project2d  # noqa: E402
 from addon.core.track import Track  # noqa: E402
 
 F = 40  # frames of the take
@@ -350,7 +352,7 @@ def layout_take(ob, seed=4):
 
 def animface_names():
     """The 33 layout markers under the AnimFace capture's names (the shipped animface_41 preset)."""
-    from addon.core import mapping
+    from addon.core.capture import mapping
 
     doc = mapping.load_preset("animface_41")
     back = {t: m for m, t in doc["mapping"].items()}

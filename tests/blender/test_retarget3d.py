@@ -23,8 +23,11 @@ from blhelpers import dense_weights_from_groups, evaluated_coords, make_suzanne,
 from mathutils import Euler, Vector  # noqa: E402
 
 from addon.blender import anim, pipeline  # noqa: E402
-from addon.core import align, lbs, retarget, sample  # noqa: E402
+from addon.core.capture import sample  # noqa: E402
+from addon.core.deform import lbs  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
+from addon.core.retarget import align  # noqa: E402
+from addon.core.retarget import proportions as retarget  # noqa: E402
 
 NAMES = list(sample.FACE_MARKERS_33)
 RIGID = ("ForeHead_L", "ForeHead_M", "ForeHead_R", "Nose_Bridge", "Eye_L_Lower", "Eye_R_Lower")

@@ -6,7 +6,7 @@ import pytest
 from blhelpers import evaluated_coords, make_face, mesh_coords, synthetic_track, write_wide_csv
 
 from addon.blender import pipeline, vgroups
-from addon.core import lbs
+from addon.core.deform import lbs
 
 
 def _two_sheets(scene):

@@ -24,7 +24,7 @@ from blhelpers import (  # noqa: E402
 from bpy_extras import anim_utils  # noqa: E402
 
 from addon.blender import anim, pipeline  # noqa: E402
-from addon.core import lbs  # noqa: E402
+from addon.core.deform import lbs  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 
 N_A, N_B = 12, 9

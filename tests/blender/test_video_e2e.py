@@ -17,7 +17,7 @@ from blhelpers import activate, evaluated_coords, mesh_coords  # noqa: E402
 from test_video_fixture import DOTS, FPS, HEAD, N_FRAMES, _sphere_mesh, footage  # noqa: E402,F401
 
 from addon.blender import pipeline, video_ops  # noqa: E402
-from addon.core import video  # noqa: E402
+from addon.core.capture import video  # noqa: E402
 
 BLINK_NAME = "Brow_L"
 

@@ -19,7 +19,7 @@ from bpy_extras.object_utils import world_to_camera_view  # noqa: E402
 
 from addon.blender import clip as clipmod  # noqa: E402
 from addon.blender import operators, pipeline
-from addon.core import video  # noqa: E402
+from addon.core.capture import video  # noqa: E402
 from addon.core.track import load_track  # noqa: E402
 
 W, H = 640, 480

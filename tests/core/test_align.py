@@ -5,8 +5,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core import align, meshgeom, sample
+from addon.core.capture import sample
+from addon.core.deform import meshgeom
 from addon.core.errors import FaceLBSError
+from addon.core.retarget import align
 from addon.core.track import load_track
 
 ROTS = align.axis_rotations()

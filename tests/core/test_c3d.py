@@ -7,9 +7,9 @@ import warnings
 import numpy as np
 import pytest
 
+from addon.core.capture.readers import OptionError, c3d, find_reader
+from addon.core.capture.readers.c3d import dec_to_ieee, ieee_to_dec, split_subject, strip_subject, write_c3d
 from addon.core.errors import FaceLBSError, TrackFormatError
-from addon.core.readers import OptionError, c3d, find_reader
-from addon.core.readers.c3d import dec_to_ieee, ieee_to_dec, split_subject, strip_subject, write_c3d
 from addon.core.track import Track, load_track
 
 PROCESSORS = ("intel", "dec", "sgi")

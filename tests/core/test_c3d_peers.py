@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core.readers.c3d import write_c3d
+from addon.core.capture.readers.c3d import write_c3d
 from addon.core.track import Track, load_track
 
 ROOT = Path(__file__).resolve().parents[2]

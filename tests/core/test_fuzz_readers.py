@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from addon.core.capture.readers import UNITS
 from addon.core.errors import FaceLBSError
-from addon.core.readers import UNITS
 from addon.core.track import Track, load_track
 
 SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # as tests/conftest.py
@@ -150,7 +150,7 @@ def motive_file(n_frames=15, seed=3, version="1.21"):
 
 
 def c3d_file(tmp_path, processor="intel", storage="float", analog_channels=0, seed=4):
-    from addon.core.readers.c3d import write_c3d
+    from addon.core.capture.readers.c3d import write_c3d
 
     pos = _rng_track(12, 3, seed)
     track = Track(names=["Sub:A", "Sub:B", "C"], positions=pos, rate=50.0, first_frame=1, units="mm")

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from addon.core import FaceLBSError
-from addon.core import mapping as MP
-from addon.core.sample import FACE_MARKERS_33, side
+from addon.core.capture import mapping as MP
+from addon.core.capture.sample import FACE_MARKERS_33, side
 from addon.core.track import load_track
 
 ANIMFACE = "face_mocap/AnimFace_CheeksMoCap_41markers_60Hz.csv"
@@ -169,7 +169,7 @@ def test_auto_mapping_uses_name_matching_and_a_base():
 
 
 def test_presets_ship_inside_the_package():
-    assert MP.PRESETS_DIR.parent.name == "core" and MP.PRESETS_DIR.parent.parent.name == "addon"
+    assert MP.PRESETS_DIR.parent.name == "capture" and MP.PRESETS_DIR.parent.parent.name == "core"
     assert {"optitrack_face_33", "animface_41"} <= set(MP.list_presets())
     for name in MP.list_presets():
         doc = MP.load_preset(name)  # every shipped preset loads cleanly

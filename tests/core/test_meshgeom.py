@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from addon.core import meshgeom as mg
+from addon.core.deform import meshgeom as mg
 from addon.core.errors import FaceLBSError
 
 

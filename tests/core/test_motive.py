@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from filehelpers import format_error, write_file
 
-from addon.core import readers
+from addon.core.capture import readers
+from addon.core.capture.readers import motive
 from addon.core.errors import TrackFormatError
-from addon.core.readers import motive
 from addon.core.track import Track, load_track
 
 TAKE = "hmv-s16_sample_optitrack_take_v1.21.csv"

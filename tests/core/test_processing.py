@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from addon.core import processing as P
+from addon.core.capture import processing as P
 from addon.core.errors import FaceLBSError
 from addon.core.track import Track, load_track
 

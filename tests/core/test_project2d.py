@@ -11,8 +11,9 @@ import math
 import numpy as np
 import pytest
 
-from addon.core import FaceLBSError, meshgeom
-from addon.core import project2d as P
+from addon.core import FaceLBSError
+from addon.core.deform import meshgeom
+from addon.core.retarget import project2d as P
 from addon.core.track import Track
 
 # ---------------------------------------------------------------- the synthetic face
@@ -464,7 +465,8 @@ def test_lift_track_video_pixels_with_head_motion_to_surface_motion(ray_cast):
 
 def test_surface_lift_stays_on_a_real_face_mesh(ray_cast, shared_data):
     """The sample take on the MediaPipe face, seen from the front: SURFACE markers lie ON the mesh."""
-    from addon.core import meshgeom, sample
+    from addon.core.capture import sample
+    from addon.core.deform import meshgeom
 
     verts, tris = meshgeom.load_obj(shared_data / "meshes" / "mediapipe_canonical_face_model.obj")
     fp = sample.place_markers(verts, front_axis="Z", up_axis="Y")  # Y up, looking along +Z

@@ -16,7 +16,7 @@ quality = importlib.util.module_from_spec(spec)
 sys.modules[spec.name] = quality
 spec.loader.exec_module(quality)
 
-from addon.core import surface_weights  # noqa: E402
+from addon.core.deform import surface_weights  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
 
 FACE_SKIN = np.arange(9409)  # ICT FaceKit: vertices 0-9408 are the face skin
@@ -142,7 +142,7 @@ def test_unseen_smooth_fields(ict):
 def test_geodesic_keeps_the_lips_apart(ict):
     # The closed lips touch (< 1 mm) but are connected only at the mouth corners.
     neutral, _, tris, _ = ict
-    from addon.core import weights
+    from addon.core.deform import weights
 
     lower, upper = 5519, 5532
     assert np.linalg.norm(neutral[lower] - neutral[upper]) < 0.1

@@ -5,8 +5,8 @@ import warnings
 import numpy as np
 import pytest
 
-from addon.core import retarget as RT
 from addon.core.errors import FaceLBSError
+from addon.core.retarget import proportions as RT
 
 # An actor's neutral markers (metres, capture space): a 15 x 18 cm face, with a compact mouth.
 LAYOUT = {

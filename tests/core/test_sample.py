@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 
-from addon.core import FaceLBSError, sample
-from addon.core.sample import FACE_MARKERS_33, place_markers, sample_performance, write_csv
+from addon.core import FaceLBSError
+from addon.core.capture import sample
+from addon.core.capture.sample import FACE_MARKERS_33, place_markers, sample_performance, write_csv
 
 
 def head_cloud(n=6000, front="-Y"):

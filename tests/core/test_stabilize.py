@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from addon.core import stabilize as S
 from addon.core.errors import FaceLBSError
+from addon.core.retarget import stabilize as S
 
 # name: (lateral u, vertical v, extra depth in m); +u is the character's left
 LAYOUT = {  # Nose_Tip first: index order alone would pick it before the hinted markers

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from addon.core import lbs, surface_weights, weights
+from addon.core.deform import lbs, surface_weights, weights
 from addon.core.errors import FaceLBSError
 
 

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from filehelpers import format_error, write_file
 
-from addon.core import readers
+from addon.core.capture import readers
+from addon.core.capture.readers import csv_tracks
 from addon.core.errors import FaceLBSError, TrackFormatError
-from addon.core.readers import csv_tracks
 from addon.core.track import Track, load_track
 
 ANIMFACE = {

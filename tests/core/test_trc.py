@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from filehelpers import format_error, write_file
 
-from addon.core import readers
+from addon.core.capture import readers
+from addon.core.capture.readers import trc
 from addon.core.errors import TrackFormatError
-from addon.core.readers import trc
 from addon.core.track import Track, load_track
 
 KEYS = "DataRate\tCameraRate\tNumFrames\tNumMarkers\tUnits\tOrigDataRate\tOrigDataStartFrame\tOrigNumFrames"

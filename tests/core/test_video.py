@@ -11,9 +11,9 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
-from addon.core import mapping, readers, sample, video  # noqa: E402
+from addon.core.capture import mapping, readers, sample, video  # noqa: E402
+from addon.core.capture.readers import OptionError  # noqa: E402
 from addon.core.errors import FaceLBSError, TrackFormatError  # noqa: E402
-from addon.core.readers import OptionError  # noqa: E402
 from addon.core.track import load_track  # noqa: E402
 
 W, H = 320, 240

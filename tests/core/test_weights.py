@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from addon.core import lbs, weights
+from addon.core.deform import lbs, weights
 from addon.core.errors import FaceLBSError
 
 # The paper's worked example (Pamungkas et al., tables of section 4).

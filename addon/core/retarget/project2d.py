@@ -33,10 +33,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import FaceLBSError
-from .sample import face_frame
-from .track import Track
-from .transforms import Sim2D, Sim2DSeries, as_points, fit_similarity_2d, fit_similarity_2d_batch
+from ..capture.sample import face_frame
+from ..capture.track import Track
+from ..errors import FaceLBSError
+from ..transforms import Sim2D, Sim2DSeries, as_points, fit_similarity_2d, fit_similarity_2d_batch
 
 __all__ = [
     "DEPTH_MODES",
@@ -218,7 +218,7 @@ class Lift2DInfo:
 
 
 def _ray_cast(origins, directions, verts, tris, index=None):
-    from .meshgeom import ray_cast
+    from ..deform.meshgeom import ray_cast
 
     return ray_cast(origins, directions, verts, tris, index=index)
 

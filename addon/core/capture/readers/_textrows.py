@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..errors import TrackFormatError
+from ...errors import TrackFormatError
 
 _NAN_WORDS = {"nan", "+nan", "-nan"}
 # Rows per loadtxt call: a bad cell costs a cell-by-cell rescan of its block only.

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .errors import FaceLBSError
+from ..errors import FaceLBSError
 
 NEIGHBOURS = 6  # support radius: distance to the k-th nearest other marker
 POWER = 2.0  # inverse-distance exponent: weight ~ 1 - c d^2 near the own marker

@@ -26,7 +26,7 @@ import struct
 
 import numpy as np
 
-from ..errors import FaceLBSError, TrackFormatError
+from ...errors import FaceLBSError, TrackFormatError
 from ..track import Track
 from .common import MAGIC, UNITS, OptionError, Reader, fallback_rate, looks_binary, read_bytes
 

@@ -21,7 +21,7 @@ import os
 import re
 from pathlib import Path
 
-from .errors import FaceLBSError
+from ..errors import FaceLBSError
 from .processing import match_names
 
 __all__ = [

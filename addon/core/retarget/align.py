@@ -53,9 +53,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import FaceLBSError
-from .meshgeom import MeshIndex
-from .transforms import weighted_umeyama
+from ..deform.meshgeom import MeshIndex
+from ..errors import FaceLBSError
+from ..transforms import weighted_umeyama
 
 _UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001, "in": 0.0254, "ft": 0.3048}
 _NO_UNITS = ("", "unknown", "px", "none")

@@ -25,7 +25,7 @@ import re
 
 import numpy as np
 
-from ..errors import TrackFormatError
+from ...errors import TrackFormatError
 from ..track import Track
 from ._textrows import fill_blanks, fit_line, numeric_lines, place_frames, shown, split_lines, unit_code, whole_gaps
 from .common import OptionError, Reader, decode_text, first_line, head_text, header_or_time_rate, read_bytes

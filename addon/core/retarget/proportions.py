@@ -14,8 +14,8 @@ import warnings
 
 import numpy as np
 
-from .errors import FaceLBSError
-from .processing import unknown_names
+from ..capture.processing import unknown_names
+from ..errors import FaceLBSError
 
 __all__ = ["retarget_offsets", "local_scale_ratios", "marker_gain_array", "LOCAL_SCALE_RANGE"]
 

@@ -23,7 +23,7 @@ import os
 
 import numpy as np
 
-from .errors import FaceLBSError
+from ..errors import FaceLBSError
 
 _BRANCH = 8  # ray casting: triangles per leaf and children per node of the sphere tree
 _TOP = 64  # ... nodes at its top level (every ray is tested against all of them)

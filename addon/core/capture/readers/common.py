@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import FaceLBSError, TrackFormatError
+from ...errors import FaceLBSError, TrackFormatError
 
 
 @dataclass(frozen=True)

@@ -32,9 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import FaceLBSError
-from .processing import runs
-from .transforms import weighted_umeyama
+from ..capture.processing import runs
+from ..errors import FaceLBSError
+from ..transforms import weighted_umeyama
 
 __all__ = [
     "Stabilization",

@@ -19,7 +19,7 @@ import re
 
 import numpy as np
 
-from ..errors import TrackFormatError
+from ...errors import TrackFormatError
 from ..track import Track
 from .common import (
     OptionError,

@@ -15,7 +15,7 @@ import inspect
 import os
 import struct
 
-from ..errors import FaceLBSError, TrackFormatError
+from ...errors import FaceLBSError, TrackFormatError
 from .common import SNIFF_BYTES, UNITS, OptionError, Reader, check_options, describe_head, head_text, read_bytes
 
 __all__ = [
