@@ -12,8 +12,14 @@ Inside Blender (the arguments after ``--``):
 of a mesh object in the opened .blend (``blender -b FILE`` or ``--blend FILE``). Without an opened
 .blend the scene starts empty. Progress goes to stdout as ``[facelbs] step: ...`` lines.
 
+While --render runs, Blender's own output (its per-frame ``Fra:``, ``Saved:``, ``Video append frame``
+and ``Time:`` lines on stdout, the headless ``EGL Error`` lines on stderr) is held back and the CLI
+reports the frames done out of the total, the time elapsed and the time left itself, as
+``[facelbs] render: ...`` lines (every 10 % or 2 s, and once at the end). --verbose lets Blender's
+lines through. Should the render fail, Blender's last lines go to stderr before the error.
+
 Exit codes: 0 done; 1 bad input (one line ``facelbs: error: ...`` on stderr saying what and where);
-2 internal error (``facelbs: internal error: ...`` and a traceback on stderr).
+2 internal error (``facelbs: internal error: ...`` and a traceback on stderr), a failed render included.
 
 Inside Blender the installed FaceLBS extension is used when it is enabled, else this repository's
 ``addon`` package (registered for the run and unregistered before exit).
@@ -22,12 +28,14 @@ Inside Blender the installed FaceLBS extension is used when it is enabled, else 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import inspect
 import math
 import os
 import re
 import sys
+import tempfile
 import time
 import traceback
 from pathlib import Path
@@ -66,44 +74,77 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = _Parser(prog=PROG, description=__doc__.split("\n\n")[0],
-                 epilog="Exit codes: 0 done, 1 bad input, 2 internal error.")
-    ap.add_argument("--mesh", required=True,
-                    help="the face: a mesh file (.obj .fbx .gltf .glb .ply .stl) or a mesh object's name "
-                         "in the opened .blend")
+    ap = _Parser(
+        prog=PROG, description=__doc__.split("\n\n")[0], epilog="Exit codes: 0 done, 1 bad input, 2 internal error."
+    )
+    ap.add_argument(
+        "--mesh",
+        required=True,
+        help="the face: a mesh file (.obj .fbx .gltf .glb .ply .stl) or a mesh object's name in the opened .blend",
+    )
     ap.add_argument("--track", required=True, help="the marker track (C3D, TRC, Motive CSV, generic CSV)")
-    ap.add_argument("--blend", metavar="FILE.blend",
-                    help="open this .blend first (what `blender -b FILE.blend` does)")
-    ap.add_argument("--neutral", default="0", metavar="N",
-                    help="the rest pose: sample index from 0 (after the frame range and resampling), "
-                         "or a range A-B where the pipeline accepts one (default 0)")
+    ap.add_argument("--blend", metavar="FILE.blend", help="open this .blend first (what `blender -b FILE.blend` does)")
+    ap.add_argument(
+        "--neutral",
+        default="0",
+        metavar="N",
+        help="the rest pose: sample index from 0 (after the frame range and resampling), "
+        "or a range A-B where the pipeline accepts one (default 0)",
+    )
     ap.add_argument("--align", default="AUTO", help="AUTO or NONE (track in the face's local coordinates)")
-    ap.add_argument("--stabilize", action=argparse.BooleanOptionalAction, default=None,
-                    help="remove (or keep, --no-stabilize) the head's rigid motion in the markers before "
-                         "the bake (default: the pipeline's)")
-    ap.add_argument("--head-motion", metavar="MODE",
-                    help="what becomes of the removed head motion: NONE (dropped) or EMPTY (keyed on an "
-                         "empty <face>.HEAD the face follows)")
-    ap.add_argument("--stable-markers", metavar="'A, B, C'",
-                    help="the markers that move only with the skull, for --stabilize (default: chosen "
-                         "automatically)")
+    ap.add_argument(
+        "--stabilize",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="remove (or keep, --no-stabilize) the head's rigid motion in the markers before "
+        "the bake (default: the pipeline's)",
+    )
+    ap.add_argument(
+        "--head-motion",
+        metavar="MODE",
+        help="what becomes of the removed head motion: NONE (dropped) or EMPTY (keyed on an "
+        "empty <face>.HEAD the face follows)",
+    )
+    ap.add_argument(
+        "--stable-markers",
+        metavar="'A, B, C'",
+        help="the markers that move only with the skull, for --stabilize (default: chosen automatically)",
+    )
     ap.add_argument("--method", default="EUCLIDEAN", help="clustering method (default EUCLIDEAN)")
     ap.add_argument("--falloff", default="PAPER_AXIS", help="PAPER_AXIS (default) or LINEAR")
-    ap.add_argument("--mask-group", default="", metavar="GROUP",
-                    help="only this vertex group's vertices are clustered")
+    ap.add_argument("--mask-group", default="", metavar="GROUP", help="only this vertex group's vertices are clustered")
     ap.add_argument("--take-name", metavar="NAME", help="name of the take (and its action FaceLBS.NAME)")
     ap.add_argument("--out", metavar="RESULT.blend", help="save the baked scene here")
-    ap.add_argument("--render", metavar="OUT",
-                    help="render the frame range: a movie (.mp4 .mkv .mov, H.264) or a PNG sequence "
-                         "(frames/####.png)")
-    ap.add_argument("--frames", metavar="A-B",
-                    help="the scene's frame range for rendering (and in --out); default: the take's "
-                         "frames in a new scene, the .blend's range otherwise")
-    ap.add_argument("--engine", default="workbench", choices=("workbench", "eevee", "cycles", "scene"),
-                    help="render engine (default workbench; 'scene' keeps the .blend's)")
-    ap.add_argument("--resolution", metavar="WxH",
-                    help=f"render size (default {DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]} in a new "
-                         "scene, the .blend's otherwise)")
+    ap.add_argument(
+        "--render",
+        metavar="OUT",
+        help="render the frame range: a movie (.mp4 .mkv .mov, H.264) or a PNG sequence (frames/####.png)",
+    )
+    ap.add_argument(
+        "--frames",
+        metavar="A-B",
+        help="the scene's frame range for rendering (and in --out); default: the take's "
+        "frames in a new scene, the .blend's range otherwise",
+    )
+    ap.add_argument(
+        "--engine",
+        default="workbench",
+        choices=("workbench", "eevee", "cycles", "scene"),
+        help="render engine (default workbench; 'scene' keeps the .blend's)",
+    )
+    ap.add_argument(
+        "--resolution",
+        metavar="WxH",
+        help=f"render size (default {DEFAULT_RESOLUTION[0]}x{DEFAULT_RESOLUTION[1]} in a new "
+        "scene, the .blend's otherwise)",
+    )
+    ap.add_argument(
+        "--verbose",
+        action="store_true",
+        help="let Blender's own output through while rendering (its per-frame Fra:, Saved:, "
+        "Video append frame lines and warnings); by default they are held back and the "
+        "CLI reports frames done, time elapsed and time left",
+    )
     return ap
 
 
@@ -118,7 +159,7 @@ def script_args(argv=None) -> list:
     """The CLI's own arguments: after '--' if present, else sys.argv[1:] (the bpy module) or none."""
     argv = list(sys.argv if argv is None else argv)
     if "--" in argv:
-        return argv[argv.index("--") + 1:]
+        return argv[argv.index("--") + 1 :]
     # Inside Blender everything on the command line is Blender's own.
     return [] if in_blender() else argv[1:]
 
@@ -171,12 +212,13 @@ def check_args(args):
     if args.blend:
         args.blend = _existing_file(args.blend, "--blend")
     args.mesh_file = None
-    if (os.path.isfile(args.mesh) or os.path.splitext(args.mesh)[1].lower() in MESH_IMPORTERS
-            or os.sep in args.mesh):
+    if os.path.isfile(args.mesh) or os.path.splitext(args.mesh)[1].lower() in MESH_IMPORTERS or os.sep in args.mesh:
         args.mesh_file = _existing_file(args.mesh, "--mesh")
         if os.path.splitext(args.mesh_file)[1].lower() not in MESH_IMPORTERS:
-            raise UsageError(f"--mesh: {args.mesh_file}: not a mesh file Blender imports here "
-                             f"({', '.join(MESH_IMPORTERS)}); or give a mesh object's name")
+            raise UsageError(
+                f"--mesh: {args.mesh_file}: not a mesh file Blender imports here "
+                f"({', '.join(MESH_IMPORTERS)}); or give a mesh object's name"
+            )
     if args.out:
         args.out = os.path.abspath(os.path.expanduser(args.out))
         if not args.out.lower().endswith(".blend"):
@@ -185,8 +227,10 @@ def check_args(args):
         args.render = os.path.abspath(os.path.expanduser(args.render))
         ext = os.path.splitext(args.render)[1].lower()
         if ext not in VIDEO_FORMATS and ext not in IMAGE_FORMATS:
-            raise UsageError(f"--render: {args.render}: expected a movie ({', '.join(VIDEO_FORMATS)}) or "
-                             f"a PNG sequence like frames/####.png")
+            raise UsageError(
+                f"--render: {args.render}: expected a movie ({', '.join(VIDEO_FORMATS)}) or "
+                f"a PNG sequence like frames/####.png"
+            )
     args.align = args.align.upper()
     args.method = args.method.upper()
     args.falloff = args.falloff.upper()
@@ -196,6 +240,7 @@ def check_args(args):
 
 
 # ---------------------------------------------------------------- the add-on
+
 
 class Addon:
     """The FaceLBS package in use: its pipeline module and error type."""
@@ -215,6 +260,7 @@ class Addon:
 def load_addon():
     """The installed extension if Blender has it enabled, else this repository's copy (registered)."""
     import bpy
+
     if in_blender():
         for name in bpy.context.preferences.addons.keys():
             if name.rsplit(".", 1)[-1] == "facelbs":
@@ -234,13 +280,16 @@ def load_addon():
 def accepted_kwargs(func, wanted: dict) -> tuple:
     """(kwargs func declares by name, names it does not): options the running pipeline supports."""
     params = inspect.signature(func).parameters
-    ok = {k: v for k, v in wanted.items()
-          if k in params and params[k].kind in (inspect.Parameter.KEYWORD_ONLY,
-                                                inspect.Parameter.POSITIONAL_OR_KEYWORD)}
+    ok = {
+        k: v
+        for k, v in wanted.items()
+        if k in params and params[k].kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    }
     return ok, [k for k in wanted if k not in ok]
 
 
 # ---------------------------------------------------------------- scene helpers (the demo uses these too)
+
 
 class Log:
     def __init__(self, stream=None):
@@ -257,6 +306,7 @@ class Log:
 def import_mesh(path, log=None):
     """Import a mesh file with Blender's importer; the face is the new mesh object with most vertices."""
     import bpy
+
     ext = os.path.splitext(path)[1].lower()
     mod, name = MESH_IMPORTERS[ext]
     op = getattr(getattr(bpy.ops, mod), name)
@@ -264,8 +314,9 @@ def import_mesh(path, log=None):
     try:
         result = op(filepath=path)
     except RuntimeError as err:
-        raise UsageError(f"--mesh: {os.path.basename(path)}: Blender's importer failed: "
-                         f"{_one_line(str(err))}") from None
+        raise UsageError(
+            f"--mesh: {os.path.basename(path)}: Blender's importer failed: {_one_line(str(err))}"
+        ) from None
     meshes = [o for o in bpy.data.objects if o not in before and o.type == "MESH"]
     if "FINISHED" not in result or not meshes:
         raise UsageError(f"--mesh: {os.path.basename(path)}: no mesh in the file")
@@ -281,13 +332,16 @@ def import_mesh(path, log=None):
 
 def find_mesh_object(name, log=None):
     import bpy
+
     ob = bpy.data.objects.get(name)
     where = os.path.basename(bpy.data.filepath) or "the scene"
     if ob is None:
         meshes = sorted(o.name for o in bpy.data.objects if o.type == "MESH")
         listed = ", ".join(repr(n) for n in meshes[:8]) + (" ..." if len(meshes) > 8 else "")
-        raise UsageError(f"--mesh: no object named {name!r} in {where}" +
-                         (f" (mesh objects: {listed})" if meshes else " (it has no mesh objects)"))
+        raise UsageError(
+            f"--mesh: no object named {name!r} in {where}"
+            + (f" (mesh objects: {listed})" if meshes else " (it has no mesh objects)")
+        )
     if ob.type != "MESH":
         raise UsageError(f"--mesh: {name!r} in {where} is a {ob.type.lower()} object, not a mesh")
     if log is not None:
@@ -298,6 +352,7 @@ def find_mesh_object(name, log=None):
 def world_bounds(ob):
     """(min, max) corners of the object's evaluated bounding box in world space, as mathutils Vectors."""
     from mathutils import Vector
+
     pts = [ob.matrix_world @ Vector(c) for c in ob.bound_box]
     lo = Vector([min(p[i] for p in pts) for i in range(3)])
     hi = Vector([max(p[i] for p in pts) for i in range(3)])
@@ -311,6 +366,7 @@ def add_front_camera(scene, ob, *, lens=50.0, margin=1.2, name="Camera"):
     at its aspect ratio in the box's middle depth plane.
     """
     import bpy
+
     lo, hi = world_bounds(ob)
     centre = (lo + hi) / 2
     width, height = max(hi.x - lo.x, 1e-6), max(hi.z - lo.z, 1e-6)
@@ -404,29 +460,235 @@ def setup_render(scene, path, *, engine="workbench", size=None):
     return r.filepath
 
 
-def render_animation(scene, path, *, engine="workbench", size=None, log=None):
-    """Render the scene's frame range to a movie or PNG sequence; returns the written file(s)."""
+class RenderError(RuntimeError):
+    """The render failed or left out frames (an exit 2: not the arguments' fault)."""
+
+
+def _flush_c_stdio():
+    """Flush the C library's stdio buffers, where Blender's printf output waits while fd 1 is a pipe."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, TypeError, AttributeError):
+        # No C library to reach (Windows): Blender flushes its own lines there.
+        pass
+
+
+class HiddenOutput:
+    """Blender's output hidden while in the block: fds 1 and 2 go to a temporary file.
+
+    Python's sys.stdout / sys.stderr go there too (Blender prints its operator reports through
+    them); ``shown()`` points them back at the real fds for the CLI's own lines. After the block
+    ``last_lines`` holds the file's last lines (without the headless EGL chatter).
+    """
+
+    FDS = (1, 2)
+
+    def __init__(self, keep=12):
+        self.keep = keep
+        self.last_lines = []
+        self._saved = {}
+        self._real = {}
+        self._sink = None
+
+    def __enter__(self):
+        self._flush_all()
+        try:
+            self._sink = tempfile.TemporaryFile(prefix="facelbs-render-")
+            for fd in self.FDS:
+                self._saved[fd] = os.dup(fd)
+        except OSError:
+            # No fd 1 or 2 to hide (a detached process): render with Blender's output as it is.
+            self._close_saved()
+            return self
+        for name, fd in (("stdout", 1), ("stderr", 2)):
+            stream = getattr(sys, name)
+            try:
+                writes_to_fd = stream is not None and stream.fileno() == fd
+            except (AttributeError, OSError, ValueError):
+                writes_to_fd = False
+            if writes_to_fd:
+                self._real[name] = open(
+                    self._saved[fd],
+                    "w",
+                    buffering=1,
+                    closefd=False,
+                    encoding=getattr(stream, "encoding", None) or "utf-8",
+                    errors="backslashreplace",
+                )
+        for fd in self.FDS:
+            os.dup2(self._sink.fileno(), fd)
+        return self
+
+    @contextlib.contextmanager
+    def shown(self):
+        """sys.stdout / sys.stderr on the real fds for the block (the CLI's own lines)."""
+        hidden = {name: getattr(sys, name) for name in self._real}
+        for name, real in self._real.items():
+            setattr(sys, name, real)
+        try:
+            yield
+        finally:
+            for name, stream in hidden.items():
+                with contextlib.suppress(Exception):
+                    getattr(sys, name).flush()
+                setattr(sys, name, stream)
+
+    def __exit__(self, *exc):
+        self._flush_all()
+        for real in self._real.values():
+            with contextlib.suppress(Exception):
+                real.close()
+        self._real = {}
+        for fd, saved in self._saved.items():
+            os.dup2(saved, fd)
+        self._close_saved()
+        if self._sink is not None:
+            self.last_lines = self._tail()
+            self._sink.close()
+            self._sink = None
+        return False
+
+    @staticmethod
+    def _flush_all():
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        _flush_c_stdio()
+
+    def _close_saved(self):
+        for saved in self._saved.values():
+            os.close(saved)
+        self._saved = {}
+
+    def _tail(self):
+        f = self._sink
+        size = f.seek(0, os.SEEK_END)
+        f.seek(max(0, size - 16384))
+        lines = f.read().decode("utf-8", "replace").splitlines()
+        lines = [ln.rstrip() for ln in lines if ln.strip() and not ln.startswith("EGL Error")]
+        return lines[-self.keep :]
+
+
+def _duration(seconds) -> str:
+    if seconds < 60:
+        return f"{seconds:.1f} s"
+    m, s = divmod(int(round(seconds)), 60)
+    if m < 60:
+        return f"{m} min {s:02d} s"
+    h, m = divmod(m, 60)
+    return f"{h} h {m:02d} min"
+
+
+class RenderProgress:
+    """Frames written out of ``total``, logged at each further 10 % or ``every`` seconds since the last line.
+
+    The last frame logs nothing: the caller's final line reports the whole render.
+    """
+
+    def __init__(self, total, log, every=2.0):
+        self.total = max(1, int(total))
+        self.log = log
+        self.every = every
+        self.done = 0
+        self.t0 = self.last_t = time.perf_counter()
+        self.last_step = 0
+
+    def elapsed(self):
+        return time.perf_counter() - self.t0
+
+    def frame_written(self, *_args):
+        # A Blender handler: an exception here would only be printed (into the hidden output).
+        self.done += 1
+        if self.log is None or self.done >= self.total:
+            return
+        now = time.perf_counter()
+        step = 10 * self.done // self.total
+        if step <= self.last_step and now - self.last_t < self.every:
+            return
+        self.last_step, self.last_t = step, now
+        spent = now - self.t0
+        left = spent / self.done * (self.total - self.done)
+        self.log(
+            "render",
+            f"{self.done}/{self.total} frames ({100 * self.done // self.total}%), "
+            f"{_duration(spent)} elapsed, about {_duration(left)} left",
+        )
+
+
+def render_animation(scene, path, *, engine="workbench", size=None, log=None, verbose=False):
+    """Render the scene's frame range to a movie or PNG sequence; returns the written file(s).
+
+    Blender's own output is held back unless ``verbose``; ``log`` gets the progress. A failed render
+    prints Blender's last lines on stderr and raises RenderError.
+    """
     import bpy
+
     r = scene.render
-    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    out_dir = os.path.dirname(path) or "."
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as err:
+        raise UsageError(f"--render: cannot create the folder {out_dir}: {err.strerror or err}") from None
     setup_render(scene, path, engine=engine, size=size)
-    n = scene.frame_end - scene.frame_start + 1
+    frames = range(scene.frame_start, scene.frame_end + 1, max(1, scene.frame_step))
+    n = len(frames)
     if log is not None:
         w = r.resolution_x * r.resolution_percentage // 100
         h = r.resolution_y * r.resolution_percentage // 100
-        log("render", f"{n} frames ({scene.frame_start}-{scene.frame_end}) at {w}x{h}, {r.engine} -> {path}")
-    t0 = time.perf_counter()
-    bpy.ops.render.render(animation=True, scene=scene.name)
+        step = f", every {scene.frame_step}" if scene.frame_step > 1 else ""
+        log("render", f"{n} frames ({scene.frame_start}-{scene.frame_end}{step}) at {w}x{h}, {r.engine} -> {path}")
+    hidden = None if verbose else HiddenOutput()
+
+    def show(step, msg):
+        with hidden.shown() if hidden is not None else contextlib.nullcontext():
+            log(step, msg)
+
+    progress = RenderProgress(n, show if log is not None else None)
+    handlers = bpy.app.handlers.render_write
+    handlers.append(progress.frame_written)
+    failure = None
+    try:
+        with hidden if hidden is not None else contextlib.nullcontext():
+            bpy.ops.render.render(animation=True, scene=scene.name)
+    except RuntimeError as err:
+        failure = err
+    finally:
+        # A handler left behind would fire in later renders (and bpy 4.5 hangs at exit with one).
+        while progress.frame_written in handlers:
+            handlers.remove(progress.frame_written)
     if os.path.splitext(path)[1].lower() in VIDEO_FORMATS:
         files = [r.frame_path(frame=scene.frame_start)]
     else:
-        files = [r.frame_path(frame=f) for f in range(scene.frame_start, scene.frame_end + 1)]
+        files = [r.frame_path(frame=f) for f in frames]
     missing = [f for f in files if not os.path.isfile(f)]
-    if missing:
-        raise RuntimeError(f"the render wrote no {missing[0]}")
+    if failure is not None or missing:
+        # Blender's operator report repeats the error itself: only the lines before it add anything.
+        lines = [
+            ln
+            for ln in (hidden.last_lines if hidden is not None else [])
+            if failure is None or _one_line(ln) != _one_line(failure)
+        ]
+        if lines:
+            print(
+                "Blender's last lines before the render failed:\n" + "\n".join("    " + ln for ln in lines),
+                file=sys.stderr,
+                flush=True,
+            )
+        where = f"after {progress.done} of {n} frames"
+        if failure is not None:
+            raise RenderError(f"the render stopped {where}: {_one_line(failure)}") from failure
+        raise RenderError(f"the render ({where}) wrote no {missing[0]}")
     if log is not None:
-        log("render", f"wrote {files[0]}" + (f" ... {files[-1]}" if len(files) > 1 else "") +
-            f" in {time.perf_counter() - t0:.1f} s")
+        spent = progress.elapsed()
+        of = f"{progress.done} of {n}" if progress.done != n else f"{n}"
+        log(
+            "render",
+            f"rendered {of} frame{'s' if n != 1 else ''} in {_duration(spent)} "
+            f"({spent / max(1, progress.done):.2f} s a frame)",
+        )
+        log("render", f"wrote {files[0]}" + (f" ... {files[-1]}" if len(files) > 1 else ""))
     return files
 
 
@@ -436,8 +698,24 @@ def _one_line(text) -> str:
 
 # ---------------------------------------------------------------- the pipeline
 
-def run_pipeline(api, ob, track_path, *, align="AUTO", neutral=0, stabilize=None, head_motion=None,
-                 stable_markers=None, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="", take_name=None, scene=None, log=None):
+
+def run_pipeline(
+    api,
+    ob,
+    track_path,
+    *,
+    align="AUTO",
+    neutral=0,
+    stabilize=None,
+    head_motion=None,
+    stable_markers=None,
+    method="EUCLIDEAN",
+    falloff="PAPER_AXIS",
+    mask_group="",
+    take_name=None,
+    scene=None,
+    log=None,
+):
     """import_track -> build_clusters -> bake on ``ob`` with the options this pipeline supports.
 
     neutral: a sample index or an (A, B) range (neutral_frame, neutral_frame_end). None for
@@ -446,6 +724,7 @@ def run_pipeline(api, ob, track_path, *, align="AUTO", neutral=0, stabilize=None
     (the label names the baked action).
     """
     import bpy
+
     log = log or (lambda step, msg: None)
     pl = api.pipeline
     scene = scene if scene is not None else bpy.context.scene
@@ -462,11 +741,14 @@ def run_pipeline(api, ob, track_path, *, align="AUTO", neutral=0, stabilize=None
     if take_name:
         wanted["take_name"] = take_name
     opts, missing = accepted_kwargs(pl.import_track, wanted)
-    for k, flag in (("stabilize", "--stabilize"), ("head_motion", "--head-motion"),
-                    ("stable_markers", "--stable-markers"), ("neutral_frame_end", "--neutral")):
+    for k, flag in (
+        ("stabilize", "--stabilize"),
+        ("head_motion", "--head-motion"),
+        ("stable_markers", "--stable-markers"),
+        ("neutral_frame_end", "--neutral"),
+    ):
         if k in missing:
-            raise UsageError(f"{flag}: this FaceLBS version does not support it "
-                             f"(pipeline.import_track takes no {k!r})")
+            raise UsageError(f"{flag}: this FaceLBS version does not support it (pipeline.import_track takes no {k!r})")
 
     def step(what, func, *a, **kw):
         # Bad input keeps the pipeline's own words (file, line, column, marker), led by the step.
@@ -504,6 +786,7 @@ def main(argv=None) -> int:
     try:
         args = check_args(build_parser().parse_args(script_args(argv)))
         import bpy
+
         if args.blend:
             bpy.ops.wm.open_mainfile(filepath=args.blend)
         fresh = not bpy.data.filepath
@@ -511,8 +794,11 @@ def main(argv=None) -> int:
             # No .blend: an empty scene (the startup file's cube and light would be in the render).
             bpy.ops.wm.read_homefile(use_empty=True)
         api = load_addon()
-        log("blender", f"{bpy.app.version_string}, FaceLBS from {api.package!r}"
-                       + (f", {os.path.basename(bpy.data.filepath)}" if bpy.data.filepath else ", new scene"))
+        log(
+            "blender",
+            f"{bpy.app.version_string}, FaceLBS from {api.package!r}"
+            + (f", {os.path.basename(bpy.data.filepath)}" if bpy.data.filepath else ", new scene"),
+        )
         scene = bpy.context.scene
         if bpy.context.mode != "OBJECT" and bpy.ops.object.mode_set.poll():
             bpy.ops.object.mode_set(mode="OBJECT")
@@ -521,10 +807,22 @@ def main(argv=None) -> int:
         if ob.name in vl.objects:
             vl.objects.active = ob
             ob.select_set(True)
-        run_pipeline(api, ob, args.track, align=args.align, neutral=args.neutral_value,
-                     stabilize=args.stabilize, head_motion=args.head_motion, stable_markers=args.stable_markers,
-                     method=args.method, falloff=args.falloff, mask_group=args.mask_group,
-                     take_name=args.take_name, scene=scene, log=log)
+        run_pipeline(
+            api,
+            ob,
+            args.track,
+            align=args.align,
+            neutral=args.neutral_value,
+            stabilize=args.stabilize,
+            head_motion=args.head_motion,
+            stable_markers=args.stable_markers,
+            method=args.method,
+            falloff=args.falloff,
+            mask_group=args.mask_group,
+            take_name=args.take_name,
+            scene=scene,
+            log=log,
+        )
 
         s = ob.facelbs
         if args.frame_range is not None:
@@ -546,7 +844,7 @@ def main(argv=None) -> int:
                 raise UsageError(f"--out: {args.out}: cannot save: {_one_line(err)}") from None
             log("save", f"{args.out} (frames {scene.frame_start}-{scene.frame_end}; plays without the add-on)")
         if args.render:
-            render_animation(scene, args.render, engine=args.engine, size=args.size, log=log)
+            render_animation(scene, args.render, engine=args.engine, size=args.size, log=log, verbose=args.verbose)
         log("done", f"{log.elapsed():.1f} s")
         return 0
     except UsageError as err:
