@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 SHARED_DATA = ROOT.parent / "shared" / "data"  # as tests/conftest.py: referenced in place, never copied
 
 spec = importlib.util.spec_from_file_location("facelbs_quality", ROOT / "scripts" / "quality.py")

@@ -17,7 +17,7 @@ NAMES = list(sample.FACE_MARKERS_33)
 MP = "meshes/mediapipe_canonical_face_model.obj"
 ANIMFACE = "face_mocap/AnimFace_CheeksMoCap_41markers_60Hz.csv"
 # As tests/conftest.py's shared_data fixture, for module-scoped fixtures (parse each file once).
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"
 
 
 def shared_file(rel):

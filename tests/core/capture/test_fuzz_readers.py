@@ -27,7 +27,7 @@ from addon.core.capture.readers import UNITS
 from addon.core.errors import FaceLBSError
 from addon.core.track import Track, load_track
 
-SHARED_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"  # as tests/conftest.py
+SHARED_DATA = Path(__file__).resolve().parents[3].parent / "shared" / "data"  # as tests/conftest.py
 
 MUTATIONS = 2000  # per format, over its synthetic seeds
 REAL_MUTATIONS = 60  # per real seed file, when ../shared/data is present

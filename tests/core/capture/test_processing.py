@@ -677,6 +677,6 @@ def test_importing_the_module_does_not_load_scipy():
         "import sys; import addon.core.processing, addon.core; "
         "print(any(m == 'scipy' or m.startswith('scipy.') for m in sys.modules))"
     )
-    root = Path(__file__).resolve().parents[2]
+    root = Path(__file__).resolve().parents[3]
     res = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True, check=True)
     assert res.stdout.strip() == "False"

@@ -20,7 +20,7 @@ import pytest
 from addon.core.capture.readers.c3d import write_c3d
 from addon.core.track import Track, load_track
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 EZC3D_VENV = ROOT / ".venv-ezc3d"
 EZC3D_PINS = ("ezc3d==1.7.2", "numpy==2.4.6")
 EZC3D_STAMP = " ".join(EZC3D_PINS) + " python3.11"
