@@ -22,7 +22,7 @@ import re
 from pathlib import Path
 
 from ..errors import FaceLBSError
-from .processing import match_names
+from .names import match_names
 
 __all__ = [
     "FORMAT",
@@ -97,6 +97,19 @@ def _names_list(value, what, path, text, key):
 
 def _validate(doc, path=None, text=None) -> dict:
     """The document checked and normalized (a new dict); FaceLBSError saying what and where otherwise."""
+    _check_header(doc, path, text)
+    name = doc.get("name", "")
+    if not isinstance(name, str):
+        raise _err(f"'name' must be text, got {name!r}", path, text, "name")
+    m = doc["mapping"]
+    targets = _check_pairs(m, path, text)
+    out = {"format": FORMAT, "version": VERSION, "name": name, "mapping": dict(m)}
+    _check_lists(doc, out, targets, path, text)
+    return out
+
+
+def _check_header(doc, path, text) -> None:
+    """The document is an object with known keys, the required ones, and a format and version this reads."""
     if not isinstance(doc, dict):
         raise FaceLBSError(
             f"a mapping file holds one JSON object, not a {type(doc).__name__}",
@@ -129,10 +142,10 @@ def _validate(doc, path=None, text=None) -> dict:
         )
     if ver < 1:
         raise _err(f"'version' must be 1 or more, got {ver}", path, text, "version")
-    name = doc.get("name", "")
-    if not isinstance(name, str):
-        raise _err(f"'name' must be text, got {name!r}", path, text, "name")
-    m = doc["mapping"]
+
+
+def _check_pairs(m, path, text) -> dict:
+    """feature point -> marker of a checked 'mapping' object: names non-empty, each feature point taken once."""
     if not isinstance(m, dict):
         raise _err(
             f"'mapping' must be an object of marker -> feature point names, not a {type(m).__name__}",
@@ -158,7 +171,11 @@ def _validate(doc, path=None, text=None) -> dict:
                 marker=marker,
             )
         targets[target] = marker
-    out = {"format": FORMAT, "version": VERSION, "name": name, "mapping": dict(m)}
+    return targets
+
+
+def _check_lists(doc, out, targets, path, text) -> None:
+    """'layout' and 'stable' checked against the mapping and each other, copied into ``out``."""
     if "layout" in doc:
         out["layout"] = _names_list(doc["layout"], "layout", path, text, "layout")
         outside = [t for t in targets if t not in set(out["layout"])]
@@ -177,7 +194,6 @@ def _validate(doc, path=None, text=None) -> dict:
         if outside:
             where = "'layout'" if "layout" in out else "the mapping's feature point names"
             raise _err(f"stable name {outside[0]!r} is not in {where}", path, text, "stable")
-    return out
 
 
 def load_mapping(path) -> dict:
@@ -288,7 +304,7 @@ def apply_mapping(track_names, mapping) -> list:
 def auto_mapping(track_names, target_names, base=None) -> dict:
     """A marker -> target guess: ``base`` (a mapping) first, then confident name matches for the rest.
 
-    Name matching is processing.match_names (case, separators, 'Subject:'
+    Name matching is names.match_names (case, separators, 'Subject:'
     prefixes, where the side is written and word order are ignored; only
     unambiguous one-to-one pairs). Markers that match nothing are left out.
     """

@@ -135,7 +135,7 @@ def test_mocap36_malformed_description(shared_data):
     assert t.units == "mm" and t.up_axis is None and t.warnings == []
     # POINT:LABELS claims a 12-byte description that overlaps the next item; the walk goes on.
     assert t.names[:2] == ["Skeleton_Hip2", "Skeleton_Hip1"] and t.names[-1] == "Skeleton_RFoot2"
-    assert "POINT:DESCRIPTIONS" in c3d._parse_params(path.read_bytes()[512 : 512 * 11], c3d._Format(84), [])
+    assert "POINT:DESCRIPTIONS" in c3d._parse_params(path.read_bytes()[512 : 512 * 11], c3d.Format(84), [])
     n_gaps = int(np.isnan(t.positions[..., 0]).sum())
     assert n_gaps == 8244 and round(100 * t.gap_fraction, 1) == 16.6  # README: 16.6 % gaps
     words = raw_points(path, 12, 4 * 36, 36, "<f4")
@@ -279,7 +279,7 @@ def test_analog_header_matches_analog_rate(tmp_path, processor, channels, sample
     track = make_track(markers=3, frames=10, rate=24.0)
     p = written(tmp_path, track, processor=processor, analog_channels=channels, analog_samples_per_frame=samples)
     data = p.read_bytes()
-    fmt = c3d._Format({"intel": 84, "dec": 85, "sgi": 86}[processor])
+    fmt = c3d.Format({"intel": 84, "dec": 85, "sgi": 86}[processor])
     hdr = c3d._Header(data[:512], fmt)
     params = c3d._parse_params(data[512:1024], fmt, [])
     per_frame = samples if channels else 1  # no channels: 1 per frame, never a 0 to divide by

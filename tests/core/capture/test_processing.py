@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from addon.core.capture import filters
 from addon.core.capture import processing as P
 from addon.core.errors import FaceLBSError
 from addon.core.track import Track, load_track
@@ -261,7 +262,7 @@ def test_one_euro_smooths_and_has_no_lag():
     part.positions[100, 0, 2] = np.nan
     q = P.filter_jitter(part, 1.0, method="one_euro").positions
     assert np.isnan(q[100, 0, 2]) and q[100, 0, 0] == noisy[100, 0, 0]
-    fwd = P._one_euro_pass(s.positions, rate, 2.0, 0.5, 1.0)[:, 0, 0]
+    fwd = filters._one_euro_pass(s.positions, rate, 2.0, 0.5, 1.0)[:, 0, 0]
     assert np.argmax(fwd[200:400]) - np.argmax(x[200:400]) >= 2
 
     # beta: a higher cutoff while moving fast, so a fast motion is followed more closely.

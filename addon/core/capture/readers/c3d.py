@@ -1,4 +1,4 @@
-"""C3D motion-capture files (https://www.c3d.org): reader and writer.
+"""C3D motion-capture files (https://www.c3d.org): the reader; write_c3d (from c3d_write) is re-exported here.
 
 Recognised by content: byte 1 of the file is 0x50 and byte 0 points at the
 parameter block. Every storage the standard allows is read: Intel (processor 84),
@@ -28,12 +28,11 @@ import numpy as np
 
 from ...errors import FaceLBSError, TrackFormatError
 from ..track import Track
+from .c3d_format import BLOCK, KEY, PROCESSORS, Format, dec_to_ieee
+from .c3d_format import ieee_to_dec as ieee_to_dec  # re-exported: c3d.ieee_to_dec is the public path
+from .c3d_write import write_c3d as write_c3d  # re-exported: c3d.write_c3d is the public path
 from .common import MAGIC, UNITS, OptionError, Reader, fallback_rate, looks_binary, read_bytes
 
-BLOCK = 512
-KEY = 0x50
-PROCESSORS = {84: "intel", 85: "dec", 86: "sgi"}
-_PROCESSOR_CODES = {"intel": 84, "dec": 85, "sgi": 86, "mips": 86}
 _UNIT_WORDS = {
     "mm": "mm",
     "millimeter": "mm",
@@ -53,8 +52,6 @@ _UNIT_WORDS = {
     "px": "px",
     "pixels": "px",
 }
-# Labels per POINT:LABELS/LABELS2/... parameter (a dimension is one byte).
-_LABELS_PER_PARAM = 255
 
 
 # ---------------------------------------------------------------- subject prefixes
@@ -73,64 +70,13 @@ def strip_subject(name: str) -> str:
     return split_subject(name)[1]
 
 
-# ---------------------------------------------------------------- number formats
-
-
-def dec_to_ieee(raw) -> np.ndarray:
-    """float32 values of DEC (VAX F) floats given as their raw bytes or little-endian uint32 words.
-
-    A VAX F-float is the IEEE float32 bit pattern with its two 16-bit words swapped
-    and an exponent bias larger by 2 (value = IEEE reading / 4).
-    """
-    u = np.frombuffer(raw, dtype="<u4") if isinstance(raw, (bytes, bytearray, memoryview)) else raw
-    bits = ((u << np.uint32(16)) | (u >> np.uint32(16))).astype(np.uint32, copy=False)
-    exp = (bits >> np.uint32(23)) & np.uint32(0xFF)
-    # Subtracting 2 from the exponent is exact where the result stays normal; the few
-    # tiny values below that are divided instead (exponent 0 is DEC's zero).
-    shifted = (bits - np.uint32(2 << 23)).view(np.float32)
-    tiny = bits.view(np.float32) * np.float32(0.25)
-    out = np.where(exp >= 3, shifted, tiny)
-    out[exp == 0] = 0.0
-    return out
-
-
-def ieee_to_dec(values) -> np.ndarray:
-    """Raw little-endian uint32 words of DEC F-floats for float32 values (inverse of dec_to_ieee)."""
-    bits = np.ascontiguousarray(values, dtype=np.float32).view(np.uint32)
-    exp = (bits >> np.uint32(23)) & np.uint32(0xFF)
-    if np.any(exp >= 254):
-        raise FaceLBSError("a value is too large (or not finite) for a DEC float")
-    dec = np.where(exp == 0, np.uint32(0), bits + np.uint32(2 << 23)).astype(np.uint32)
-    return ((dec << np.uint32(16)) | (dec >> np.uint32(16))).astype("<u4")
-
-
-class _Format:
-    """Byte order and float encoding of one processor type."""
-
-    def __init__(self, code: int):
-        self.code = code
-        self.name = PROCESSORS[code]
-        self.endian = ">" if code == 86 else "<"
-        self.i2 = np.dtype(self.endian + "i2")
-        self.f4 = np.dtype(self.endian + "f4")
-
-    def floats(self, raw: bytes) -> np.ndarray:
-        n = len(raw) // 4
-        if self.code == 85:
-            return dec_to_ieee(raw[: 4 * n])
-        return np.frombuffer(raw, dtype=self.f4, count=n)
-
-    def float_at(self, raw: bytes, offset: int) -> float:
-        return float(self.floats(raw[offset : offset + 4])[0])
-
-
 # ---------------------------------------------------------------- parameter section
 
 
 class _Params:
     """The parameters of a C3D file: 'GROUP:NAME' -> (type, dims, data bytes)."""
 
-    def __init__(self, items: dict, fmt: _Format, extent: int = 0):
+    def __init__(self, items: dict, fmt: Format, extent: int = 0):
         self.items = items
         self.fmt = fmt
         self.extent = extent  # bytes of the section the walked items span
@@ -198,7 +144,7 @@ def _shown(name: str) -> str:
     return repr(clean if len(clean) <= 24 else clean[:21] + "...")
 
 
-def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
+def _parse_params(buf: bytes, fmt: Format, warnings: list) -> _Params:
     """Walk the group/parameter items of a parameter section (buf starts at its first byte)."""
     limit = len(buf)
     groups, raw = {}, []
@@ -251,7 +197,7 @@ def _parse_params(buf: bytes, fmt: _Format, warnings: list) -> _Params:
     return _Params(items, fmt, extent)
 
 
-def _parse_item(buf: bytes, body: int, end: int, fmt: _Format):
+def _parse_item(buf: bytes, body: int, end: int, fmt: Format):
     """(type, dims, data) of the parameter whose type byte is at body, or None if it does not fit."""
     if body + 2 > end:
         return None
@@ -271,7 +217,7 @@ def _parse_item(buf: bytes, body: int, end: int, fmt: _Format):
 
 
 class _Header:
-    def __init__(self, head: bytes, fmt: _Format):
+    def __init__(self, head: bytes, fmt: Format):
         w = struct.unpack_from(fmt.endian + "12H", head, 0)
         self.points = w[1]
         self.analog_per_frame = w[2]
@@ -311,6 +257,54 @@ def load(path, *, default_rate=None, **options) -> Track:
 
 def _load(path, default_rate) -> Track:
     warnings = []
+    size, pblock, nblocks, fmt, hdr, params = _read_header_and_params(path, warnings)
+    n_points = _point_count(path, params, hdr)
+    rate, rate_from_file = _rate(params, hdr, default_rate, warnings)
+    layouts, scale = _layouts(path, params, hdr, rate, warnings)
+
+    # ---- data start
+    data_block, ds_msg = _data_block(params, hdr, pblock, nblocks, size)
+    if data_block is None:
+        raise _fail(path, ds_msg)
+    if ds_msg:
+        warnings.append(ds_msg)
+    data_off = (data_block - 1) * BLOCK
+    data_bytes = size - data_off
+
+    # ---- frames
+    claimed, claim_src = _claimed_frames(params, hdr)
+    is_float, analog_words, choice = _pick_layout(layouts, n_points, claimed, data_bytes)
+    if choice != layouts[0][2]:
+        warnings.append(
+            f"the C3D parameters and header disagree about the data layout; {choice} fits the file and is used"
+        )
+    layout = (n_points, is_float, analog_words)
+    n_frames, stride = _frame_count(path, claimed, claim_src, layout, data_off, data_bytes, warnings)
+    positions, n_bad = _read_points(path, data_off, n_frames, stride, n_points, fmt, is_float, scale)
+    if positions.shape[0] < n_frames:
+        raise _fail(path, f"the C3D data section could not be read in full ({positions.shape[0]} of {n_frames} frames)")
+    if n_bad:
+        warnings.append(f"{n_bad} samples have non-finite coordinates; they are gaps")
+
+    names = _names(params, n_points, warnings)
+    first = params.word32("TRIAL:ACTUAL_START_FIELD")
+    first_frame = first if first is not None and (first > 0 or hdr.first == 0) else hdr.first
+    return Track(
+        names=names,
+        positions=positions,
+        rate=rate,
+        first_frame=int(first_frame),
+        units=_units(params, warnings),
+        up_axis=_up_axis(params, warnings),
+        source=os.fspath(path),
+        rate_from_file=rate_from_file,
+        warnings=warnings,
+        format="c3d",
+    )
+
+
+def _read_header_and_params(path, warnings: list) -> tuple:
+    """(file size, parameter block, its block count, format, header, parameters) of a C3D file."""
     head = read_bytes(path, BLOCK)
     size = os.path.getsize(os.fspath(path))
     if len(head) < BLOCK:
@@ -331,7 +325,7 @@ def _load(path, default_rate) -> Track:
             f"unknown C3D processor type {code} (byte 4 of parameter block {pblock}; "
             "84 Intel, 85 DEC and 86 SGI/MIPS are defined)",
         )
-    fmt = _Format(code)
+    fmt = Format(code)
     hdr = _Header(head, fmt)
     nblocks = first4[2] or 1
     # The header's data start bounds the section too: some writers undercount its blocks.
@@ -347,8 +341,11 @@ def _load(path, default_rate) -> Track:
             f"{pblock + (params.extent - 1) // BLOCK} (the data starts at block {hdr.data_block}); "
             "all of them were read"
         )
+    return size, pblock, nblocks, fmt, hdr, params
 
-    # ---- points
+
+def _point_count(path, params: _Params, hdr: _Header) -> int:
+    """POINT:USED, else the header's count; TrackFormatError saying what the file holds if it is 0."""
     used = params.number("POINT:USED")
     n_points = int(used) if used is not None else hdr.points
     if n_points == 0:
@@ -361,8 +358,11 @@ def _load(path, default_rate) -> Track:
             holds = "nor any analog data"
         src = "POINT:USED = 0" if used is not None else "the header gives 0 points and there is no POINT:USED"
         raise _fail(path, f"the C3D has no marker data ({src}; {holds})")
+    return n_points
 
-    # ---- rate
+
+def _rate(params: _Params, hdr: _Header, default_rate, warnings: list) -> tuple:
+    """(frame rate, whether the file gave it): POINT:RATE, else the header's, else the caller's default."""
     rate = params.number("POINT:RATE")
     rate_from_file = True
     if rate is None or not (0 < rate < 1e7):
@@ -372,7 +372,11 @@ def _load(path, default_rate) -> Track:
         rate_from_file = False
         warnings.append(msg)
     rate = _tidy_rate(rate)
+    return rate, rate_from_file
 
+
+def _layouts(path, params: _Params, hdr: _Header, rate: float, warnings: list) -> tuple:
+    """([(float?, analog words per frame, source)] to try, most trusted first; |point scale|)."""
     # ---- storage: the sign of the scale
     scale = params.number("POINT:SCALE")
     scale_src = "POINT:SCALE"
@@ -394,23 +398,15 @@ def _load(path, default_rate) -> Track:
         layouts.append((header_float, layouts[0][1], "the header scale"))
     if hdr.analog_per_frame != layouts[0][1]:
         layouts.append((is_float, hdr.analog_per_frame, "the header's analog count"))
+    return layouts, scale
 
-    # ---- data start
-    data_block, ds_msg = _data_block(params, hdr, pblock, nblocks, size)
-    if data_block is None:
-        raise _fail(path, ds_msg)
-    if ds_msg:
-        warnings.append(ds_msg)
-    data_off = (data_block - 1) * BLOCK
-    data_bytes = size - data_off
 
-    # ---- frames
-    claimed, claim_src = _claimed_frames(params, hdr)
-    is_float, analog_words, choice = _pick_layout(layouts, n_points, claimed, data_bytes)
-    if choice != layouts[0][2]:
-        warnings.append(
-            f"the C3D parameters and header disagree about the data layout; {choice} fits the file and is used"
-        )
+def _frame_count(path, claimed, claim_src: str, layout: tuple, data_off: int, data_bytes: int, warnings: list):
+    """(frames to read: the claimed count capped by what the data section holds, words per frame).
+
+    layout: (points, float?, analog words per frame).
+    """
+    n_points, is_float, analog_words = layout
     word = 4 if is_float else 2
     stride = 4 * n_points + analog_words
     frame_bytes = stride * word
@@ -434,28 +430,7 @@ def _load(path, default_rate) -> Track:
         )
     else:
         n_frames = claimed
-
-    positions, n_bad = _read_points(path, data_off, n_frames, stride, n_points, fmt, is_float, scale)
-    if positions.shape[0] < n_frames:
-        raise _fail(path, f"the C3D data section could not be read in full ({positions.shape[0]} of {n_frames} frames)")
-    if n_bad:
-        warnings.append(f"{n_bad} samples have non-finite coordinates; they are gaps")
-
-    names = _names(params, n_points, warnings)
-    first = params.word32("TRIAL:ACTUAL_START_FIELD")
-    first_frame = first if first is not None and (first > 0 or hdr.first == 0) else hdr.first
-    return Track(
-        names=names,
-        positions=positions,
-        rate=rate,
-        first_frame=int(first_frame),
-        units=_units(params, warnings),
-        up_axis=_up_axis(params, warnings),
-        source=os.fspath(path),
-        rate_from_file=rate_from_file,
-        warnings=warnings,
-        format="c3d",
-    )
+    return n_frames, stride
 
 
 def _tidy_rate(rate: float) -> float:
@@ -667,209 +642,3 @@ READER = Reader(
     load=load,
     priority=5,
 )
-
-
-# ---------------------------------------------------------------- writing
-
-
-def _item_bytes(name: str, gid: int, payload: bytes, fmt: _Format, last: bool) -> bytes:
-    nm = name.encode("ascii")
-    offset = 0 if last else 2 + len(payload)
-    return struct.pack("bb", len(nm), gid) + nm + struct.pack(fmt.endian + "H", offset) + payload
-
-
-def _param_payload(kind: int, dims: tuple, data: bytes) -> bytes:
-    return struct.pack("bB", kind, len(dims)) + bytes(dims) + data + b"\x00"  # no description
-
-
-class _ParamWriter:
-    def __init__(self, fmt: _Format):
-        self.fmt = fmt
-        self.items = []  # (name, gid, payload)
-
-    def group(self, gid: int, name: str):
-        self.items.append((name, -gid, b"\x00"))
-
-    def ints(self, gid, name, values, scalar=False):
-        v = np.asarray(values, dtype=np.int64).ravel()
-        data = (v & 0xFFFF).astype(np.uint16).astype(self.fmt.endian + "u2").tobytes()
-        self.items.append((name, gid, _param_payload(2, () if scalar else (v.size,), data)))
-
-    def floats(self, gid, name, values, scalar=False):
-        v = np.asarray(values, dtype=np.float32).ravel()
-        data = ieee_to_dec(v).tobytes() if self.fmt.code == 85 else v.astype(self.fmt.f4).tobytes()
-        self.items.append((name, gid, _param_payload(4, () if scalar else (v.size,), data)))
-
-    def strings(self, gid, name, values, width=1):
-        """A 2D character array (width x count) of space-padded strings."""
-        enc = [s.encode("utf-8") for s in values]
-        width = max([width] + [len(e) for e in enc])
-        if width > 255:
-            long = next(v for v, e in zip(values, enc) if len(e) > 255)
-            raise FaceLBSError(f"a C3D label holds at most 255 bytes; {long[:40]!r}... is longer")
-        self.items.append((name, gid, _param_payload(-1, (width, len(enc)), b"".join(e.ljust(width) for e in enc))))
-
-    def string(self, gid, name, value):
-        """A single string (a 1D character array)."""
-        enc = value.encode("utf-8")
-        self.items.append((name, gid, _param_payload(-1, (len(enc),), enc)))
-
-    def section(self) -> bytes:
-        return b"".join(
-            _item_bytes(n, g, p, self.fmt, i == len(self.items) - 1) for i, (n, g, p) in enumerate(self.items)
-        )
-
-
-def _ints_to_words(v: int) -> list:
-    return [v & 0xFFFF, (v >> 16) & 0xFFFF]
-
-
-def write_c3d(
-    path, track, *, processor="intel", storage="float", analog_channels=0, analog_samples_per_frame=2, gap_blocks=0
-):
-    """Write a Track as a C3D file.
-
-    processor: 'intel', 'dec' or 'sgi' ('mips'): byte order and float encoding.
-    storage: 'float' (POINT:SCALE < 0) or 'int' (int16 times a positive scale that
-    spans the data, so the quantisation is max|coordinate| / 32000).
-    analog_channels: that many synthetic analog channels (a deterministic pattern),
-    analog_samples_per_frame samples each per point frame, so readers must skip them.
-    gap_blocks: empty blocks left between the parameters and the data.
-    Gaps (NaN) are written as x = y = z = 0 with residual -1; a real sample that
-    quantises to exactly (0, 0, 0) reads back as a gap, as in any C3D.
-    """
-    proc = _PROCESSOR_CODES.get(str(processor).lower())
-    if proc is None:
-        raise OptionError(f"processor must be 'intel', 'dec' or 'sgi', got {processor!r}")
-    if storage not in ("float", "int"):
-        raise OptionError(f"storage must be 'float' or 'int', got {storage!r}")
-    for label, v, top in (
-        ("analog_channels", analog_channels, 255),
-        ("analog_samples_per_frame", analog_samples_per_frame, 1000),
-        ("gap_blocks", gap_blocks, 10000),
-    ):
-        if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or not 0 <= v <= top:
-            raise OptionError(f"{label} must be an integer from 0 to {top}, got {v!r}")
-    if analog_channels and not analog_samples_per_frame:
-        raise OptionError("analog_samples_per_frame must be at least 1 with analog channels")
-    fmt = _Format(proc)
-    pos = np.asarray(track.positions, dtype=np.float64)
-    if pos.ndim != 3 or pos.shape[2] != 3:
-        raise FaceLBSError(f"C3D stores 3D points; the track's positions have shape {pos.shape}")
-    n_frames, n_points = pos.shape[:2]
-    if not 1 <= n_points <= 65535 or n_frames < 1:
-        raise FaceLBSError(
-            f"a C3D holds 1 to 65535 points and at least one frame; the track has {n_points} markers, {n_frames} frames"
-        )
-    if len(track.names) != n_points:
-        raise FaceLBSError(f"the track has {len(track.names)} names for {n_points} markers")
-    first = int(track.first_frame)
-    if first < 0:
-        raise FaceLBSError(f"C3D frame numbers are not negative; the track starts at frame {first}")
-    rate = float(track.rate)
-    if not (math.isfinite(rate) and rate > 0):
-        raise FaceLBSError(f"the track's rate {rate!r} is not a positive number")
-
-    gap = np.isnan(pos).any(axis=2)
-    valid = pos[~gap]
-    if valid.size and not np.isfinite(valid).all():
-        raise FaceLBSError("the track has infinite coordinates; C3D cannot store them")
-    top = float(np.abs(valid).max()) if valid.size else 0.0
-    scale = float(np.float32(top / 32000.0)) if top > 0 else 1.0
-    if scale == 0.0:
-        scale = float(np.finfo(np.float32).tiny)
-    is_float = storage == "float"
-    n_analog = analog_channels * analog_samples_per_frame
-    stride = 4 * n_points + n_analog
-    frame = np.zeros((n_frames, stride), dtype=np.float32 if is_float else np.int16)
-    pts = frame[:, : 4 * n_points].reshape(n_frames, n_points, 4)
-    xyz = np.where(gap[..., None], 0.0, pos)
-    if is_float:
-        pts[..., :3] = xyz
-    else:
-        pts[..., :3] = np.clip(np.rint(xyz / scale), -32767, 32767)
-    pts[..., 3] = np.where(gap, -1, 0)
-    if n_analog:
-        # Numbers unlike the points: a reader that gets the stride wrong reads them as coordinates.
-        f = np.arange(n_frames)[:, None]
-        c = np.arange(n_analog)[None, :]
-        frame[:, 4 * n_points :] = (f * 31 + c * 7) % 2001 - 1000 + 0.5 * is_float
-
-    if is_float:
-        if proc == 85:
-            data = ieee_to_dec(frame).tobytes()
-        else:
-            data = frame.astype(fmt.f4, copy=False).tobytes()
-    else:
-        data = frame.astype(fmt.i2, copy=False).tobytes()
-
-    # ---- parameters
-    names = [str(n) for n in track.names]
-    pw = _ParamWriter(fmt)
-    pw.group(1, "POINT")
-    pw.ints(1, "USED", n_points, scalar=True)
-    pw.floats(1, "SCALE", -scale if is_float else scale, scalar=True)
-    pw.floats(1, "RATE", rate, scalar=True)
-    pw.ints(1, "DATA_START", 0, scalar=True)  # patched below, once the section size is known
-    pw.ints(1, "FRAMES", min(n_frames, 65535), scalar=True)
-    if n_frames >= 65535:
-        pw.floats(1, "LONG_FRAMES", n_frames, scalar=True)
-    width = max([4] + [len(n.encode("utf-8")) for n in names])
-    per = max(1, min(_LABELS_PER_PARAM, 32000 // width))
-    for k in range(0, n_points, per):
-        pw.strings(1, "LABELS" if k == 0 else f"LABELS{k // per + 1}", names[k : k + per], width)
-    if track.units in ("m", "cm", "mm", "px"):
-        pw.string(1, "UNITS", track.units)
-    if track.up_axis in ("Y", "Z"):
-        pw.string(1, "X_SCREEN", "+X")
-        pw.string(1, "Y_SCREEN", "+" + track.up_axis)
-    pw.group(2, "ANALOG")
-    pw.ints(2, "USED", analog_channels, scalar=True)
-    # Spec: ANALOG:RATE = POINT:RATE x header word 10; no channels -> 1 per frame (as BTK), as 0 divides/decodes badly.
-    per_frame = analog_samples_per_frame if analog_channels else 1
-    pw.floats(2, "RATE", rate * per_frame, scalar=True)
-    if analog_channels:
-        pw.strings(2, "LABELS", [f"A{i + 1}" for i in range(analog_channels)], 4)
-        pw.floats(2, "SCALE", np.ones(analog_channels))
-        pw.ints(2, "OFFSET", np.zeros(analog_channels, dtype=np.int64))
-        pw.floats(2, "GEN_SCALE", 1.0, scalar=True)
-        pw.strings(2, "UNITS", ["V"] * analog_channels, 4)
-    pw.group(3, "TRIAL")
-    pw.ints(3, "ACTUAL_START_FIELD", _ints_to_words(first))
-    pw.ints(3, "ACTUAL_END_FIELD", _ints_to_words(first + n_frames - 1))
-    body = pw.section()
-    nblocks = -(-(4 + len(body) + 2) // BLOCK)
-    if nblocks > 255:
-        raise FaceLBSError(f"the C3D parameters need {nblocks} blocks; a C3D allows 255 (too many labels?)")
-    data_block = 2 + nblocks + gap_blocks
-    if data_block > 65535:
-        raise FaceLBSError("the C3D data section would start beyond block 65535")
-    ds_name = b"DATA_START"
-    at = body.index(struct.pack("bb", len(ds_name), 1) + ds_name) + 2 + len(ds_name) + 2 + 2
-    body = body[:at] + struct.pack(fmt.endian + "H", data_block) + body[at + 2 :]
-    psec = (bytes([1, KEY, nblocks, proc]) + body).ljust(nblocks * BLOCK, b"\x00")
-
-    # ---- header
-    h = bytearray(BLOCK)
-    h[0], h[1] = 2, KEY
-    e = fmt.endian
-    struct.pack_into(e + "H", h, 2, n_points)
-    struct.pack_into(e + "H", h, 4, min(n_analog, 65535))
-    struct.pack_into(e + "H", h, 6, min(first, 65535))
-    struct.pack_into(e + "H", h, 8, min(first + n_frames - 1, 65535))
-    struct.pack_into(e + "H", h, 16, data_block)
-    struct.pack_into(e + "H", h, 18, per_frame)
-    for at, value in ((12, -scale if is_float else scale), (20, rate)):
-        v = np.array([value], dtype=np.float32)
-        h[at : at + 4] = ieee_to_dec(v).tobytes() if proc == 85 else v.astype(fmt.f4).tobytes()
-
-    pad = (-len(data)) % BLOCK
-    try:
-        with open(os.fspath(path), "wb") as f:
-            f.write(h)
-            f.write(psec)
-            f.write(b"\x00" * (gap_blocks * BLOCK))
-            f.write(data)
-            f.write(b"\x00" * pad)
-    except OSError as e:
-        raise FaceLBSError(f"cannot write {os.fspath(path)}: {e.strerror or e}", path=path) from None

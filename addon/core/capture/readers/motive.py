@@ -178,8 +178,33 @@ class _Header:
         return cells[c] if c < len(cells) else ""
 
     def _columns(self, include_unlabeled):
+        markers = self._markers(self._position_columns(), include_unlabeled)
+        markers.sort(key=lambda m: m[2]["X"])
+        self.names, self.cols, self.col_name = [], [], {}
+        measured = {name for mtype, name, _ in markers if mtype == "Marker"}
+        used = set()
+        renamed = 0
+        for mtype, name, axes in markers:
+            final = name
+            if mtype == "Rigid Body Marker" and name in measured:
+                final = f"{name} (rigid body)"  # the solved position of a marker also listed as measured
+            k = 2
+            while final in used:
+                final = f"{name} #{k}"
+                k += 1
+            renamed += final != name and mtype != "Rigid Body Marker"
+            used.add(final)
+            self.names.append(final)
+            for a in "XYZ":
+                self.cols.append(axes[a])
+                self.col_name[axes[a]] = f"{final} {a}"
+        if renamed:
+            self.warnings.append(f"{renamed} marker names repeat; the repeats are numbered ('NAME #2')")
+
+    def _position_columns(self) -> dict:
+        """(type, name, id) -> {axis: column} of every marker's position columns."""
         path = self.path
-        type_line, name_line = self.rows["type"][0], self.rows["name"][0]
+        name_line = self.rows["name"][0]
         kinds = self.kind[1] if self.kind else []
         groups = {}  # (type, name, id) -> {axis: column}
         ignored_types = {}
@@ -214,6 +239,12 @@ class _Header:
         if ignored_types:
             shown_t = ", ".join(f"{t!r} (column {c + 1})" for t, c in ignored_types.items())
             self.warnings.append(f"ignored columns of unknown type {shown_t}")
+        return groups
+
+    def _markers(self, groups: dict, include_unlabeled: bool) -> list:
+        """[(type, name, {axis: column})] of the markers to read, each with all of X, Y and Z."""
+        path = self.path
+        type_line = self.rows["type"][0]
         markers, unlabeled = [], []
         for (mtype, name, _), axes in groups.items():
             missing = [a for a in "XYZ" if a not in axes]
@@ -239,27 +270,7 @@ class _Header:
                 else "no Marker or Rigid Body Marker position columns"
             )
             raise TrackFormatError(f"no markers to read: the file has {what}", path=path, line=type_line)
-        markers.sort(key=lambda m: m[2]["X"])
-        self.names, self.cols, self.col_name = [], [], {}
-        measured = {name for mtype, name, _ in markers if mtype == "Marker"}
-        used = set()
-        renamed = 0
-        for mtype, name, axes in markers:
-            final = name
-            if mtype == "Rigid Body Marker" and name in measured:
-                final = f"{name} (rigid body)"  # the solved position of a marker also listed as measured
-            k = 2
-            while final in used:
-                final = f"{name} #{k}"
-                k += 1
-            renamed += final != name and mtype != "Rigid Body Marker"
-            used.add(final)
-            self.names.append(final)
-            for a in "XYZ":
-                self.cols.append(axes[a])
-                self.col_name[axes[a]] = f"{final} {a}"
-        if renamed:
-            self.warnings.append(f"{renamed} marker names repeat; the repeats are numbered ('NAME #2')")
+        return markers
 
     def label(self, c):
         if c < 2:
@@ -294,29 +305,7 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
     warnings = list(warnings or [])
     lines = split_lines(text)
     hd = _Header(lines, path, include_unlabeled, warnings)
-    width = hd.width
-
-    rows, line_no = [], []
-    short = 0
-    for i in range(hd.axis_line, len(lines)):
-        line = lines[i]
-        if not line.strip(" \t,"):
-            continue  # blank, or spreadsheet padding of empty cells
-        if '"' in line:
-            # Quotes are cosmetic in data rows; a comma inside one would shift the columns.
-            line = ",".join(c.replace(",", ";") for c in _split(line, i + 1, path))
-        fitted, padded, bad = fit_line(line, ",", width)
-        if fitted is None:
-            cell = line.split(",")[bad - 1]
-            raise TrackFormatError(
-                f"{shown(cell)} is past the last column of the header ({width} columns, line {hd.axis_line})",
-                path=path,
-                line=i + 1,
-                column=bad,
-            )
-        short += padded
-        rows.append(fill_blanks(fitted, ","))
-        line_no.append(i + 1)
+    rows, line_no, short = _data_rows(lines, hd, path)
     if not rows:
         raise TrackFormatError("no frames after the header", path=path, line=hd.axis_line)
     hd.version_note()
@@ -349,15 +338,7 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
         warnings=warnings,
     )
 
-    units_word = hd.meta.get("Length Units", ("", 0))[0]
-    units = unit_code(units_word) if units_word else None
-    if units is None:
-        why = f"unknown Length Units {shown(units_word)}" if units_word else "no Length Units in the header"
-        warnings.append(f"{why}; the units are 'unknown' (set them on import)")
-        units = "unknown"
-    space = hd.meta.get("Coordinate Space", ("", 0))[0]
-    if space and space.lower() != "global":
-        warnings.append(f"Coordinate Space is {space}: positions are not in the capture volume's global space")
+    units = _units(hd, warnings)
     return Track(
         names=hd.names,
         positions=positions,
@@ -370,6 +351,47 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
         warnings=warnings,
         format="motive",
     )
+
+
+def _data_rows(lines, hd, path) -> tuple:
+    """(the frame rows after the header, blanks filled, their line numbers, how many end early)."""
+    width = hd.width
+    rows, line_no = [], []
+    short = 0
+    for i in range(hd.axis_line, len(lines)):
+        line = lines[i]
+        if not line.strip(" \t,"):
+            continue  # blank, or spreadsheet padding of empty cells
+        if '"' in line:
+            # Quotes are cosmetic in data rows; a comma inside one would shift the columns.
+            line = ",".join(c.replace(",", ";") for c in _split(line, i + 1, path))
+        fitted, padded, bad = fit_line(line, ",", width)
+        if fitted is None:
+            cell = line.split(",")[bad - 1]
+            raise TrackFormatError(
+                f"{shown(cell)} is past the last column of the header ({width} columns, line {hd.axis_line})",
+                path=path,
+                line=i + 1,
+                column=bad,
+            )
+        short += padded
+        rows.append(fill_blanks(fitted, ","))
+        line_no.append(i + 1)
+    return rows, line_no, short
+
+
+def _units(hd, warnings: list) -> str:
+    """The Length Units as a unit code ('unknown' with a warning); a warning if not in global space."""
+    units_word = hd.meta.get("Length Units", ("", 0))[0]
+    units = unit_code(units_word) if units_word else None
+    if units is None:
+        why = f"unknown Length Units {shown(units_word)}" if units_word else "no Length Units in the header"
+        warnings.append(f"{why}; the units are 'unknown' (set them on import)")
+        units = "unknown"
+    space = hd.meta.get("Coordinate Space", ("", 0))[0]
+    if space and space.lower() != "global":
+        warnings.append(f"Coordinate Space is {space}: positions are not in the capture volume's global space")
+    return units
 
 
 def load(path, *, default_rate=None, include_unlabeled=False) -> Track:

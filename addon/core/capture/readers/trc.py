@@ -284,88 +284,29 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
     warnings = list(warnings or [])
     lines = split_lines(text)
     hd = _Header(lines, path, warnings)
-    n, dims = hd.n, hd.dims
-    width = 2 + n * dims
-    # NumMarkers above the named markers announces unlabelled columns past them.
-    extras_ok = hd.claim_markers is not None and hd.claim_markers > n
-
-    rows, line_no = [], []
-    short = 0
-    wide = 0  # rows with non-blank cells past the named markers
-    widest = width  # cells up to the last non-blank one, over all rows
-    for i in range(hd.data_start, len(lines)):
-        line = lines[i]
-        if not line.strip():
-            continue
-        if "\t" not in line:
-            line = "\t".join(line.split())
-        fitted, padded, bad = fit_line(line, "\t", width)
-        if fitted is None:
-            if not extras_ok:
-                cell = line.split("\t")[bad - 1]
-                says = "no NumMarkers" if hd.claim_markers is None else f"NumMarkers {hd.claim_markers}"
-                raise TrackFormatError(
-                    f"{shown(cell)} is past the last marker's columns: the header names {n} "
-                    f"markers ({says}, line {hd.values_line}), {width} columns with Frame# "
-                    "and Time",
-                    path=path,
-                    line=i + 1,
-                    column=bad,
-                )
-            full = line.rstrip("\t ")
-            wide += 1
-            if full.count("\t") + 1 > widest:
-                widest, widest_line = full.count("\t") + 1, i + 1
-            fitted = full if include_unlabeled else "\t".join(line.split("\t", width)[:width])
-        short += padded
-        rows.append(fitted)
-        line_no.append(i + 1)
+    dims = hd.dims
+    width = 2 + hd.n * dims
+    rows, line_no, short, wide, widest, widest_line = _data_rows(lines, hd, path, width, include_unlabeled)
     if not rows:
         raise TrackFormatError("no frames after the header", path=path, line=hd.data_start)
-
-    names = list(hd.names)
-    n_extra = -(-(widest - width) // dims)  # whole X/Y/Z groups up to the widest row
-    if wide:
-        some = (
-            f"{wide} rows carry unlabelled columns past the {n} named markers (up to {widest - width} "
-            f"columns, {n_extra} markers)"
-        )
-        if include_unlabeled:
-            names += _unlabeled_names(set(names), n_extra)
-            tail = f"read as markers {names[n]}..{names[-1]}, gaps where a row lacks them"
-        else:
-            tail = f"only the {n} named markers are read (include_unlabeled=True adds the others)"
-        # One warning for both facts: the NumMarkers claim and the columns behind it.
-        warnings[hd.markers_note] = (
-            f"the header says NumMarkers {hd.claim_markers} (line {hd.values_line}) "
-            f"but names {n} markers; {some}: {tail}"
-        )
-    if include_unlabeled and wide:
-        width += n_extra * dims
-        if len(rows) * width > 2 * len(text) + _DENSE_FREE:
-            # Every row gets the widest row's columns: one damaged row must not make that huge.
-            raise TrackFormatError(
-                f"line {widest_line} is {widest} columns wide: its unlabelled columns for all "
-                f"{len(rows)} rows would be {len(rows) * width} cells from "
-                f"{len(text)} characters of text; read it without include_unlabeled",
-                path=path,
-                line=widest_line,
-            )
-        rows = [r + "\t" * (width - 1 - r.count("\t")) for r in rows]
+    names, rows, width = _unlabelled_columns(
+        hd, rows, (wide, widest, widest_line), include_unlabeled, len(text), path, warnings
+    )
     rows = [fill_blanks(r, "\t") for r in rows]
     m = len(names)
+    n_rows = len(rows)
     if short:
         warnings.append(f"{short} rows end early; their missing markers are gaps")
-    if hd.claim_frames is not None and hd.claim_frames != len(rows):
-        if hd.claim_frames > len(rows):
+    if hd.claim_frames is not None and hd.claim_frames != n_rows:
+        if hd.claim_frames > n_rows:
             warnings.append(
                 f"the header says NumFrames {hd.claim_frames} (line {hd.values_line}) but the file "
-                f"has {len(rows)} frame rows: it may be cut short"
+                f"has {n_rows} frame rows: it may be cut short"
             )
         else:
             warnings.append(
                 f"the header says NumFrames {hd.claim_frames} (line {hd.values_line}) but the file "
-                f"has {len(rows)} frame rows; all are read"
+                f"has {n_rows} frame rows; all are read"
             )
 
     def label(c):
@@ -406,6 +347,91 @@ def parse_text(text: str, path="", *, default_rate=None, include_unlabeled=False
         warnings=warnings,
         format="trc",
     )
+
+
+def _data_rows(lines, hd, path, width: int, include_unlabeled: bool) -> tuple:
+    """The frame rows after the header, fitted to ``width`` cells (or wider, for unlabelled columns).
+
+    Returns (rows, their line numbers, rows cut short, rows with unlabelled cells, the widest
+    row's cells, its line number).
+    """
+    n = hd.n
+    # NumMarkers above the named markers announces unlabelled columns past them.
+    extras_ok = hd.claim_markers is not None and hd.claim_markers > n
+
+    rows, line_no = [], []
+    short = 0
+    widest_line = None
+    wide = 0  # rows with non-blank cells past the named markers
+    widest = width  # cells up to the last non-blank one, over all rows
+    for i in range(hd.data_start, len(lines)):
+        line = lines[i]
+        if not line.strip():
+            continue
+        if "\t" not in line:
+            line = "\t".join(line.split())
+        fitted, padded, bad = fit_line(line, "\t", width)
+        if fitted is None:
+            if not extras_ok:
+                cell = line.split("\t")[bad - 1]
+                says = "no NumMarkers" if hd.claim_markers is None else f"NumMarkers {hd.claim_markers}"
+                raise TrackFormatError(
+                    f"{shown(cell)} is past the last marker's columns: the header names {n} "
+                    f"markers ({says}, line {hd.values_line}), {width} columns with Frame# "
+                    "and Time",
+                    path=path,
+                    line=i + 1,
+                    column=bad,
+                )
+            full = line.rstrip("\t ")
+            wide += 1
+            if full.count("\t") + 1 > widest:
+                widest, widest_line = full.count("\t") + 1, i + 1
+            fitted = full if include_unlabeled else "\t".join(line.split("\t", width)[:width])
+        short += padded
+        rows.append(fitted)
+        line_no.append(i + 1)
+    return rows, line_no, short, wide, widest, widest_line
+
+
+def _unlabelled_columns(hd, rows, extent: tuple, include_unlabeled: bool, text_len: int, path, warnings: list) -> tuple:
+    """(marker names, rows, cells per row) with the unlabelled columns read or left out, and said so.
+
+    extent: (rows with unlabelled cells, the widest row's cells, its line number).
+    """
+    wide, widest, widest_line = extent
+    n, dims = hd.n, hd.dims
+    width = 2 + n * dims
+    names = list(hd.names)
+    n_extra = -(-(widest - width) // dims)  # whole X/Y/Z groups up to the widest row
+    if wide:
+        some = (
+            f"{wide} rows carry unlabelled columns past the {n} named markers (up to {widest - width} "
+            f"columns, {n_extra} markers)"
+        )
+        if include_unlabeled:
+            names += _unlabeled_names(set(names), n_extra)
+            tail = f"read as markers {names[n]}..{names[-1]}, gaps where a row lacks them"
+        else:
+            tail = f"only the {n} named markers are read (include_unlabeled=True adds the others)"
+        # One warning for both facts: the NumMarkers claim and the columns behind it.
+        warnings[hd.markers_note] = (
+            f"the header says NumMarkers {hd.claim_markers} (line {hd.values_line}) "
+            f"but names {n} markers; {some}: {tail}"
+        )
+    if include_unlabeled and wide:
+        width += n_extra * dims
+        if len(rows) * width > 2 * text_len + _DENSE_FREE:
+            # Every row gets the widest row's columns: one damaged row must not make that huge.
+            raise TrackFormatError(
+                f"line {widest_line} is {widest} columns wide: its unlabelled columns for all "
+                f"{len(rows)} rows would be {len(rows) * width} cells from "
+                f"{text_len} characters of text; read it without include_unlabeled",
+                path=path,
+                line=widest_line,
+            )
+        rows = [r + "\t" * (width - 1 - r.count("\t")) for r in rows]
+    return names, rows, width
 
 
 def load(path, *, default_rate=None, include_unlabeled=False) -> Track:
