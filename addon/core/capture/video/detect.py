@@ -1,104 +1,24 @@
-"""Face markers from video: dots found in every frame, tracked, named. numpy + OpenCV (cv2), no bpy.
-
-    track = extract_track("take.mp4", progress=callback)     # or load_track("take.mp4")
-
-Input: any video OpenCV's FFmpeg backend decodes (MP4, MOV, AVI, MKV, ...), or
-an image sequence given by one of its files (``frames/0001.png``: the numbered
-files next to it with the same prefix, digit count and extension, from that
-number on, without a hole).
-
-Detection (``detect_markers`` on one image). A dot is a small round blob that
-differs from the skin around it. The skin is the local background: a 5 x 5
-median over coarse cells (each at least a dot radius wide, so a dot never
-reaches the median), so shading and any skin tone drop out. Markerness, per
-pixel: ``color='auto'`` (the default) takes the larger of how much BRIGHTER
-than the skin a pixel is (white, retro-reflective) and how far its colour is
-from the skin's colour at the pixel's own brightness (green, blue, yellow face
-paint; shading scales all channels alike, so shaded skin is still skin), less
-how much darker it is (pupils, nostrils, brows, freckles are ignored).
-``'bright'``, ``'dark'`` or a colour (a name in COLORS or an (r, g, b) tuple)
-narrow it down. The search runs at 1/``scale`` resolution for speed: pixels
-above the threshold and above half the strongest markerness within a dot
-radius (a dot's core, cut off any fainter fringe it touches) form the blobs.
-Each blob is then measured on the full-resolution frame: the centroid of its
-pixels (the core grown by the anti-aliased rim) weighted by their colour
-difference from the background ring around it, projected on the dot's own
-colour difference. That weight is linear in a pixel's dot coverage, so the
-centre is exact to a small fraction of a pixel for anti-aliased or blurred dots.
-A blob is a dot if its effective radius (mass / peak) is within min_radius ..
-max_radius, it is round (minor / major axis from the same moments), the
-background ring around it is even (not the inside of the lips or an eye), and it
-differs from every background cell next to it (not the fringe of an edge such as
-the face's outline against a backdrop). Limits: a dot of the backdrop's own
-colour within about a cell of the face's outline is taken for such a fringe,
-and dots touching each other merge and are dropped.
-
-Tracking. Identities come from the neutral frame (``neutral_frame``, index
-from 0): every dot found there is a marker. From there the take is followed
-forwards and backwards: each marker's position is predicted (constant
-velocity), then detections are assigned to markers by an optimal assignment
-(Hungarian) with a gate of half the marker's distance to its nearest neighbour,
-so two markers never trade identity. A marker without a detection inside its
-gate (a blink, an occlusion) is a gap (NaN). Each frame the match of every
-marker is checked against where its neighbours' rigid motion (a 2D
-similarity since the marker was last seen) puts it; a lost marker is looked for
-there, with a wider gate, so it gets its identity back when it reappears.
-
-Names. The neutral frame's markers in reading order (top to bottom, left to
-right, rows half a marker spacing tall): M01, M02, ... With ``layout`` (a list
-of names with neutral 2D positions, a preset name, see ``layout_points``) the
-neutral markers are matched to the layout's points by the best similarity fit
-and take their names.
-
-Coordinates: pixels with y UP, as Blender's movie-clip tracks (clip.py): the
-bottom-left corner of the frame is (0, 0), pixel (col, row) spans
-[col, col + 1), so the centre of the top-left pixel is (0.5, height - 0.5).
-``units='px'``, ``up_axis='Y'``; the rate is the video's (an image sequence
-has none: the caller's default_rate, 24 fps without one). ``first_frame`` is 1
-for a video (Blender numbers a clip's frames from 1), the first file's number
-for an image sequence.
-
-For a modal operator: ``MarkerExtraction`` does the same in steps
-(``step()`` until it returns False, then ``result()``); ``extract_track`` is a
-loop over it with a progress callback that can cancel.
+"""Dots in one image. A dot is a small round blob that differs from the skin around it: the skin is
+a coarse median of the frame (shading and any skin tone drop out), blobs are found at reduced
+resolution, and each is measured on the full frame (sub-pixel centre, radius, roundness, contrast).
+``color='auto'`` takes dots brighter than the skin or of another colour (darker spots: pupils,
+nostrils, brows are ignored); 'bright', 'dark' or a colour narrow it down. Blobs of the wrong size,
+shape or surroundings (an edge's fringe, the inside of the lips) are not dots. Limits: dots that
+touch merge and are dropped; a dot of the backdrop's colour at the face's outline passes for its fringe.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import queue
-import re
 import threading
-import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from ..errors import FaceLBSError, TrackFormatError
-from .media import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, image_magic, video_magic
-from .readers.common import OptionError, describe_head, fallback_rate, read_bytes, snap_rate
-from .track import Track
-
-__all__ = [
-    "FORMAT",
-    "COLORS",
-    "ExtractionCancelled",
-    "DetectSettings",
-    "Detections",
-    "detect_markers",
-    "MarkerExtraction",
-    "extract_track",
-    "track_detections",
-    "reading_order",
-    "layout_points",
-    "match_layout",
-    "image_sequence",
-    "IMAGE_EXTENSIONS",
-    "VIDEO_EXTENSIONS",
-]
-
-FORMAT = "video"
+from ...errors import FaceLBSError
+from ..readers.common import OptionError
+from .naming import reading_order
+from .opencv import load_cv2
 
 # Named dot colours (r, g, b) as face paint and marker stickers look on camera; only the
 # hue and saturation count (chroma = each channel over the brightest), not the brightness.
@@ -126,18 +46,6 @@ _MAX_CANDIDATES = 1000
 _MAX_UNEVEN = 0.35
 # Effective radius accepted, relative to min_radius / max_radius (anti-aliasing and blur).
 _RADIUS_SLACK = (0.75, 1.3)
-
-
-class ExtractionCancelled(FaceLBSError):
-    """The progress callback returned False."""
-
-
-def _cv2():
-    try:
-        import cv2
-    except ImportError as e:  # the extension bundles OpenCV; a bare checkout may lack it
-        raise FaceLBSError(f"reading markers from video needs OpenCV (cv2), which cannot be imported: {e}") from None
-    return cv2
 
 
 # ---------------------------------------------------------------- settings
@@ -169,13 +77,13 @@ class DetectSettings:
         color="auto", min_radius=2.0, max_radius=None, threshold=None, roi=None, scale="auto", min_roundness=0.45
     ) -> DetectSettings:
         mode, target = _parse_color(color)
-        min_radius = _positive(min_radius, "min_radius")
+        min_radius = positive_number(min_radius, "min_radius")
         if max_radius is not None:
-            max_radius = _positive(max_radius, "max_radius")
+            max_radius = positive_number(max_radius, "max_radius")
             if max_radius < min_radius:
                 raise OptionError(f"max_radius ({max_radius:g}) is smaller than min_radius ({min_radius:g})")
         if threshold is not None:
-            threshold = _positive(threshold, "threshold")
+            threshold = positive_number(threshold, "threshold")
         if roi is not None:
             roi = _parse_roi(roi)
         if scale != "auto":
@@ -194,7 +102,7 @@ def _number(v, what) -> float:
     return float(v)
 
 
-def _positive(v, what) -> float:
+def positive_number(v, what) -> float:
     v = _number(v, what)
     if v <= 0:
         raise OptionError(f"{what} must be positive, got {v!r}")
@@ -261,11 +169,11 @@ def _empty_detections() -> Detections:
     return Detections(np.zeros((0, 2)), z, z.copy(), z.copy())
 
 
-class _Detector:
-    """Dot finder for frames of one size (see the module notes)."""
+class Detector:
+    """Dot finder for frames of one size: prepare() is the per-pixel half (any thread), detect() the rest."""
 
     def __init__(self, settings: DetectSettings, width: int, height: int, path=None):
-        cv2 = _cv2()
+        cv2 = load_cv2()
         self.cv2 = cv2
         self.st = settings
         self.W, self.H = int(width), int(height)
@@ -375,7 +283,7 @@ class _Detector:
     def prepare(self, frame):
         """(markerness, coarse background) of a frame: the per-pixel work of detect(). It keeps
         no state but this thread's scratch arrays, so another thread may do it ahead (the
-        decoding thread, see _Prefetch)."""
+        decoding thread, see frames.Prefetch)."""
         small = self._search_image(frame)
         chroma, bv, coarse = self._background(small)
         return self._markerness(small, chroma, bv), coarse
@@ -546,8 +454,35 @@ class _Detector:
         weigh each pixel by its colour difference from the patch's background, projected on
         the blob's own colour difference (signed, so noise averages out).
         """
-        s = self.s
         K = len(boxes)
+        pix, own, grown, bgm, ox, oy, area = self._patches(frame, mask, boxes)
+        S = pix.shape[1]
+        f = pix.reshape(K, S * S, 3).astype(np.float32)
+        nb = bgm.reshape(K, 1, S * S).sum(-1)
+        wfull, contrast, colour = _dot_weights(f, own, bgm, nb)
+        w = (wfull * grown.reshape(K, -1)).reshape(K, S, S)
+        m0, mx, my, roundness = _moments(w)
+        radius = np.sqrt(np.maximum(m0, 0.0) / (math.pi * np.maximum(contrast, 1e-9)))
+        xy = np.stack([ox + mx, oy + my], axis=1)
+        # How uneven the background right around the blob is, for its contrast: skin is even, the
+        # inside of a larger feature (lips, an eye) the blob is a bit of is not.
+        # Robust (median): a sliver of a neighbouring feature at the patch's edge does not count.
+        # The median of |w| over the band is above u * contrast exactly when more than half the
+        # band is: a count, no sort.
+        above = (np.abs(wfull) > (_MAX_UNEVEN / 1.4826) * contrast[:, None]) & bgm.reshape(K, -1)
+        uneven = above.sum(-1) * 2 > nb[:, 0]
+        bad = ~(m0 > 0) | ~(nb[:, 0] > 0) | ~np.isfinite(xy).all(axis=1)
+        contrast = np.where(bad, 0.0, contrast)
+        return Detections(xy, radius, roundness, contrast), area, colour, uneven
+
+    def _patches(self, frame, mask, boxes):
+        """A square frame patch per blob, all of one size S, and its masks.
+
+        Returns (pixels (K, S, S, 3), the blob's own mask pixels, those grown by the anti-aliased
+        rim, the background band around them (all (K, S, S) bool), the patches' frame x and y,
+        the blobs' areas in search pixels).
+        """
+        s = self.s
         bx, by, bw, bh = boxes.T
         pad = s + 1  # the rim below the threshold, and a pixel more
         ring = 2  # background pixels around that
@@ -582,47 +517,7 @@ class _Detector:
             (ar_f[None, :] >= lo_c[:, None]) & (ar_f[None, :] < hi_c[:, None])
         )[:, None, :]
         bgm = band & ~grown & ~other
-        f = pix.reshape(K, S * S, 3).astype(np.float32)
-        nb = bgm.reshape(K, 1, S * S).sum(-1)
-        bg = (bgm.reshape(K, 1, S * S).astype(np.float32) @ f)[:, 0] / np.maximum(nb, 1)
-        no = np.maximum(own.reshape(K, -1).sum(-1), 1)
-        core = (own.reshape(K, 1, S * S).astype(np.float32) @ f)[:, 0] / no[:, None] - bg
-        norm = np.sqrt((core * core).sum(-1))
-        u = core / np.maximum(norm, 1e-6)[:, None]
-        wfull = (f @ u[:, :, None])[:, :, 0] - (bg * u).sum(-1)[:, None]  # (K, S*S)
-        in_own = np.where(own.reshape(K, -1), wfull, -np.inf)
-        peak = in_own.argmax(-1)
-        contrast = np.maximum(in_own[np.arange(K), peak], 0.0)
-        colour = f[np.arange(K), peak].astype(np.float64)  # the blob's strongest pixel (BGR)
-        w = (wfull * grown.reshape(K, -1)).reshape(K, S, S)
-        m0 = w.sum(axis=(1, 2), dtype=np.float64)
-        safe = np.where(m0 > 0, m0, 1.0)
-        wx = w.sum(axis=1, dtype=np.float64)  # per column
-        wy = w.sum(axis=2, dtype=np.float64)  # per row
-        ar = np.arange(S, dtype=np.float64)
-        mx = wx @ ar / safe
-        my = wy @ ar / safe
-        dx = ar[None, :] - mx[:, None]
-        dy = ar[None, :] - my[:, None]
-        mxx = (wx * dx * dx).sum(1) / safe
-        myy = (wy * dy * dy).sum(1) / safe
-        mxy = np.einsum("kij,ki,kj->k", w, dy.astype(np.float32), dx.astype(np.float32)) / safe
-        half_tr = 0.5 * (mxx + myy)
-        disc = np.sqrt(np.maximum((0.5 * (mxx - myy)) ** 2 + mxy * mxy, 0.0))
-        l1, l2 = half_tr + disc, half_tr - disc
-        roundness = np.sqrt(np.clip(l2, 0.0, None) / np.where(l1 > 0, l1, 1.0))
-        radius = np.sqrt(np.maximum(m0, 0.0) / (math.pi * np.maximum(contrast, 1e-9)))
-        xy = np.stack([ox + mx, oy + my], axis=1)
-        # How uneven the background right around the blob is, for its contrast: skin is even, the
-        # inside of a larger feature (lips, an eye) the blob is a bit of is not.
-        # Robust (median): a sliver of a neighbouring feature at the patch's edge does not count.
-        # The median of |w| over the band is above u * contrast exactly when more than half the
-        # band is: a count, no sort.
-        above = (np.abs(wfull) > (_MAX_UNEVEN / 1.4826) * contrast[:, None]) & bgm.reshape(K, -1)
-        uneven = above.sum(-1) * 2 > nb[:, 0]
-        bad = ~(m0 > 0) | ~(nb[:, 0] > 0) | ~np.isfinite(xy).all(axis=1)
-        contrast = np.where(bad, 0.0, contrast)
-        return Detections(xy, radius, roundness, contrast), area, colour, uneven
+        return pix, own, grown, bgm, ox, oy, area
 
     def _dilate(self, mask, r):
         """Square dilation of each (S, S) patch of a (K, S, S) stack by r pixels."""
@@ -637,6 +532,47 @@ class _Detector:
         return out.reshape(K, S + r, S)[:, :S].astype(bool)
 
 
+def _dot_weights(f, own, bgm, nb):
+    """Each patch pixel's weight: its colour difference from the patch's background, projected on the
+    blob's own (signed). f: (K, S*S, 3) float32 pixels; own, bgm: the blob's and the background's
+    masks; nb: (K, 1) background pixel counts. Returns (weights (K, S*S), the blob's contrast (its
+    strongest weight), its colour there (BGR))."""
+    K, n = f.shape[:2]
+    bg = (bgm.reshape(K, 1, n).astype(np.float32) @ f)[:, 0] / np.maximum(nb, 1)
+    no = np.maximum(own.reshape(K, -1).sum(-1), 1)
+    core = (own.reshape(K, 1, n).astype(np.float32) @ f)[:, 0] / no[:, None] - bg
+    norm = np.sqrt((core * core).sum(-1))
+    u = core / np.maximum(norm, 1e-6)[:, None]
+    wfull = (f @ u[:, :, None])[:, :, 0] - (bg * u).sum(-1)[:, None]  # (K, S*S)
+    in_own = np.where(own.reshape(K, -1), wfull, -np.inf)
+    peak = in_own.argmax(-1)
+    contrast = np.maximum(in_own[np.arange(K), peak], 0.0)
+    colour = f[np.arange(K), peak].astype(np.float64)  # the blob's strongest pixel (BGR)
+    return wfull, contrast, colour
+
+
+def _moments(w):
+    """(mass, centre x, centre y, roundness: minor / major axis) of each patch of a (K, S, S) weight stack."""
+    S = w.shape[1]
+    m0 = w.sum(axis=(1, 2), dtype=np.float64)
+    safe = np.where(m0 > 0, m0, 1.0)
+    wx = w.sum(axis=1, dtype=np.float64)  # per column
+    wy = w.sum(axis=2, dtype=np.float64)  # per row
+    ar = np.arange(S, dtype=np.float64)
+    mx = wx @ ar / safe
+    my = wy @ ar / safe
+    dx = ar[None, :] - mx[:, None]
+    dy = ar[None, :] - my[:, None]
+    mxx = (wx * dx * dx).sum(1) / safe
+    myy = (wy * dy * dy).sum(1) / safe
+    mxy = np.einsum("kij,ki,kj->k", w, dy.astype(np.float32), dx.astype(np.float32)) / safe
+    half_tr = 0.5 * (mxx + myy)
+    disc = np.sqrt(np.maximum((0.5 * (mxx - myy)) ** 2 + mxy * mxy, 0.0))
+    l1, l2 = half_tr + disc, half_tr - disc
+    roundness = np.sqrt(np.clip(l2, 0.0, None) / np.where(l1 > 0, l1, 1.0))
+    return m0, mx, my, roundness
+
+
 def detect_markers(image, **options) -> np.ndarray:
     """The dot centres of one image (BGR uint8 as OpenCV reads it, or grey), as (K, 2) pixels y up.
 
@@ -645,8 +581,8 @@ def detect_markers(image, **options) -> np.ndarray:
     """
     img = _as_bgr(image)
     h, w = img.shape[:2]
-    det = _Detector(DetectSettings.make(**options), w, h).detect(img)
-    return _to_track_xy(det.xy[reading_order(det.xy)], h)
+    det = Detector(DetectSettings.make(**options), w, h).detect(img)
+    return to_track_xy(det.xy[reading_order(det.xy)], h)
 
 
 def _as_bgr(image):
@@ -660,917 +596,7 @@ def _as_bgr(image):
     return np.ascontiguousarray(a[:, :, :3])
 
 
-def _to_track_xy(xy, height):
+def to_track_xy(xy, height):
     """OpenCV pixels (centres at whole numbers, y down) -> Track pixels (y up, pixel spans [i, i+1))."""
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     return np.stack([xy[:, 0] + 0.5, height - (xy[:, 1] + 0.5)], axis=1)
-
-
-# ---------------------------------------------------------------- frames
-
-_SEQ_RE = re.compile(r"^(.*?)(\d+)$")
-
-
-def image_sequence(path) -> list:
-    """The files of the image sequence that ``path`` (one of its numbered files) starts:
-    same prefix, digit count and extension, consecutive numbers from path's on. [path] if unnumbered."""
-    path = os.fspath(path)
-    folder, base = os.path.split(path)
-    stem, ext = os.path.splitext(base)
-    m = _SEQ_RE.match(stem)
-    if m is None:
-        return [path]
-    prefix, digits = m.group(1), m.group(2)
-    start, width = int(digits), len(digits)
-    try:
-        names = os.listdir(folder or ".")
-    except OSError:
-        return [path]
-    numbers = set()
-    pat = re.compile(re.escape(prefix) + rf"(\d{{{width}}})" + re.escape(ext) + "$")
-    for n in names:
-        mm = pat.match(n)
-        if mm:
-            numbers.add(int(mm.group(1)))
-    out = []
-    k = start
-    while k in numbers:
-        out.append(os.path.join(folder, f"{prefix}{k:0{width}d}{ext}"))
-        k += 1
-    return out or [path]
-
-
-class _EndOfFrames:
-    pass
-
-
-class _Failure:
-    def __init__(self, exc):
-        self.exc = exc
-
-
-def _gray_to_bgr(frame):
-    return np.ascontiguousarray(np.repeat(frame[:, :, None], 3, axis=2))
-
-
-class _Prefetch:
-    """Frames decoded on a background thread (OpenCV releases the GIL while it works), with
-    ``work`` (the per-pixel half of the dot search) done there too: decoding and searching the
-    next frames overlaps measuring and tracking the dots of this one."""
-
-    def __init__(self, read, close, depth=4):
-        self._read, self._close = read, close
-        # Applied to each frame on the thread once set: (frame) -> anything, handed out with it.
-        self.work = None
-        self._q = queue.Queue(depth)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="facelbs-video-decode", daemon=True)
-        self._thread.start()
-
-    def _put(self, item):
-        while not self._stop.is_set():
-            try:
-                self._q.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _run(self):
-        try:
-            while not self._stop.is_set():
-                frame = self._read()
-                if frame is None:
-                    self._put(_EndOfFrames)
-                    return
-                if frame.ndim == 2:
-                    frame = _gray_to_bgr(frame)
-                work = self.work
-                if not self._put((frame, work(frame) if work is not None else None)):
-                    return
-        except BaseException as e:  # noqa: BLE001 - handed to the reading thread
-            self._put(_Failure(e))
-
-    def get(self):
-        """(frame, work(frame) or None), or None at the end."""
-        item = self._q.get()
-        if item is _EndOfFrames:
-            self._q.put(_EndOfFrames)  # later calls see the end too
-            return None
-        if isinstance(item, _Failure):
-            raise item.exc
-        return item
-
-    def close(self):
-        self._stop.set()
-        try:
-            while True:
-                self._q.get_nowait()
-        except queue.Empty:
-            pass
-        self._thread.join(timeout=5.0)
-        if not self._thread.is_alive():  # never release a capture a stuck decode still uses
-            self._close()
-
-
-class _CapturedStderr:
-    """Collect what native code (OpenCV, FFmpeg) prints on stderr meanwhile, so a failed open
-    can say why without its log lines in the user's console. A no-op where fd 2 cannot be swapped."""
-
-    def __enter__(self):
-        self.text = ""
-        self._saved = None
-        try:
-            import tempfile
-
-            self._tmp = tempfile.TemporaryFile()
-            self._saved = os.dup(2)
-            os.dup2(self._tmp.fileno(), 2)
-        except (OSError, ValueError):
-            self._saved = None
-        return self
-
-    def __exit__(self, *exc):
-        if self._saved is not None:
-            try:
-                os.dup2(self._saved, 2)
-                os.close(self._saved)
-                self._tmp.seek(0)
-                self.text = self._tmp.read(65536).decode("utf-8", "replace")
-            except OSError:
-                pass
-            finally:
-                self._tmp.close()
-        return False
-
-
-def _container_codec(path) -> str:
-    """The video codec's four-character code as the container states it (AVI 'strh', MP4/MOV 'stsd'),
-    from the file's first and last MiB; '' if not found."""
-    try:
-        size = os.path.getsize(path)
-        with open(path, "rb") as fh:
-            data = fh.read(1 << 20)
-            if size > 2 << 20:
-                fh.seek(size - (1 << 20))
-                data += fh.read()
-    except OSError:
-        return ""
-    at = data.find(b"strh")
-    if at >= 0 and data[at + 8 : at + 12] == b"vids":
-        code = data[at + 12 : at + 16]  # chunk id, size, stream type, handler
-    else:
-        at = data.find(b"stsd")
-        if at < 0:
-            return ""
-        code = data[at + 16 : at + 20]  # box header, version/flags, entry count, entry size, format
-    text = code.decode("latin-1")
-    return text.strip("\x00 ") if all(32 <= b < 127 for b in code) else ""
-
-
-class _Source:
-    """Frames of a video or an image sequence: size, rate, frame count (an estimate for videos)."""
-
-    def __init__(self, path, default_rate=None):
-        cv2 = _cv2()
-        self.path = os.fspath(path)
-        read_bytes(self.path, 1)  # missing file, folder, no permission: FaceLBSError
-        self.warnings = []
-        self.first_number = 1
-        ext = os.path.splitext(self.path)[1].lower()
-        head = read_bytes(self.path, 64)
-        if ext in IMAGE_EXTENSIONS or image_magic(head):
-            self._open_sequence(cv2, default_rate)
-        else:
-            self._open_video(cv2, default_rate)
-
-    # image sequences
-
-    def _open_sequence(self, cv2, default_rate):
-        self.kind = "image sequence"
-        self.files = image_sequence(self.path)
-        first = self._imread(cv2, self.files[0])
-        self.height, self.width = first.shape[:2]
-        self.n_frames = len(self.files)
-        m = _SEQ_RE.match(os.path.splitext(os.path.basename(self.files[0]))[0])
-        self.first_number = int(m.group(2)) if m else 1
-        self.rate, w = fallback_rate(default_rate, "an image sequence has no frame rate")
-        self.rate_from_file = False
-        self.warnings.append(w)
-        self._pending = first
-        self._k = 0
-
-        def read():
-            if self._pending is not None:
-                f, self._pending = self._pending, None
-                self._k = 1
-                return f
-            if self._k >= len(self.files):
-                return None
-            f = self._imread(cv2, self.files[self._k])
-            if f.shape[:2] != (self.height, self.width):
-                raise TrackFormatError(
-                    f"image {os.path.basename(self.files[self._k])} is "
-                    f"{f.shape[1]}x{f.shape[0]}, the sequence's first "
-                    f"{self.width}x{self.height}",
-                    path=self.path,
-                    frame=self._k,
-                )
-            self._k += 1
-            return f
-
-        self._frames = _Prefetch(read, lambda: None)
-
-    def _imread(self, cv2, file):
-        try:
-            data = np.fromfile(file, dtype=np.uint8)  # np.fromfile: non-ASCII paths work on every OS
-        except OSError as e:
-            raise FaceLBSError(f"cannot read {file}: {e.strerror or e}", path=file) from None
-        img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-        if img is None:
-            what = describe_head(data[:64].tobytes()) if data.size else "an empty file"
-            raise TrackFormatError(f"{what} that OpenCV cannot decode (damaged, or a kind it does not read)", path=file)
-        return img
-
-    # videos
-
-    def _open_video(self, cv2, default_rate):
-        self.kind = "video"
-        with _CapturedStderr() as log:
-            # One FFmpeg thread: the prefetch thread (decoding, then the per-pixel search) and the
-            # main thread (blobs, tracking) already keep two cores busy.
-            cap = cv2.VideoCapture(self.path, cv2.CAP_FFMPEG, [cv2.CAP_PROP_N_THREADS, 1])
-            opened = cap.isOpened()
-            ok, first = cap.read() if opened else (False, None)
-        codec = _container_codec(self.path)
-        if opened and not codec:
-            fourcc = int(cap.get(cv2.CAP_PROP_FOURCC) or 0)
-            codec = bytes((fourcc >> (8 * i)) & 0xFF for i in range(4)).decode("latin-1").strip("\x00 ")
-        named = f" ({codec!r})" if codec and codec.isprintable() else ""
-        fix = "convert it to H.264 MP4 or to an image sequence"
-        said = log.text.lower()
-        if not opened or not ok or first is None:
-            cap.release()
-            head = read_bytes(self.path, 512)
-            if "could not find decoder" in said or "unsupported codec" in said:
-                why = f"its codec{named} is not one OpenCV's FFmpeg can decode ({fix})"
-            elif video_magic(head):
-                why = (
-                    f"the file is damaged or incomplete (a recording cut off?), or its codec{named} is not one "
-                    f"OpenCV's FFmpeg can decode ({fix} if it plays elsewhere)"
-                )
-            else:
-                why = f"it is not a video file OpenCV's FFmpeg knows; it looks like {describe_head(head)}"
-            raise TrackFormatError(f"OpenCV cannot read this video: {why}", path=self.path)
-        self.codec = codec
-        self.height, self.width = first.shape[:2]
-        n = cap.get(cv2.CAP_PROP_FRAME_COUNT)
-        self.n_frames = int(n) if n and math.isfinite(n) and n > 0 else None
-        fps = cap.get(cv2.CAP_PROP_FPS)
-        if fps and math.isfinite(fps) and 0 < fps <= 10000:
-            self.rate, self.rate_from_file = snap_rate(float(fps)), True
-        else:
-            self.rate, w = fallback_rate(default_rate, "the video does not say its frame rate")
-            self.rate_from_file = False
-            self.warnings.append(w)
-        pending = [first]
-
-        def read():
-            if pending:
-                return pending.pop()
-            ok, f = cap.read()
-            return f if ok else None
-
-        self._frames = _Prefetch(read, cap.release)
-
-    def next_frame(self):
-        """(the next BGR uint8 frame, what the decoding thread's work made of it or None), or None at the end."""
-        return self._frames.get()
-
-    def set_work(self, work):
-        """work(frame) is done on the decoding thread for the frames it decodes from now on."""
-        self._frames.work = work
-
-    def close(self):
-        self._frames.close()
-
-
-# ---------------------------------------------------------------- tracking
-
-BIG = 1e18
-
-
-def _assign(pred, det, gate):
-    """Detection index per predicted point (-1: none within its gate), by optimal assignment.
-
-    A dummy 'no detection' per point, at the cost of its gate squared, means no point takes a
-    detection farther than its gate, and the total squared distance is the least possible.
-    """
-    from scipy.optimize import linear_sum_assignment
-
-    A, K = len(pred), len(det)
-    out = np.full(A, -1, dtype=np.int64)
-    if A == 0 or K == 0:
-        return out
-    d2 = ((pred[:, None, :] - det[None, :, :]) ** 2).sum(-1)
-    g2 = gate * gate
-    far = ~(d2 <= g2[:, None])
-    cost = np.full((A, K + A), BIG)
-    cost[:, :K] = np.where(far, BIG, d2)
-    cost[np.arange(A), K + np.arange(A)] = g2
-    r, c = linear_sum_assignment(cost)
-    real = c < K
-    real[real] &= ~far[r[real], c[real]]
-    out[r[real]] = c[real]
-    return out
-
-
-def _global_shift(pred, det, gate, lost):
-    """A translation of all predictions that brings more of them within their gate of a detection
-    than the predictions themselves, or None.
-
-    For a jump of the whole face (the first frames of a fast move, a camera bump): matched to the
-    nearest dots, a near-regular layout then trades identities with its neighbours as a block, and
-    only the markers at its edge find nothing. Each detection minus the prediction of such a
-    marker is a candidate shift.
-    """
-    cand = (det[None, :, :] - pred[lost][:, None, :]).reshape(-1, 2)
-    g2 = (gate * gate)[None, :]
-    best, best_n = None, 0
-    for i in range(0, len(cand), 64):
-        c = cand[i : i + 64]
-        moved = pred[None, :, :] + c[:, None, :]  # (C, A, 2)
-        d2 = ((moved[:, :, None, :] - det[None, None, :, :]) ** 2).sum(-1).min(-1)  # (C, A)
-        n = (d2 <= g2).sum(1)
-        j = int(np.argmax(n))
-        if n[j] > best_n:
-            best_n, best = int(n[j]), c[j]
-    return best, best_n
-
-
-def _neighbour_prediction(last, seen_pos, cur, nbrs):
-    """Where each marker's neighbours' rigid motion puts it.
-
-    last (N, 2): each marker's last known position; seen_pos (N, k, 2): its neighbours'
-    positions on the frame it was last seen; cur (N, 2): every marker's position now (NaN: not
-    matched). A similarity per marker from its neighbours then to now (translation if only one
-    neighbour is usable). NaN where none is.
-    """
-    from ..transforms import fit_similarity_2d_batch
-
-    dst = cur[nbrs]  # (N, k, 2)
-    w = (np.isfinite(seen_pos).all(-1) & np.isfinite(dst).all(-1)).astype(np.float64)
-    src0 = np.where(w[..., None] > 0, seen_pos, 0.0)
-    dst0 = np.where(w[..., None] > 0, dst, 0.0)
-    n = w.sum(-1)
-    out = np.full_like(last, np.nan)
-    if not n.any():
-        return out
-    s, R, t, ok = fit_similarity_2d_batch(src0, dst0, w)
-    sim = s[:, None] * np.einsum("nab,nb->na", R, last) + t
-    # A scale far from 1 between consecutive frames is a bad fit (two neighbours close together).
-    good = (n >= 2) & ok & (s > 0.5) & (s < 2.0)
-    out[good] = sim[good]
-    one = (n >= 1) & ~good
-    if one.any():
-        shift = ((dst0 - src0) * w[..., None]).sum(1) / np.maximum(n, 1)[:, None]
-        out[one] = last[one] + shift[one]
-    return out
-
-
-def track_detections(frames, neutral=0, *, gate=None, gate_fraction=0.5, reacquire_fraction=1.0, neighbours=6):
-    """Follow the markers of frame ``neutral`` through a take of per-frame detections.
-
-    frames: a list of (K_t, 2) arrays of dot centres (any pixel convention). Returns (F, N, 2)
-    with N = len(frames[neutral]), column j the marker found at frames[neutral][j]; NaN where a
-    marker was not found. gate: the farthest a marker may be from its prediction (pixels; default
-    ``gate_fraction`` of its distance to its nearest neighbour on the neutral frame);
-    reacquire_fraction: the same for a marker lost and found again by its neighbours' motion.
-    """
-    F = len(frames)
-    ref = np.asarray(frames[neutral], dtype=np.float64).reshape(-1, 2)
-    N = len(ref)
-    pos = np.full((F, N, 2), np.nan)
-    if N == 0:
-        return pos
-    pos[neutral] = ref
-    if N > 1:
-        d = np.sqrt(((ref[:, None] - ref[None]) ** 2).sum(-1))
-        np.fill_diagonal(d, np.inf)
-        nn = d.min(1)
-        k = min(neighbours, N - 1)
-        nbrs = np.argsort(d, axis=1, kind="stable")[:, :k]
-    else:
-        nn = np.full(1, np.inf)
-        nbrs = np.zeros((1, 0), dtype=np.int64)
-    if gate is not None:
-        g = np.full(N, float(gate))
-        g2 = np.full(N, 2.0 * float(gate))
-    else:
-        spread = float(np.ptp(ref, axis=0).max()) if N > 1 else 100.0
-        nn = np.where(np.isfinite(nn), nn, max(spread, 20.0))
-        g = np.maximum(gate_fraction * nn, 1.5)
-        g2 = np.maximum(reacquire_fraction * nn, g)
-    for order in (range(neutral + 1, F), range(neutral - 1, -1, -1)):
-        _track_run(frames, pos, order, neutral, g, g2, nbrs)
-    return pos
-
-
-def _track_run(frames, pos, order, neutral, g, g2, nbrs):
-    N = pos.shape[1]
-    last = pos[neutral].copy()
-    seen_at = np.full(N, neutral, dtype=np.int64)
-    vel = np.zeros((N, 2))
-    prev = neutral
-    idx = np.arange(N)
-    for t in order:
-        det = np.asarray(frames[t], dtype=np.float64).reshape(-1, 2)
-        K = len(det)
-        match = np.full(N, -1, dtype=np.int64)
-        active = seen_at == prev
-        if K:
-            a = np.flatnonzero(active)
-            if a.size:
-                pred = last[a] + vel[a]
-                m = _assign(pred, det, g[a])
-                if a.size >= 3 and (m < 0).any():
-                    shift, n = _global_shift(pred, det, g[a], m < 0)
-                    if n > (m >= 0).sum():
-                        m2 = _assign(pred + shift, det, g[a])
-                        if (m2 >= 0).sum() > (m >= 0).sum():
-                            m = m2
-                match[a] = m
-            cur = np.where((match >= 0)[:, None], det[np.maximum(match, 0)], np.nan)
-            # Every marker found, each well inside its gate: nothing to check (most frames).
-            sure = bool(
-                active.all() and (match >= 0).all() and (np.linalg.norm(cur - (last + vel), axis=1) < 0.25 * g).all()
-            )
-            if sure:
-                npred = cur
-            elif nbrs.shape[1]:
-                seen_pos = pos[seen_at[:, None], nbrs]  # (N, k, 2)
-                npred = _neighbour_prediction(last, seen_pos, cur, nbrs)
-                # Rigid-motion check: a match far from where the neighbours put the marker is
-                # another dot (the marker's own is hidden and something else showed up).
-                off = np.linalg.norm(cur - npred, axis=1)
-                bad = (match >= 0) & np.isfinite(off) & (off > g2)
-                match[bad] = -1
-            else:
-                npred = np.full((N, 2), np.nan)
-            lost = np.flatnonzero(match < 0)
-            if lost.size and not sure:
-                free = np.setdiff1d(np.arange(K), match[match >= 0], assume_unique=False)
-                if free.size:
-                    p2 = np.where(np.isfinite(npred[lost]), npred[lost], last[lost])
-                    m2 = _assign(p2, det[free], g2[lost])
-                    hit = m2 >= 0
-                    match[lost[hit]] = free[m2[hit]]
-        found = np.flatnonzero(match >= 0)
-        if found.size:
-            new = det[match[found]]
-            steady = seen_at[found] == prev
-            v = np.zeros((found.size, 2))
-            v[steady] = new[steady] - last[found[steady]]
-            if (~steady).any() and steady.any():
-                # Found again: move on with the face's mean motion, not from a standstill.
-                v[~steady] = v[steady].mean(0)
-            vel[found] = v
-            last[found] = new
-            seen_at[found] = t
-            pos[t, found] = new
-        gone = np.setdiff1d(idx, found)
-        vel[gone] = 0.0
-        prev = t
-
-
-# ---------------------------------------------------------------- names
-
-
-def reading_order(xy) -> np.ndarray:
-    """Indices of points (x right, y DOWN) in reading order: rows top to bottom, each left to right.
-
-    A row is the points within half the median nearest-neighbour distance below its first point.
-    """
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    n = len(xy)
-    if n < 2:
-        return np.arange(n)
-    d = np.sqrt(((xy[:, None] - xy[None]) ** 2).sum(-1))
-    np.fill_diagonal(d, np.inf)
-    tol = 0.5 * float(np.median(d.min(1)))
-    by_y = np.argsort(xy[:, 1], kind="stable")
-    rows, row, top = [], [], None
-    for i in by_y:
-        if row and xy[i, 1] - top > tol:
-            rows.append(row)
-            row = []
-        if not row:
-            top = xy[i, 1]
-        row.append(i)
-    rows.append(row)
-    return np.array([i for r in rows for i in sorted(r, key=lambda i: (xy[i, 0], xy[i, 1]))], dtype=np.int64)
-
-
-def layout_points(layout) -> tuple:
-    """(names, (M, 2) positions, x right and y UP) of a layout.
-
-    layout: a dict {name: (x, y)}, a list of (name, (x, y)) or (name, x, y), the name of one of
-    sample.LAYOUTS ('HUMAN', 'SUZANNE': the 33-marker face), or of a mapping preset whose
-    feature points are those 33 (e.g. 'optitrack_face_33': the preset's marker names, at the
-    HUMAN positions). Positions are the neutral face as the camera sees it, in any scale
-    and offset: x to the image's right (the actor's left), y up.
-    """
-    from . import sample
-
-    if isinstance(layout, str):
-        key = layout.strip()
-        if key.upper() in sample.LAYOUTS:
-            pts = sample.LAYOUTS[key.upper()]
-            return list(pts), np.array([pts[n] for n in pts], dtype=np.float64)
-        from . import mapping
-
-        doc = mapping.load_preset(key)
-        human = sample.LAYOUTS["HUMAN"]
-        m = mapping.mapping_of(doc)
-        missing = [t for t in m.values() if t not in human]
-        if missing:
-            raise FaceLBSError(
-                f"mapping preset {key!r} has no 2D positions for {missing[0]!r} (only the "
-                f"33-marker face's are known): give layout as (name, (x, y)) pairs"
-            )
-        names = list(m)
-        return names, np.array([human[m[n]] for n in names], dtype=np.float64)
-    items = list(layout.items()) if isinstance(layout, dict) else list(layout)
-    names, pts = [], []
-    for it in items:
-        try:
-            if len(it) == 2:
-                name, (x, y) = it
-            else:
-                name, x, y = it
-            x, y = float(x), float(y)
-        except (TypeError, ValueError):
-            raise OptionError(f"a layout entry is (name, (x, y)) or (name, x, y), got {it!r}") from None
-        if not isinstance(name, str) or not name.strip() or not (math.isfinite(x) and math.isfinite(y)):
-            raise OptionError(f"a layout entry needs a non-empty name and finite x, y, got {it!r}")
-        names.append(name)
-        pts.append((x, y))
-    if len(set(names)) != len(names):
-        dup = next(n for i, n in enumerate(names) if n in names[:i])
-        raise OptionError(f"the layout names {dup!r} twice")
-    if len(names) < 2:
-        raise OptionError("a layout needs at least 2 points")
-    return names, np.array(pts, dtype=np.float64)
-
-
-def match_layout(xy_up, layout_xy, *, iterations=30):
-    """Layout index for each point (-1: none), points (K, 2) and layout (M, 2) both y up.
-
-    Both sets are centred on their medians and scaled by their median radius (a stray point or
-    a missing one barely moves them); then, repeatedly, an optimal assignment in which a layout
-    point may also stay unpaired (at the cost of half its spacing to its nearest neighbour,
-    squared, so a missing dot does not push its neighbours along), and the similarity fitted to
-    the pairs, until the assignment stays.
-    """
-    from scipy.optimize import linear_sum_assignment
-
-    from ..transforms import fit_similarity_2d
-
-    P = np.asarray(xy_up, dtype=np.float64)
-    L = np.asarray(layout_xy, dtype=np.float64)
-    K, M = len(P), len(L)
-
-    def norm(a):
-        c = a - np.median(a, axis=0)
-        return c / max(float(np.median(np.sqrt((c * c).sum(1)))), 1e-12)
-
-    Pn = norm(P)
-    T = norm(L)
-    pairs = None
-    for it in range(iterations):
-        dl = np.sqrt(((T[:, None] - T[None]) ** 2).sum(-1))
-        np.fill_diagonal(dl, np.inf)
-        tol = (1.0 if it < 3 else 0.5) * dl.min(1)  # looser while the fit is rough
-        d2 = ((T[:, None] - Pn[None]) ** 2).sum(-1)
-        cost = np.full((M, K + M), 1e18)
-        cost[:, :K] = np.where(d2 <= (tol * tol)[:, None], d2, 1e18)
-        cost[np.arange(M), K + np.arange(M)] = tol * tol
-        r, c = linear_sum_assignment(cost)
-        real = c < K
-        r, c = r[real], c[real]
-        new = (tuple(r.tolist()), tuple(c.tolist()))
-        if new == pairs and it >= 3:
-            break
-        pairs = new
-        if len(r) >= 2:
-            T = fit_similarity_2d(L[r], Pn[c]).apply(L)
-    out = np.full(K, -1, dtype=np.int64)
-    r, c = np.array(pairs[0], dtype=np.int64), np.array(pairs[1], dtype=np.int64)
-    out[c] = r
-    return out
-
-
-def _names_for(neutral_up, neutral_cv, layout):
-    """(order of the neutral markers, their names, warnings)."""
-    n = len(neutral_cv)
-    width = max(2, len(str(n)))
-    auto = [f"M{i + 1:0{width}d}" for i in range(n)]
-    order = reading_order(neutral_cv)
-    if layout is None:
-        return order, auto, []
-    names, pts = layout_points(layout)
-    which = match_layout(neutral_up, pts)
-    warnings = []
-    named = [(which[j], j) for j in range(n) if which[j] >= 0]
-    named.sort()
-    rest = [j for j in order if which[j] < 0]
-    taken = {names[i] for i, _ in named}
-    spare = iter(m for m in auto if m not in taken)
-    out_order = [j for _, j in named] + rest
-    out_names = [names[i] for i, _ in named] + [next(spare) for _ in rest]
-    if rest:
-        warnings.append(
-            f"{len(rest)} marker(s) on the neutral frame match no layout point: named "
-            f"{', '.join(out_names[len(named) :])}"
-        )
-    unused = [names[i] for i in range(len(names)) if i not in {i for i, _ in named}]
-    if unused:
-        shown = ", ".join(unused[:8]) + (", ..." if len(unused) > 8 else "")
-        warnings.append(f"{len(unused)} layout point(s) have no marker on the neutral frame: {shown}")
-    return np.array(out_order, dtype=np.int64), out_names, warnings
-
-
-# ---------------------------------------------------------------- extraction
-
-
-@dataclass
-class _Options:
-    neutral_frame: int
-    layout: object
-    gate: float | None
-    settings: DetectSettings
-
-
-def _extract_options(neutral_frame=0, layout=None, gate=None, **detect) -> _Options:
-    if isinstance(neutral_frame, bool) or not isinstance(neutral_frame, (int, np.integer)) or neutral_frame < 0:
-        raise OptionError(f"neutral_frame must be a whole number >= 0, got {neutral_frame!r}")
-    if gate is not None:
-        gate = _positive(gate, "gate")
-    if layout is not None:
-        layout_points(layout)  # checked now, not after the whole video
-    try:
-        settings = DetectSettings.make(**detect)
-    except TypeError as e:
-        raise OptionError(f"unknown video option: {e}") from None
-    return _Options(int(neutral_frame), layout, gate, settings)
-
-
-class MarkerExtraction:
-    """extract_track in steps, for a caller that must stay responsive (a modal operator).
-
-        ex = MarkerExtraction("take.mp4", color="green")
-        while ex.step():              # a few frames per call
-            ui.progress(ex.fraction)
-        track = ex.result()           # tracking and naming; FaceLBSError if no markers
-        ex.close()                    # (also on cancel; or use it as a context manager)
-
-    Options as extract_track. Opening it reads the first frame (FaceLBSError for a file
-    that is not a readable video or image sequence).
-    """
-
-    def __init__(self, path, *, default_rate=None, **options):
-        self.path = os.fspath(path)
-        self.options = _extract_options(**options)
-        self._source = None
-        self._cv2 = _cv2()
-        try:
-            self._source = _Source(self.path, default_rate)
-            src = self._source
-            self.width, self.height = src.width, src.height
-            self._detector = _Detector(self.options.settings, src.width, src.height, path=self.path)
-            size = (src.height, src.width)
-            prepare = self._detector.prepare
-            # The per-pixel half of the search runs on the decoding thread, beside this one.
-            src.set_work(lambda f: prepare(f) if f.shape[:2] == size else None)
-        except Exception:
-            self.close()
-            raise
-        self._dets = []
-        self._info = None
-        self._done = False
-        self._result = None
-
-    # -- properties
-
-    @property
-    def rate(self) -> float:
-        return self._source.rate
-
-    @property
-    def frames_read(self) -> int:
-        return len(self._dets)
-
-    @property
-    def n_frames(self):
-        """Frames in the take: exact for image sequences and once done, the header's estimate before."""
-        return len(self._dets) if self._done else self._source.n_frames
-
-    @property
-    def fraction(self) -> float:
-        """Progress 0..1 (detection is nearly all the work)."""
-        if self._result is not None:
-            return 1.0
-        if self._done:
-            return 0.99
-        n = self._source.n_frames
-        return 0.0 if not n else min(0.98, len(self._dets) / n)
-
-    @property
-    def done(self) -> bool:
-        return self._done
-
-    # -- work
-
-    def step(self, max_frames=16, max_seconds=None) -> bool:
-        """Read and search up to max_frames frames (or for about max_seconds); False when all are read."""
-        if self._done:
-            return False
-        cv2 = self._cv2
-        t0 = time.perf_counter()
-        threads = cv2.getNumThreads()
-        # One core decodes (the prefetch thread); OpenCV's own pool would fight it for the other.
-        cv2.setNumThreads(1)
-        try:
-            for _ in range(max(1, int(max_frames))):
-                item = self._source.next_frame()
-                if item is None:
-                    self._done = True
-                    break
-                frame, prepared = item
-                if frame.shape[:2] != (self.height, self.width):
-                    raise TrackFormatError(
-                        f"frame is {frame.shape[1]}x{frame.shape[0]}, the first {self.width}x{self.height}",
-                        path=self.path,
-                        frame=len(self._dets),
-                    )
-                k = len(self._dets)
-                det, info = self._detector.detect(frame, prepared=prepared, diagnose=True)
-                if k == self.options.neutral_frame:
-                    self._info = info
-                self._dets.append(det)
-                if max_seconds is not None and time.perf_counter() - t0 >= max_seconds:
-                    break
-        except cv2.error as e:
-            raise TrackFormatError(
-                f"OpenCV failed on the frame: {str(e).strip().splitlines()[-1]}", path=self.path, frame=len(self._dets)
-            ) from None
-        finally:
-            cv2.setNumThreads(threads)
-        return not self._done
-
-    def result(self) -> Track:
-        """The Track (after step() returned False). Raises FaceLBSError when the neutral frame has no markers."""
-        while self.step(256):
-            pass
-        if self._result is not None:
-            return self._result
-        opt = self.options
-        dets = self._dets
-        F = len(dets)
-        src = self._source
-        if opt.neutral_frame >= F:
-            raise FaceLBSError(
-                f"the neutral frame index {opt.neutral_frame} is past the end of the take ({F} frames)", path=self.path
-            )
-        ref = dets[opt.neutral_frame]
-        if len(ref) == 0:
-            raise FaceLBSError(self._no_markers_message(), path=self.path, frame=opt.neutral_frame)
-        xy_cv = track_detections([d.xy for d in dets], opt.neutral_frame, gate=opt.gate)
-        order, names, warnings = _names_for(_to_track_xy(ref.xy, self.height), ref.xy, opt.layout)
-        xy_cv = xy_cv[:, order]
-        pos = np.stack([xy_cv[..., 0] + 0.5, self.height - (xy_cv[..., 1] + 0.5)], axis=-1)
-        notes = [
-            f"markers found in the video: positions are pixels of the {self.width}x{self.height} frame, "
-            f"y up from the bottom edge (Blender's movie-clip convention)",
-            f"{len(names)} markers on the neutral frame (index {opt.neutral_frame}); dot threshold "
-            f"{self._detector.threshold:.0f}",
-        ]
-        notes += src.warnings + warnings
-        gaps = np.isnan(pos[..., 0])
-        if gaps.any():
-            per = gaps.sum(0)
-            worst = np.argsort(-per, kind="stable")[:5]
-            notes.append(
-                f"{100 * gaps.mean():.1f}% gaps (blinks, occlusions, dots not found); most in "
-                + ", ".join(f"{names[j]} ({int(per[j])} frame{'s' if per[j] != 1 else ''})" for j in worst if per[j])
-            )
-        if src.kind == "video" and src.n_frames and abs(src.n_frames - F) > 1:
-            notes.append(f"the video holds {F} frames, its header said {src.n_frames}")
-        self._result = Track(
-            names=list(names),
-            positions=pos,
-            rate=float(src.rate),
-            first_frame=int(src.first_number),
-            units="px",
-            up_axis="Y",
-            source=self.path,
-            rate_from_file=bool(src.rate_from_file),
-            warnings=notes,
-            format=FORMAT,
-        )
-        return self._result
-
-    def _no_markers_message(self) -> str:
-        info = self._info or {}
-        st = self.options.settings
-        d = self._detector
-        what = {"auto": "bright or coloured", "bright": "bright", "dark": "dark", "color": "coloured"}[st.mode]
-        msg = (
-            f"no marker dots found on the neutral frame ({what} dots of radius "
-            f"{d.min_r:g}-{d.max_r:g} px, threshold {d.threshold:.0f}"
-        )
-        peak = info.get("peak")
-        if peak is not None:
-            msg += f"; the strongest spot reaches {peak}"
-        msg += ")"
-        blobs, size_ok, round_ok = info.get("blobs", 0), info.get("size_ok", 0), info.get("round_ok", 0)
-        if blobs and not size_ok:
-            msg += f": {blobs} spot(s) stand out but none is dot-sized (set min_radius / max_radius)"
-        elif size_ok and not round_ok:
-            msg += f": {size_ok} dot-sized spot(s) but none round enough or of the right size once measured"
-        hints = []
-        if peak is not None and peak < d.threshold:
-            hints.append(f"a lower threshold (e.g. threshold={max(1, int(peak * 0.6))})")
-        hints.append("the dots' colour (color='white', 'green', 'blue', 'yellow', 'dark' or an (r, g, b))")
-        hints.append("a region of interest around the face (roi=(x, y, width, height))")
-        return msg + ". Try " + ", ".join(hints)
-
-    def close(self):
-        if self._source is not None:
-            self._source.close()
-            self._source_closed = True
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
-
-
-def extract_track(
-    path,
-    *,
-    progress=None,
-    default_rate=None,
-    neutral_frame=0,
-    layout=None,
-    gate=None,
-    color="auto",
-    min_radius=2.0,
-    max_radius=None,
-    threshold=None,
-    roi=None,
-    scale="auto",
-    min_roundness=0.45,
-) -> Track:
-    """The face markers of a video or image sequence as a 2D Track (pixels, y up; see the module notes).
-
-    progress: called with the fraction done (0..1) every few frames; returning False cancels
-    (ExtractionCancelled, a FaceLBSError). default_rate: fps for an image sequence (and a video
-    that does not say), 24 if None.
-    neutral_frame: index (from 0) of the frame whose dots are the markers; layout: names them
-    (see layout_points), else M01, M02, ... in reading order. gate: how far (px) a marker may move
-    from its predicted position between frames (default: half its distance to its nearest
-    neighbour on the neutral frame; a marker lost and found again by its neighbours' motion may be
-    up to that whole distance, or 2 * gate, away).
-    Detection: color 'auto' (bright or coloured dots), 'bright', 'dark', a name in COLORS or
-    (r, g, b); min_radius / max_radius: dot radius in px (max default: 2% of the frame's
-    shorter side, at least 6); threshold: markerness (0-255) a dot must exceed (default:
-    from the first frame's noise, at least 20); roi: (x, y, width, height) pixels from the
-    top-left corner; scale: search at 1/1, 1/2 or 1/4 resolution ('auto': the coarsest that
-    keeps min_radius a pixel and 360 rows); min_roundness: minor/major axis ratio (0..1).
-    Raises FaceLBSError (TrackFormatError) for a file that cannot be read or decoded and
-    for a neutral frame without dots (saying what to adjust).
-    """
-    with MarkerExtraction(
-        path,
-        default_rate=default_rate,
-        neutral_frame=neutral_frame,
-        layout=layout,
-        gate=gate,
-        color=color,
-        min_radius=min_radius,
-        max_radius=max_radius,
-        threshold=threshold,
-        roi=roi,
-        scale=scale,
-        min_roundness=min_roundness,
-    ) as ex:
-        while ex.step(16):
-            if progress is not None and progress(ex.fraction) is False:
-                raise ExtractionCancelled("cancelled", path=path)
-        track = ex.result()
-    if progress is not None:
-        progress(1.0)
-    return track
