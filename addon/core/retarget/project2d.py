@@ -256,6 +256,58 @@ def _surface_w(uv, basis, verts, tris, w_start, index=None, ray_cast=None):
     return out
 
 
+def _motion_inputs(positions2d, neutral_2d, feature_points, sim, depth):
+    """motion_3d_from_2d's inputs, checked: positions (F, M, 2), neutral (M, 2), feature points (M, 3), depth."""
+    p = np.asarray(positions2d, dtype=np.float64)
+    if p.ndim != 3 or p.shape[2] != 2:
+        raise FaceLBSError(f"2D positions must be (frames, markers, 2), got shape {p.shape}")
+    M = p.shape[1]
+    n2 = as_points(neutral_2d, "neutral 2D positions")
+    fp = as_points(feature_points, "feature points", 3)
+    if len(n2) != M or len(fp) != M:
+        raise FaceLBSError(f"{M} markers in the take, {len(n2)} neutral positions, {len(fp)} feature points")
+    missing = np.flatnonzero(~np.isfinite(n2).all(1))
+    if missing.size:
+        raise FaceLBSError(
+            "the marker has no neutral 2D position; fill the neutral frame first", marker=int(missing[0])
+        )
+    if not np.isfinite(fp).all():
+        raise FaceLBSError("feature points must all be finite")
+    mode = str(depth).upper()
+    if mode not in DEPTH_MODES:
+        raise FaceLBSError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
+    if not isinstance(sim, Sim2D):
+        raise FaceLBSError("sim must be a Sim2D (from face_map_2d)")
+    return p, n2, fp, mode
+
+
+def _surface_depth(uv, gap, fp_uv, fp_w, basis, mesh, mesh_index, occlusion_tol, ray_cast):
+    """SURFACE depth: offsets dw (F, M), rays that missed (F, M), hidden feature points (M,)."""
+    F, M = gap.shape
+    w = basis[2]
+    dw = np.zeros((F, M))
+    verts, tris = _check_mesh(mesh)
+    vw = verts @ w
+    size = float(np.ptp(verts, axis=0).max()) or 1.0
+    # Start well in front of everything, so the first hit is what the camera sees.
+    w_start = max(float(vw.max()), float(fp_w.max())) + 0.1 * size
+    ok = ~gap
+    rays = np.concatenate([fp_uv, uv[ok]])
+    hit_w = _surface_w(rays, basis, verts, tris, w_start, mesh_index, ray_cast)
+    h0, ht = hit_w[:M], hit_w[M:]
+    occluded = np.isfinite(h0) & (h0 - fp_w > float(occlusion_tol) * size)
+    # A neutral ray that misses (feature point on the outline) is measured from the point itself.
+    h0 = np.where(np.isfinite(h0), h0, fp_w)
+    d = np.zeros((F, M))
+    d[ok] = ht - np.broadcast_to(h0, (F, M))[ok]
+    miss = np.zeros((F, M), dtype=bool)
+    miss[ok] = ~np.isfinite(ht)
+    use = ok & ~miss & ~occluded[None]
+    dw[use] = d[use]
+    missed = miss & ~occluded[None]
+    return dw, missed, occluded
+
+
 def motion_3d_from_2d(
     positions2d,
     neutral_2d,
@@ -295,56 +347,18 @@ def motion_3d_from_2d(
 
     NaN samples (gaps) stay NaN. Every marker needs a neutral position.
     """
-    p = np.asarray(positions2d, dtype=np.float64)
-    if p.ndim != 3 or p.shape[2] != 2:
-        raise FaceLBSError(f"2D positions must be (frames, markers, 2), got shape {p.shape}")
-    F, M, _ = p.shape
-    n2 = as_points(neutral_2d, "neutral 2D positions")
-    fp = as_points(feature_points, "feature points", 3)
-    if len(n2) != M or len(fp) != M:
-        raise FaceLBSError(f"{M} markers in the take, {len(n2)} neutral positions, {len(fp)} feature points")
-    missing = np.flatnonzero(~np.isfinite(n2).all(1))
-    if missing.size:
-        raise FaceLBSError(
-            "the marker has no neutral 2D position; fill the neutral frame first", marker=int(missing[0])
-        )
-    if not np.isfinite(fp).all():
-        raise FaceLBSError("feature points must all be finite")
-    mode = str(depth).upper()
-    if mode not in DEPTH_MODES:
-        raise FaceLBSError(f"depth must be one of {', '.join(DEPTH_MODES)}, got {depth!r}")
-    if not isinstance(sim, Sim2D):
-        raise FaceLBSError("sim must be a Sim2D (from face_map_2d)")
-
+    p, n2, fp, mode = _motion_inputs(positions2d, neutral_2d, feature_points, sim, depth)
     basis = front_basis(view_axis, up_axis)
     u, v, w = basis
     fp_uv, fp_w = _plane(fp, basis)
     duv = sim.apply_vectors(p - n2[None])  # (F, M, 2); NaN stays NaN
     uv = fp_uv[None] + duv
     gap = ~np.isfinite(uv).all(2)
-    dw = np.zeros((F, M))
-    missed = np.zeros((F, M), dtype=bool)
-    occluded = np.zeros(M, dtype=bool)
     if mode == "SURFACE":
-        verts, tris = _check_mesh(mesh)
-        vw = verts @ w
-        size = float(np.ptp(verts, axis=0).max()) or 1.0
-        # Start well in front of everything, so the first hit is what the camera sees.
-        w_start = max(float(vw.max()), float(fp_w.max())) + 0.1 * size
-        ok = ~gap
-        rays = np.concatenate([fp_uv, uv[ok]])
-        hit_w = _surface_w(rays, basis, verts, tris, w_start, mesh_index, ray_cast)
-        h0, ht = hit_w[:M], hit_w[M:]
-        occluded = np.isfinite(h0) & (h0 - fp_w > float(occlusion_tol) * size)
-        # A neutral ray that misses (feature point on the outline) is measured from the point itself.
-        h0 = np.where(np.isfinite(h0), h0, fp_w)
-        d = np.zeros((F, M))
-        d[ok] = ht - np.broadcast_to(h0, (F, M))[ok]
-        miss = np.zeros((F, M), dtype=bool)
-        miss[ok] = ~np.isfinite(ht)
-        use = ok & ~miss & ~occluded[None]
-        dw[use] = d[use]
-        missed = miss & ~occluded[None]
+        dw, missed, occluded = _surface_depth(uv, gap, fp_uv, fp_w, basis, mesh, mesh_index, occlusion_tol, ray_cast)
+    else:
+        F, M = gap.shape
+        dw, missed, occluded = np.zeros((F, M)), np.zeros((F, M), dtype=bool), np.zeros(M, dtype=bool)
     # Displacements added to the feature points: a neutral sample gives the feature point bit for bit.
     out = fp[None] + duv[..., :1] * u + duv[..., 1:] * v + dw[..., None] * w
     out[gap] = np.nan
@@ -356,6 +370,45 @@ def motion_3d_from_2d(
             residuals=None if sim.residuals is None else np.array(sim.residuals),
         )
     return out
+
+
+def _track_pixels(track: Track, neutral_index, y_down):
+    """The 2D track's positions with y up (F, M, 2) and the neutral frame's index, every marker seen there."""
+    if track.dims != 2:
+        raise FaceLBSError(f"lifting to 3D needs a 2D track; this one is {track.dims}D", path=track.source or None)
+    n = track.n_frames
+    if not 0 <= int(neutral_index) < n:
+        raise FaceLBSError(
+            f"neutral frame index {neutral_index} is outside the take (0..{n - 1})", path=track.source or None
+        )
+    p = np.array(track.positions, dtype=np.float64)
+    if y_down:
+        # Stabilization and the face map see y up; the flip's offset is absorbed by the maps.
+        p = flip_y(p)
+    nf = int(neutral_index)
+    neutral = p[nf]
+    unseen = np.flatnonzero(~np.isfinite(neutral).all(1))
+    if unseen.size:
+        raise FaceLBSError(
+            "the marker is missing at the neutral frame; fill its gaps or pick another frame",
+            path=track.source or None,
+            frame=track.first_frame + nf,
+            marker=track.names[int(unseen[0])],
+        )
+    return p, nf
+
+
+def _stable_indices(track: Track, stable) -> list:
+    """Marker indices of the stable markers, given by name or index."""
+    idx = []
+    for s in stable:
+        if isinstance(s, str):
+            if s not in track.names:
+                raise FaceLBSError("the stable marker is not in the track", path=track.source or None, marker=s)
+            idx.append(track.names.index(s))
+        else:
+            idx.append(int(s))
+    return idx
 
 
 def lift_track(
@@ -385,37 +438,11 @@ def lift_track(
     the marker is still lifted). Returns (Track (dims 3, units of the mesh), Lift2DInfo); the
     Track's warnings carry the info's notes.
     """
-    if track.dims != 2:
-        raise FaceLBSError(f"lifting to 3D needs a 2D track; this one is {track.dims}D", path=track.source or None)
-    n = track.n_frames
-    if not 0 <= int(neutral_index) < n:
-        raise FaceLBSError(
-            f"neutral frame index {neutral_index} is outside the take (0..{n - 1})", path=track.source or None
-        )
-    p = np.array(track.positions, dtype=np.float64)
-    if y_down:
-        # Stabilization and the face map see y up; the flip's offset is absorbed by the maps.
-        p = flip_y(p)
-    nf = int(neutral_index)
+    p, nf = _track_pixels(track, neutral_index, y_down)
     neutral = p[nf]
-    unseen = np.flatnonzero(~np.isfinite(neutral).all(1))
-    if unseen.size:
-        raise FaceLBSError(
-            "the marker is missing at the neutral frame; fill its gaps or pick another frame",
-            path=track.source or None,
-            frame=track.first_frame + nf,
-            marker=track.names[int(unseen[0])],
-        )
     series = stable_res = None
     if stable is not None:
-        idx = []
-        for s in stable:
-            if isinstance(s, str):
-                if s not in track.names:
-                    raise FaceLBSError("the stable marker is not in the track", path=track.source or None, marker=s)
-                idx.append(track.names.index(s))
-            else:
-                idx.append(int(s))
+        idx = _stable_indices(track, stable)
         p, series, stable_res = stabilize_2d(p, neutral, idx, min_markers=min_stable)
         neutral = p[nf]
     sim = face_map_2d(neutral, feature_points, view_axis, up_axis=up_axis, weights=map_weights)

@@ -515,20 +515,9 @@ def _fill_bad_frames(rot, t, good, max_gap):
     return interp
 
 
-def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, first_frame=0) -> Stabilization:
-    """Take the rigid head motion out of a 3D take (see Stabilization for what comes back).
-
-    positions (F, M, 3) capture; neutral_positions (M, 3) (e.g. from neutral_pose);
-    stable: indices of at least 3 markers that move rigidly with the skull (e.g.
-    choose_stable_markers), seen at the neutral pose and not on a line there.
-    Per frame, the rotation and translation that best put the visible stable markers
-    onto their neutral positions (Kabsch) is applied to every marker. Frames with
-    fewer than 3 visible stable markers (or only ones close to a line) are flagged:
-    gaps of at most ``max_gap`` frames between good frames are interpolated, others
-    hold the last good transform. names / first_frame only make warnings read like the file.
-    """
-    p, ref, names = _take_and_neutral(positions, neutral_positions, names)
-    n_frames, m = p.shape[:2]
+def _checked_stable(stable, ref, names, n_frames, max_gap):
+    """The stable marker indices (list) and their neutral positions, after checking them and max_gap."""
+    m = len(ref)
     if isinstance(max_gap, bool) or not isinstance(max_gap, (int, np.integer)) or max_gap < 0:
         raise FaceLBSError(
             f"the longest stabilization gap to interpolate must be a whole number of frames >= 0, not {max_gap!r}"
@@ -552,29 +541,11 @@ def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, f
         raise FaceLBSError("the stable markers lie (almost) on a line: add one off that line")
     if n_frames == 0:
         raise FaceLBSError("the take has no frames to stabilize")
+    return stable, nref
 
-    sp = p[:, stable]
-    vis = np.isfinite(sp).all(axis=2)
-    rot, t, _, good = _fit_batch(sp, nref, vis.astype(np.float64), False, _STAB_SPREAD)
-    if not good.any():
-        raise FaceLBSError(
-            "no frame of the take has 3 stable markers seen off a line: "
-            "pick other stable markers or fill their gaps first"
-        )
-    interp = _fill_bad_frames(rot, t, good, int(max_gap))
-    flagged = ~good
 
-    out = np.einsum("fab,fmb->fma", rot, p) + t[:, None]
-    d2 = np.sum((out[:, stable] - nref[None]) ** 2, axis=2)  # NaN where not seen
-    n_vis = vis.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        residual = np.sqrt(np.where(vis, d2, 0.0).sum(axis=1) / n_vis)
-        fitted = vis & good[:, None]
-        per = np.sqrt(np.where(fitted, d2, 0.0).sum(axis=0) / fitted.sum(axis=0))
-    residual[n_vis == 0] = np.nan
-    marker_residual = np.full(m, np.nan)
-    marker_residual[stable] = per
-
+def _stabilize_notes(flagged, interp, stable, sp, nref, ref, names, first_frame):
+    """Warnings of a stabilization: frames without a fit, stable markers sliding on the skull."""
     notes = []
     if flagged.any():
         held = flagged & ~interp
@@ -602,6 +573,48 @@ def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, f
                 f"stable markers moving against the others (std of their distances to the rest): "
                 f"{txt}; consider leaving them out of the stable set"
             )
+    return notes
+
+
+def stabilize(positions, neutral_positions, stable, *, max_gap=10, names=None, first_frame=0) -> Stabilization:
+    """Take the rigid head motion out of a 3D take (see Stabilization for what comes back).
+
+    positions (F, M, 3) capture; neutral_positions (M, 3) (e.g. from neutral_pose);
+    stable: indices of at least 3 markers that move rigidly with the skull (e.g.
+    choose_stable_markers), seen at the neutral pose and not on a line there.
+    Per frame, the rotation and translation that best put the visible stable markers
+    onto their neutral positions (Kabsch) is applied to every marker. Frames with
+    fewer than 3 visible stable markers (or only ones close to a line) are flagged:
+    gaps of at most ``max_gap`` frames between good frames are interpolated, others
+    hold the last good transform. names / first_frame only make warnings read like the file.
+    """
+    p, ref, names = _take_and_neutral(positions, neutral_positions, names)
+    n_frames, m = p.shape[:2]
+    stable, nref = _checked_stable(stable, ref, names, n_frames, max_gap)
+
+    sp = p[:, stable]
+    vis = np.isfinite(sp).all(axis=2)
+    rot, t, _, good = _fit_batch(sp, nref, vis.astype(np.float64), False, _STAB_SPREAD)
+    if not good.any():
+        raise FaceLBSError(
+            "no frame of the take has 3 stable markers seen off a line: "
+            "pick other stable markers or fill their gaps first"
+        )
+    interp = _fill_bad_frames(rot, t, good, int(max_gap))
+    flagged = ~good
+
+    out = np.einsum("fab,fmb->fma", rot, p) + t[:, None]
+    d2 = np.sum((out[:, stable] - nref[None]) ** 2, axis=2)  # NaN where not seen
+    n_vis = vis.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        residual = np.sqrt(np.where(vis, d2, 0.0).sum(axis=1) / n_vis)
+        fitted = vis & good[:, None]
+        per = np.sqrt(np.where(fitted, d2, 0.0).sum(axis=0) / fitted.sum(axis=0))
+    residual[n_vis == 0] = np.nan
+    marker_residual = np.full(m, np.nan)
+    marker_residual[stable] = per
+
+    notes = _stabilize_notes(flagged, interp, stable, sp, nref, ref, names, first_frame)
     return Stabilization(
         rotations=rot,
         translations=t,
