@@ -130,6 +130,9 @@ class Option:
     # The dialog shows it only when this other (bool or enum) option is on / not 'NONE'.
     active_if: str = ""
     cli: bool = True  # the command line gets a --flag for it
+    what: str = ""  # how messages name it ('' = the label in lower case)
+    nonnegative: bool = False  # refused below 0 (min and max are the UI's bounds)
+    strict_items: bool = True  # only the items are allowed (False: a parser checks the value)
 
 
 def _opt(default, **meta) -> Any:
@@ -147,6 +150,7 @@ class ImportOptions:
     # Alignment
     align: str = _opt(
         "AUTO",
+        what="alignment",
         label="Align",
         description="How the track's coordinates map onto the face",
         section="align",
@@ -154,6 +158,7 @@ class ImportOptions:
     )
     neutral_frame: int = _opt(
         0,
+        what="neutral frame",
         label="Neutral Frame",
         section="align",
         min=0,
@@ -163,6 +168,7 @@ class ImportOptions:
     )
     neutral_frame_end: int = _opt(
         -1,
+        what="neutral range end",
         label="Neutral End",
         section="align",
         min=-1,
@@ -172,6 +178,7 @@ class ImportOptions:
     )
     up_axis: str = _opt(
         "FILE",
+        what="up axis",
         label="Capture Up",
         section="align",
         items=UP_AXIS_ITEMS,
@@ -180,6 +187,7 @@ class ImportOptions:
     )
     orientation: str = _opt(
         "AUTO",
+        strict_items=False,
         label="Orientation",
         section="align",
         items=ORIENTATION_ITEMS,
@@ -188,6 +196,7 @@ class ImportOptions:
     )
     mesh_up: str = _opt(
         "AUTO",
+        what="mesh up axis",
         label="Mesh Up",
         section="align",
         items=MESH_UP_ITEMS,
@@ -221,6 +230,7 @@ class ImportOptions:
     )
     gain: float = _opt(
         1.0,
+        nonnegative=True,
         label="Gain",
         section="retarget",
         min=0.0,
@@ -244,6 +254,7 @@ class ImportOptions:
     )
     max_gap: int = _opt(
         10,
+        what="longest gap to fill",
         label="Max Gap",
         section="gaps",
         min=0,
@@ -253,6 +264,7 @@ class ImportOptions:
     )
     fill_method: str = _opt(
         "PCHIP",
+        what="gap-fill method",
         label="Method",
         section="gaps",
         items=FILL_METHOD_ITEMS,
@@ -267,6 +279,7 @@ class ImportOptions:
     )
     cutoff_hz: float = _opt(
         10.0,
+        what="jitter filter cutoff",
         label="Cutoff",
         section="gaps",
         min=0.01,
@@ -276,6 +289,7 @@ class ImportOptions:
     )
     filter_method: str = _opt(
         "BUTTERWORTH",
+        what="jitter filter",
         label="Filter",
         section="gaps",
         items=FILTER_METHOD_ITEMS,
@@ -285,6 +299,7 @@ class ImportOptions:
     # Timing
     rate_mode: str = _opt(
         "RESAMPLE",
+        what="rate mode",
         label="Rate",
         section="timing",
         items=RATE_MODE_ITEMS,
@@ -305,6 +320,7 @@ class ImportOptions:
     )
     frame_offset: int = _opt(
         0,
+        what="frame offset",
         label="Frame Offset",
         section="timing",
         description="Scene frames added to the scene's start frame for the first sample",
@@ -339,6 +355,7 @@ class ImportOptions:
     )
     units: str = _opt(
         "FILE",
+        what="units",
         label="Units",
         section="markers",
         items=UNITS_ITEMS,
@@ -399,7 +416,7 @@ def default(name: str):
 
 def _checked(f, value):
     opt: Option = f.metadata["option"]
-    what = opt.label.lower()
+    what = opt.what or opt.label.lower()
     kind = type(f.default)
     if kind is bool:
         if not isinstance(value, bool):
@@ -424,12 +441,10 @@ def _checked(f, value):
             value = ""
         if not isinstance(value, str):
             raise FaceLBSError(f"the {what} must be text, not {value!r}")
-        if opt.items:
+        if opt.items and opt.strict_items:
             allowed = [i[0] for i in opt.items]
             if value not in allowed:
                 raise FaceLBSError(f"unknown {what} {value!r}; expected one of {', '.join(allowed)}")
-    if opt.min is not None and value < opt.min:
-        raise FaceLBSError(f"the {what} must be {opt.min:g} or more, not {value:g}")
-    if opt.max is not None and value > opt.max:
-        raise FaceLBSError(f"the {what} must be {opt.max:g} or less, not {value:g}")
+    if opt.nonnegative and value < 0:
+        raise FaceLBSError(f"the {what} must be a number >= 0, not {value:g}")
     return value
