@@ -33,7 +33,7 @@ import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 
 import addon  # noqa: E402
-from addon.blender import pipeline, vgroups  # noqa: E402
+from addon.blender import anim, pipeline, vgroups  # noqa: E402
 from addon.core.capture import sample  # noqa: E402
 from addon.core.deform import weights  # noqa: E402
 
@@ -249,7 +249,7 @@ def bench_bake(ctx):
             co = basis.copy()
             co[:, a] += W[:, c] * scale[j, a]
             key.key_blocks[name].points.foreach_set("co", np.ascontiguousarray(co, dtype=np.float32).ravel())
-            fc = pipeline.anim.find_fcurve(key, pipeline._key_path(name))
+            fc = anim.find_fcurve(key, pipeline.key_path(name))
             kv = np.empty(2 * len(frames), dtype=np.float32)
             kv[0::2] = frames
             kv[1::2] = dF[:, j, a] / scale[j, a]

@@ -86,13 +86,9 @@ def vertex_coords(ob) -> np.ndarray:
 
 
 def write_take(take, out: Path) -> Path:
-    """The take as a capture file: C3D in millimetres (CSV in metres if this build has no C3D writer)."""
-    try:
-        from addon.core.capture.readers.c3d import write_c3d
-    except ImportError:
-        path = out / "demo_take.csv"
-        sample.write_csv(dataclasses.replace(take, units="m"), path)
-        return path
+    """The take as a capture file: C3D in millimetres, as capture systems write it."""
+    from addon.core.capture.readers.c3d import write_c3d
+
     path = out / "demo_take.c3d"
     # Blender units are metres; capture systems write millimetres (POINT:UNITS 'mm').
     write_c3d(path, dataclasses.replace(take, positions=take.positions * 1000.0, units="mm"))
@@ -193,16 +189,6 @@ def _run(api, args, out, blend_path, video_path, contact_path, video_frames) -> 
     verts = vertex_coords(ob)
     say(f"Suzanne subdivided to {len(verts):,} vertices")
 
-    # Head stabilization turns the head motion into an object transform; a pipeline without it
-    # would bake the turn into the shape keys and tear the face, so that take holds the head still.
-    opts, _missing = cli.accepted_kwargs(
-        api.pipeline.import_track,
-        {"stabilize": True, "head_motion": "EMPTY", "orientation": "AUTO", "stable_markers": ""},
-    )
-    stabilized = "stabilize" in opts and "head_motion" in opts
-    # AUTO alignment fits the take onto the face (units, axes, position); without the fitting
-    # options it means NONE and the file must be in Suzanne's own coordinates (metres).
-    fitted = "orientation" in opts
     neutral = sample.place_markers(verts, front_axis="-Y", up_axis="Z", layout="SUZANNE")
     take = sample.sample_performance(
         neutral,
@@ -211,17 +197,13 @@ def _run(api, args, out, blend_path, video_path, contact_path, video_frames) -> 
         seed=0,
         jitter=0.0005,
         gap=GAP,
-        head_motion=stabilized,
+        head_motion=True,
         head_turn=HEAD_TURN,
         head_nod=HEAD_NOD,
     )
-    if fitted:
-        take_path = write_take(take, out)
-    else:
-        take_path = out / "demo_take.csv"
-        sample.write_csv(dataclasses.replace(take, units="m"), take_path)
+    take_path = write_take(take, out)
     say(
-        f"sample performance: {take.summary()}, head motion {'on' if stabilized else 'off'}, "
+        f"sample performance: {take.summary()}, head motion on, "
         f"gap {GAP[0]} frames {GAP[1]}-{GAP[1] + GAP[2] - 1} -> {take_path}"
     )
 
@@ -234,11 +216,12 @@ def _run(api, args, out, blend_path, video_path, contact_path, video_frames) -> 
         api,
         ob,
         str(take_path),
-        align="AUTO" if fitted else "NONE",
+        # AUTO fits the millimetre take onto Suzanne; the head motion goes onto an empty the face follows.
+        align="AUTO",
         take_name=TAKE_NAME,
-        stabilize=True if stabilized else None,
-        head_motion="EMPTY" if stabilized else None,
-        stable_markers=stable if "stable_markers" in opts else None,
+        stabilize=True,
+        head_motion="EMPTY",
+        stable_markers=stable,
         method=args.method.upper(),
         falloff=args.falloff.upper(),
         scene=scene,

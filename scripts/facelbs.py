@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import inspect
 import math
 import os
 import re
@@ -73,6 +72,60 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
+def _import_options_module():
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    return importlib.import_module("addon.core.take.options")
+
+
+def _flag(name) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_import_options(ap):
+    """A --flag for every import option that ImportOptions offers the command line (its one declaration):
+    bools as --x / --no-x, choices in any case; left out, an option keeps the pipeline's default."""
+    options = _import_options_module()
+    group = ap.add_argument_group("import options (see the README's import options table)")
+    for f, opt in options.option_fields():
+        if not opt.cli:
+            continue
+        kind = type(f.default)
+        text = f"{opt.description} (default {f.default!r})"
+        if kind is bool:
+            group.add_argument(_flag(f.name), dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+                               help=text)  # fmt: skip
+        elif opt.items:
+            shown = "|".join(i[0] for i in opt.items) if len(opt.items) <= 8 else "NAME"
+            group.add_argument(_flag(f.name), dest=f.name, type=str.upper, metavar=shown, help=text)
+        else:
+            group.add_argument(_flag(f.name), dest=f.name, type=kind, metavar=kind.__name__.upper(), help=text)
+
+
+def import_options(args):
+    """The ImportOptions the arguments ask for; a bad value is one error naming its flag."""
+    options = _import_options_module()
+    wanted = {f.name: getattr(args, f.name) for f, opt in options.option_fields() if opt.cli}
+    wanted = {k: v for k, v in wanted.items() if v is not None}
+    if isinstance(args.neutral_value, tuple):
+        wanted["neutral_frame"], wanted["neutral_frame_end"] = args.neutral_value
+    else:
+        wanted["neutral_frame"] = args.neutral_value
+    if args.take_name:
+        wanted["take_name"] = args.take_name
+    FaceLBSError = importlib.import_module("addon.core.errors").FaceLBSError
+    for name, value in wanted.items():
+        try:
+            options.ImportOptions.from_kwargs(**{name: value})
+        except FaceLBSError as err:
+            flag = "--neutral" if name.startswith("neutral_frame") else _flag(name)
+            raise UsageError(f"{flag}: {_one_line(err)}") from None
+    try:
+        return options.ImportOptions.from_kwargs(**wanted)
+    except FaceLBSError as err:
+        raise UsageError(f"options: {_one_line(err)}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(
         prog=PROG, description=__doc__.split("\n\n")[0], epilog="Exit codes: 0 done, 1 bad input, 2 internal error."
@@ -91,29 +144,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the rest pose: sample index from 0 (after the frame range and resampling), "
         "or a range A-B where the pipeline accepts one (default 0)",
     )
-    ap.add_argument("--align", default="AUTO", help="AUTO or NONE (track in the face's local coordinates)")
-    ap.add_argument(
-        "--stabilize",
-        action=argparse.BooleanOptionalAction,
-        default=None,
-        help="remove (or keep, --no-stabilize) the head's rigid motion in the markers before "
-        "the bake (default: the pipeline's)",
-    )
-    ap.add_argument(
-        "--head-motion",
-        metavar="MODE",
-        help="what becomes of the removed head motion: NONE (dropped) or EMPTY (keyed on an "
-        "empty <face>.HEAD the face follows)",
-    )
-    ap.add_argument(
-        "--stable-markers",
-        metavar="'A, B, C'",
-        help="the markers that move only with the skull, for --stabilize (default: chosen automatically)",
-    )
     ap.add_argument("--method", default="EUCLIDEAN", help="clustering method (default EUCLIDEAN)")
     ap.add_argument("--falloff", default="PAPER_AXIS", help="PAPER_AXIS (default) or LINEAR")
     ap.add_argument("--mask-group", default="", metavar="GROUP", help="only this vertex group's vertices are clustered")
     ap.add_argument("--take-name", metavar="NAME", help="name of the take (and its action FaceLBS.NAME)")
+    add_import_options(ap)
     ap.add_argument("--out", metavar="RESULT.blend", help="save the baked scene here")
     ap.add_argument(
         "--render",
@@ -231,11 +266,9 @@ def check_args(args):
                 f"--render: {args.render}: expected a movie ({', '.join(VIDEO_FORMATS)}) or "
                 f"a PNG sequence like frames/####.png"
             )
-    args.align = args.align.upper()
     args.method = args.method.upper()
     args.falloff = args.falloff.upper()
-    if args.head_motion is not None:
-        args.head_motion = args.head_motion.upper()
+    args.options = import_options(args)
     return args
 
 
@@ -275,17 +308,6 @@ def load_addon():
         return Addon("addon", registered_here=False)
     addon.register()
     return Addon("addon", registered_here=True)
-
-
-def accepted_kwargs(func, wanted: dict) -> tuple:
-    """(kwargs func declares by name, names it does not): options the running pipeline supports."""
-    params = inspect.signature(func).parameters
-    ok = {
-        k: v
-        for k, v in wanted.items()
-        if k in params and params[k].kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
-    }
-    return ok, [k for k in wanted if k not in ok]
 
 
 # ---------------------------------------------------------------- scene helpers (the demo uses these too)
@@ -700,55 +722,26 @@ def _one_line(text) -> str:
 
 
 def run_pipeline(
-    api,
-    ob,
-    track_path,
-    *,
-    align="AUTO",
-    neutral=0,
-    stabilize=None,
-    head_motion=None,
-    stable_markers=None,
-    method="EUCLIDEAN",
-    falloff="PAPER_AXIS",
-    mask_group="",
-    take_name=None,
-    scene=None,
-    log=None,
-):
-    """import_track -> build_clusters -> bake on ``ob`` with the options this pipeline supports.
+    api, ob, track_path, *, options=None, neutral=None, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="",
+    scene=None, log=None, **import_kwargs,
+):  # fmt: skip
+    """import_track -> build_clusters -> bake on ``ob``.
 
-    neutral: a sample index or an (A, B) range (neutral_frame, neutral_frame_end). None for
-    stabilize / head_motion means the pipeline's default. Options the running pipeline does not
-    declare are refused, except take_name: then it is set as the take's label before the bake
-    (the label names the baked action).
+    options: an ImportOptions, and/or its options as keywords; neutral: a sample index or an (A, B)
+    range (neutral_frame, neutral_frame_end). None means the pipeline's default.
     """
     import bpy
 
     log = log or (lambda step, msg: None)
     pl = api.pipeline
     scene = scene if scene is not None else bpy.context.scene
+    kw = {k: v for k, v in import_kwargs.items() if v is not None}
     if isinstance(neutral, tuple):
-        wanted = {"align": align, "neutral_frame": neutral[0], "neutral_frame_end": neutral[1]}
-    else:
-        wanted = {"align": align, "neutral_frame": neutral}
-    if stabilize is not None:
-        wanted["stabilize"] = bool(stabilize)
-    if head_motion is not None:
-        wanted["head_motion"] = head_motion
-    if stable_markers is not None:
-        wanted["stable_markers"] = stable_markers
-    if take_name:
-        wanted["take_name"] = take_name
-    opts, missing = accepted_kwargs(pl.import_track, wanted)
-    for k, flag in (
-        ("stabilize", "--stabilize"),
-        ("head_motion", "--head-motion"),
-        ("stable_markers", "--stable-markers"),
-        ("neutral_frame_end", "--neutral"),
-    ):
-        if k in missing:
-            raise UsageError(f"{flag}: this FaceLBS version does not support it (pipeline.import_track takes no {k!r})")
+        kw["neutral_frame"], kw["neutral_frame_end"] = neutral
+    elif neutral is not None:
+        kw["neutral_frame"] = neutral
+    opts = options.as_dict() if options is not None else {}
+    opts.update(kw)
 
     def step(what, func, *a, **kw):
         # Bad input keeps the pipeline's own words (file, line, column, marker), led by the step.
@@ -762,8 +755,6 @@ def run_pipeline(
     log("import", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
     for w in res.warnings:
         log("warning", _one_line(w))
-    if take_name and "take_name" in missing:
-        ob.facelbs.take = take_name
     log("take", ob.facelbs.take)
 
     t = time.perf_counter()
@@ -807,22 +798,8 @@ def main(argv=None) -> int:
         if ob.name in vl.objects:
             vl.objects.active = ob
             ob.select_set(True)
-        run_pipeline(
-            api,
-            ob,
-            args.track,
-            align=args.align,
-            neutral=args.neutral_value,
-            stabilize=args.stabilize,
-            head_motion=args.head_motion,
-            stable_markers=args.stable_markers,
-            method=args.method,
-            falloff=args.falloff,
-            mask_group=args.mask_group,
-            take_name=args.take_name,
-            scene=scene,
-            log=log,
-        )
+        run_pipeline(api, ob, args.track, options=args.options, method=args.method, falloff=args.falloff,
+                     mask_group=args.mask_group, scene=scene, log=log)  # fmt: skip
 
         s = ob.facelbs
         if args.frame_range is not None:

@@ -26,13 +26,12 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
-from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
+from bpy.props import BoolProperty, StringProperty
 
 from ..core.errors import FaceLBSError
 from ..core.track import Track
-from . import pipeline
-from .operators import _FaceOperator
-from .props import ALIGN_ITEMS
+from . import options_ui, pipeline
+from .operators import FaceOperator
 
 FORMAT = "movieclip"
 
@@ -217,17 +216,8 @@ def _filled(p, ok, fallback):
     return out
 
 
-def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, replace=False) -> list:
-    """Write a 2D pixel Track (y up) into a movie clip as one Blender track per marker.
-
-    Row i lands on scene frame ``frame_start + i`` (default ``track.first_frame``,
-    track_from_clip's convention), i.e. clip frame ``frame_start + i - clip.frame_start + 1``.
-    Each sample becomes a marker (offset 0); each gap starts with a muted marker
-    so Blender shows it as a gap. tracking_object: a name (made if missing) or
-    None/'' for the camera. A track of the same name already there is an error
-    unless ``replace``, which rewrites its markers. Returns the track names.
-    track_from_clip reads the result back exactly (to float32, Blender's storage).
-    """
+def _check_clip_track(clip, track) -> list:
+    """The track's marker names, once it is known to fit a movie clip (2D pixels, y up, the clip's rate)."""
     if track.dims != 2:
         raise FaceLBSError(
             f"{_where(clip)}: only 2D tracks go into a movie clip, this one is {track.dims}D", path=track.source or None
@@ -252,6 +242,53 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
             f"resample the track to {clip_rate:g} Hz first",
             path=track.source or None,
         )
+    return names
+
+
+def _write_markers(clip, obj, t, m, pj, ok, clip_frames, size, span):
+    """One track's markers from a marker's pixels pj (F, 2): a sample each, a muted one opening each gap."""
+    rows, keep = _marker_rows(ok)
+    want = clip_frames[rows]
+    co = (_filled(pj, ok, 0.5 * size)[rows] / size).astype(np.float32)
+    if t is None:
+        t = obj.tracks.new(name=m, frame=int(want[0]))
+        if t.name != m:
+            raise FaceLBSError(f"{_where(clip, obj)}: Blender named the new track {t.name!r}", marker=m)
+        old = np.array([int(want[0])])
+    else:
+        old = _read_markers(t)[0]
+    # insert_frame leaves the search area empty; the first marker's is the track's own.
+    s_min = tuple(t.markers[0].search_min)
+    s_max = tuple(t.markers[0].search_max)
+    for f in np.setdiff1d(want, old):
+        t.markers.insert_frame(int(f))
+    for f in np.setdiff1d(old, want):
+        t.markers.delete_frame(int(f))
+    got = _read_markers(t)[0]
+    if not np.array_equal(got, want):  # Blender keeps markers sorted by frame
+        raise FaceLBSError(
+            f"{_where(clip, obj)}: Blender did not store the markers of {m!r} on frames {span[0]}-{span[1]}", marker=m
+        )
+    n = len(want)
+    t.markers.foreach_set("co", co.ravel())
+    t.markers.foreach_set("mute", ~keep)
+    t.markers.foreach_set("search_min", np.tile(np.array(s_min, dtype=np.float32), n))
+    t.markers.foreach_set("search_max", np.tile(np.array(s_max, dtype=np.float32), n))
+    t.offset = (0.0, 0.0)
+
+
+def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, replace=False) -> list:
+    """Write a 2D pixel Track (y up) into a movie clip as one Blender track per marker.
+
+    Row i lands on scene frame ``frame_start + i`` (default ``track.first_frame``,
+    track_from_clip's convention), i.e. clip frame ``frame_start + i - clip.frame_start + 1``.
+    Each sample becomes a marker (offset 0); each gap starts with a muted marker
+    so Blender shows it as a gap. tracking_object: a name (made if missing) or
+    None/'' for the camera. A track of the same name already there is an error
+    unless ``replace``, which rewrites its markers. Returns the track names.
+    track_from_clip reads the result back exactly (to float32, Blender's storage).
+    """
+    names = _check_clip_track(clip, track)
     w, h = _clip_size(clip)
     size = np.array([w, h], dtype=np.float64)
 
@@ -278,38 +315,8 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
     p = np.asarray(track.positions, dtype=np.float64)
     valid = np.isfinite(p).all(axis=2)
     clip_frames = c0 + np.arange(track.n_frames, dtype=np.int64)
-    center = 0.5 * size
     for j, m in enumerate(names):
-        ok = valid[:, j]
-        rows, keep = _marker_rows(ok)
-        want = clip_frames[rows]
-        co = (_filled(p[:, j], ok, center)[rows] / size).astype(np.float32)
-        t = existing.get(m)
-        if t is None:
-            t = obj.tracks.new(name=m, frame=int(want[0]))
-            if t.name != m:
-                raise FaceLBSError(f"{_where(clip, obj)}: Blender named the new track {t.name!r}", marker=m)
-            old = np.array([int(want[0])])
-        else:
-            old = _read_markers(t)[0]
-        # insert_frame leaves the search area empty; the first marker's is the track's own.
-        s_min = tuple(t.markers[0].search_min)
-        s_max = tuple(t.markers[0].search_max)
-        for f in np.setdiff1d(want, old):
-            t.markers.insert_frame(int(f))
-        for f in np.setdiff1d(old, want):
-            t.markers.delete_frame(int(f))
-        got = _read_markers(t)[0]
-        if not np.array_equal(got, want):  # Blender keeps markers sorted by frame
-            raise FaceLBSError(
-                f"{_where(clip, obj)}: Blender did not store the markers of {m!r} on frames {c0}-{c_end}", marker=m
-            )
-        n = len(want)
-        t.markers.foreach_set("co", co.ravel())
-        t.markers.foreach_set("mute", ~keep)
-        t.markers.foreach_set("search_min", np.tile(np.array(s_min, dtype=np.float32), n))
-        t.markers.foreach_set("search_max", np.tile(np.array(s_max, dtype=np.float32), n))
-        t.offset = (0.0, 0.0)
+        _write_markers(clip, obj, existing.get(m), m, p[:, j], valid[:, j], clip_frames, size, (c0, c_end))
     clip.update_tag()
     return names
 
@@ -317,7 +324,7 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
 # ---------------------------------------------------------------- operator
 
 
-class FACELBS_OT_import_clip(_FaceOperator, bpy.types.Operator):
+class FACELBS_OT_import_clip(FaceOperator, bpy.types.Operator):
     """Import the 2D tracks of a movie clip (Movie Clip Editor) onto the active face, like a track file"""
 
     bl_idname = "facelbs.import_clip"
@@ -330,13 +337,7 @@ class FACELBS_OT_import_clip(_FaceOperator, bpy.types.Operator):
     selected_only: BoolProperty(
         name="Selected Tracks Only", default=False, description="Only the tracks selected in the Movie Clip Editor"
     )
-    align: EnumProperty(name="Align", items=ALIGN_ITEMS, default="AUTO")
-    neutral_frame: IntProperty(
-        name="Neutral Frame",
-        default=0,
-        min=0,
-        description="Index (from 0) of the track sample where the face is at rest",
-    )
+    # align and neutral_frame: the import's own options (added below, options_ui).
 
     @classmethod
     def poll(cls, context):
@@ -389,5 +390,13 @@ class FACELBS_OT_import_clip(_FaceOperator, bpy.types.Operator):
             frame_start=tr.first_frame,
         )
 
+
+options_ui.add_properties(
+    FACELBS_OT_import_clip,
+    options_ui.import_properties(
+        ("align", "neutral_frame"),
+        neutral_frame={"description": "Index (from 0) of the track sample where the face is at rest"},
+    ),
+)
 
 CLASSES = (FACELBS_OT_import_clip,)

@@ -27,8 +27,8 @@ from bpy.props import BoolProperty, CollectionProperty, EnumProperty, IntPropert
 from ..core import track as core_track
 from ..core.capture import mapping as core_mapping
 from ..core.errors import FaceLBSError
-from . import pipeline
-from .operators import _active_mesh, _FaceOperator
+from . import faceobjects, pipeline
+from .operators import FaceOperator, active_mesh
 
 DEPTH_ITEMS = (
     (
@@ -205,65 +205,58 @@ def _unique_temp(existing, i):
         k += 1
 
 
-def rename_markers(ob, renames: dict) -> pipeline.Result:
-    """Rename the take's markers old -> new everywhere FaceLBS keeps a marker's name (see the module notes).
-
-    Checks everything first (unique, valid names; no vertex group or shape key of
-    another take or of the user's in the way), then renames through temporary
-    names so swaps and chains (A -> B, B -> A) work.
-    """
-    pipeline._check_face(ob)
-    s = pipeline._check_track(ob)
-    names = pipeline.marker_names(ob)
-    todo = {o: n for o, n in renames.items() if o in names and n and n != o}
-    if not todo:
-        return pipeline.Result("Nothing to rename: no marker of the take has another feature-point name")
+def _check_renames(ob, names, todo, kb_names):
+    """Unique, valid final names, and no vertex group or shape key of another take or the user's in the way."""
     final = [todo.get(m, m) for m in names]
     seen = {}
     for old, new in zip(names, final):
         if new in seen:
             raise FaceLBSError(f"markers {seen[new]!r} and {old!r} would both be called {new!r}", marker=old)
         seen[new] = old
-    pipeline._check_marker_names(final, None)
-
-    key = ob.data.shape_keys
-    kb_names = set(key.key_blocks.keys()) if key is not None else set()
-    own_groups = set(pipeline._all_group_names(names))
-    own_keys = {pipeline._key_name(m, a) for m in names for a in range(3)}
+    faceobjects.check_marker_names(final, None)
+    own_groups = set(faceobjects.all_group_names(names))
+    own_keys = {faceobjects.key_name(m, a) for m in names for a in range(3)}
     for old, new in todo.items():
-        for g in pipeline._all_group_names([new]):
+        for g in faceobjects.all_group_names([new]):
             if g in ob.vertex_groups and g not in own_groups:
                 raise FaceLBSError(
                     f"{ob.name!r} already has a vertex group {g!r} that is not this take's: rename or remove it first",
                     marker=old,
                 )
         for a in range(3):
-            k = pipeline._key_name(new, a)
+            k = faceobjects.key_name(new, a)
             if k in kb_names and k not in own_keys:
                 raise FaceLBSError(
                     f"{ob.name!r} already has a shape key {k!r} that is not this take's: rename or remove it first",
                     marker=old,
                 )
 
-    empties = {pipeline.ROLE_MARKER: pipeline.marker_empties(ob), pipeline.ROLE_FEATURE: pipeline.feature_points(ob)}
-    tag = {pipeline.ROLE_MARKER: "MK", pipeline.ROLE_FEATURE: "FP"}
-    # (kind, current name, final name) of everything named after a marker.
+
+def _rename_plan(ob, todo, kb_names, empties) -> list:
+    """(kind, current name or ID, final name) of everything named after a renamed marker."""
+    tag = {faceobjects.ROLE_MARKER: "MK", faceobjects.ROLE_FEATURE: "FP"}
     plan = []
     for old, new in todo.items():
-        for g_old, g_new in zip(pipeline._all_group_names([old]), pipeline._all_group_names([new])):
+        for g_old, g_new in zip(faceobjects.all_group_names([old]), faceobjects.all_group_names([new])):
             if g_old in ob.vertex_groups:
                 plan.append(("GROUP", g_old, g_new))
         for a in range(3):
-            if pipeline._key_name(old, a) in kb_names:
-                plan.append(("KEY", pipeline._key_name(old, a), pipeline._key_name(new, a)))
+            if faceobjects.key_name(old, a) in kb_names:
+                plan.append(("KEY", faceobjects.key_name(old, a), faceobjects.key_name(new, a)))
         for role, objs in empties.items():
             e = objs.get(old)
             if e is None:
                 continue
             plan.append(("OBJECT", e, f"{ob.name}.{tag[role]}.{new}"))
             act = e.animation_data.action if e.animation_data is not None else None
-            if act is not None and act.get(pipeline.ROLE) == pipeline.ROLE_MARKER_ACTION and act.name == e.name:
+            if act is not None and act.get(faceobjects.ROLE) == faceobjects.ROLE_MARKER_ACTION and act.name == e.name:
                 plan.append(("ACTION", act, f"{ob.name}.{tag[role]}.{new}"))
+    return plan
+
+
+def _apply_plan(ob, plan, kb_names):
+    """Rename through temporary names first, so swaps and chains (A -> B, B -> A) work."""
+    key = ob.data.shape_keys
 
     def rename(kind, item, name):
         if kind == "GROUP":
@@ -283,10 +276,33 @@ def rename_markers(ob, renames: dict) -> pipeline.Result:
         temp.append((kind, t if kind in ("GROUP", "KEY") else item, name))
     for kind, item, name in temp:
         rename(kind, item, name)
+
+
+def rename_markers(ob, renames: dict) -> pipeline.Result:
+    """Rename the take's markers old -> new everywhere FaceLBS keeps a marker's name (see the module notes).
+
+    Checks everything first (unique, valid names; no vertex group or shape key of
+    another take or of the user's in the way), then renames through temporary
+    names so swaps and chains (A -> B, B -> A) work.
+    """
+    faceobjects.check_face(ob)
+    s = faceobjects.check_track(ob)
+    names = pipeline.marker_names(ob)
+    todo = {o: n for o, n in renames.items() if o in names and n and n != o}
+    if not todo:
+        return pipeline.Result("Nothing to rename: no marker of the take has another feature-point name")
+    key = ob.data.shape_keys
+    kb_names = set(key.key_blocks.keys()) if key is not None else set()
+    _check_renames(ob, names, todo, kb_names)
+    empties = {
+        faceobjects.ROLE_MARKER: pipeline.marker_empties(ob),
+        faceobjects.ROLE_FEATURE: pipeline.feature_points(ob),
+    }
+    _apply_plan(ob, _rename_plan(ob, todo, kb_names, empties), kb_names)
     for objs in empties.values():
         for old, new in todo.items():
             if old in objs:
-                objs[old][pipeline.MARKER_PROP] = new
+                objs[old][faceobjects.MARKER_PROP] = new
     for item in s.markers:
         if item.name in todo:
             item.name = todo[item.name]
@@ -302,7 +318,7 @@ def apply_pairs(ob) -> pipeline.Result:
     m = pairs_dict(ob.facelbs_mapping)
     if not m:
         raise FaceLBSError("the mapping is empty: add pairs, guess them (Auto) or load a mapping first")
-    pipeline._check_track(ob)
+    faceobjects.check_track(ob)
     names = pipeline.marker_names(ob)
     targets = core_mapping.apply_mapping(names, m)
     return rename_markers(ob, {n: t for n, t in zip(names, targets) if t})
@@ -325,14 +341,14 @@ class FACELBS_UL_mapping(bpy.types.UIList):
         row.prop(item, "feature_point", text="", emboss=True)
 
 
-class _MappingOperator(_FaceOperator):
+class _MappingOperator(FaceOperator):
     """The face operators' execute and reports; poll also wants the mapping settings."""
 
     bl_options = {"REGISTER", "UNDO"}
 
     @classmethod
     def poll(cls, context):
-        ob = _active_mesh(context)
+        ob = active_mesh(context)
         if ob is None or not hasattr(ob, "facelbs_mapping"):
             cls.poll_message_set("Select a mesh object (the face)")
             return False
@@ -421,7 +437,7 @@ class FACELBS_OT_mapping_save(_MappingOperator, bpy.types.Operator):
 
     def invoke(self, context, event):
         if not self.filepath:
-            ob = _active_mesh(context)
+            ob = active_mesh(context)
             stem = bpy.path.clean_name(ob.facelbs_mapping.preset or ob.name) if ob is not None else "mapping"
             self.filepath = f"{stem}.json"
         context.window_manager.fileselect_add(self)
@@ -460,12 +476,12 @@ class FACELBS_PT_mapping(bpy.types.Panel):
 
     @classmethod
     def poll(cls, context):
-        ob = _active_mesh(context)
+        ob = active_mesh(context)
         return ob is not None and hasattr(ob, "facelbs_mapping")
 
     def draw(self, context):
         layout = self.layout
-        ob = _active_mesh(context)
+        ob = active_mesh(context)
         pg = ob.facelbs_mapping
         col = layout.column()
         col.use_property_split = True

@@ -16,6 +16,9 @@ from bpy.props import (
     StringProperty,
 )
 
+from .clusters import set_snapping
+from .options_ui import add_properties, import_properties
+
 FALLOFF_ITEMS = (
     ("PAPER_AXIS", "Paper (per axis)", "w_a = 1 - n_a / n_max,a on each axis: groups FP.<marker>.X/.Y/.Z"),
     ("LINEAR", "Linear", "w = 1 - |v - c| / max |v - c| on all axes: one group FP.<marker>"),
@@ -32,85 +35,6 @@ METHOD_ITEMS = (
         "Geodesic",
         "Nearest feature point over the surface: parts not connected to it (eyes, teeth, the other lip) get nothing",
     ),
-)
-ALIGN_ITEMS = (
-    (
-        "AUTO",
-        "Auto",
-        "3D tracks: fit the neutral markers onto the face surface (units, axes, scale, position found "
-        "automatically, marker names keep left/right and up/down right); feature points are the closest "
-        "surface points",
-    ),
-    ("NONE", "None", "Track coordinates are the face object's local coordinates"),
-)
-HEAD_MOTION_ITEMS = (
-    ("NONE", "None", "Drop the head motion the stabilization removed: the face stays where it is"),
-    (
-        "EMPTY",
-        "Empty",
-        "Key the removed head motion onto an empty '<face>.HEAD' and make the face its Child Of "
-        "(inverse set, so the rest pose is unchanged): the head turns like the actor's",
-    ),
-)
-UP_AXIS_ITEMS = (
-    ("FILE", "From File", "The up axis the file states (none: found by the fit)"),
-    ("Y", "Y", "The capture's Y axis points to the top of the head"),
-    ("Z", "Z", "The capture's Z axis points to the top of the head"),
-)
-MESH_UP_ITEMS = (
-    ("AUTO", "Auto", "Try Blender's Z up (face looking along -Y), then Y up (face looking along +Z)"),
-    ("Z", "Z", "The face mesh is Z up, looking along -Y (Blender's front view)"),
-    ("Y", "Y", "The face mesh is Y up, looking along +Z (imported without axis conversion)"),
-)
-
-
-def _orientation_items():
-    items = [("AUTO", "Auto", "Search every orientation (the 24 axis-aligned ones and principal axes)")]
-    for up in ("Y", "Z", "X", "-Y", "-Z", "-X"):
-        for fwd in ("Z", "-Z", "Y", "-Y", "X", "-X"):
-            if fwd.lstrip("-") == up.lstrip("-"):
-                continue
-            ident = f"{up}_UP_{fwd}_FORWARD"
-            items.append(
-                (ident, f"{up} Up, {fwd} Forward", f"The capture's {up} axis points up and its face looks along {fwd}")
-            )
-    return tuple(items)
-
-
-# The capture's axes, as 'Y_UP_Z_FORWARD' (align.parse_orientation) mapped onto the mesh's up and front.
-ORIENTATION_ITEMS = _orientation_items()
-# Import options (the identifiers are what pipeline.import_track takes).
-RATE_MODE_ITEMS = (
-    (
-        "RESAMPLE",
-        "Resample to Scene",
-        "Resample the capture to the scene's frame rate: one key per scene frame (a faster capture is "
-        "low-passed first so it does not alias)",
-    ),
-    (
-        "TIME",
-        "Keep Samples",
-        "Keep every captured sample and place it by time: sample k on scene frame start + k * scene fps / "
-        "capture rate (fractional frames when the rates differ)",
-    ),
-    ("SET_SCENE", "Set Scene Rate", "Change the scene's frame rate to the capture's and key one sample per frame"),
-)
-FILL_METHOD_ITEMS = (
-    ("PCHIP", "PCHIP", "Shape-preserving cubic: smooth, never overshoots the samples around the gap"),
-    ("CUBIC", "Cubic Spline", "Cubic spline: smoothest on smooth motion, can overshoot next to a sudden move"),
-    ("LINEAR", "Linear", "Straight line across the gap"),
-)
-FILTER_METHOD_ITEMS = (
-    ("BUTTERWORTH", "Butterworth", "Zero-phase Butterworth low-pass at the cutoff (no lag)"),
-    ("ONE_EURO", "One Euro", "1\u20ac filter run forward and backward (cutoff = its minimum cutoff)"),
-)
-UNITS_ITEMS = (
-    ("FILE", "From File", "The units the file states"),
-    ("M", "Meters", ""),
-    ("CM", "Centimeters", ""),
-    ("MM", "Millimeters", ""),
-    ("PX", "Pixels", ""),
-    ("UNKNOWN", "Unknown", ""),
 )
 
 
@@ -164,7 +88,7 @@ class FACELBS_PG_marker(bpy.types.PropertyGroup):
 
 
 class FACELBS_PG_take(bpy.types.PropertyGroup):
-    """A baked take: its own action on the face's Key (see pipeline's "Takes")."""
+    """A baked take: its own action on the face's Key (see the takes room)."""
 
     # ``name`` (built in) is the take name.
     action: PointerProperty(
@@ -177,11 +101,8 @@ class FACELBS_PG_take(bpy.types.PropertyGroup):
 
 
 def _snap_update(self, context):
-    # Imported lazily: pipeline imports this module.
-    from . import pipeline
-
     scene = context.scene if context is not None else bpy.context.scene
-    pipeline.set_snapping(scene, self, self.snap)
+    set_snapping(scene, self, self.snap)
 
 
 class FACELBS_PG_settings(bpy.types.PropertyGroup):
@@ -206,27 +127,7 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
     )
     dims: IntProperty(name="Dimensions", min=0, max=3)
     units: StringProperty(name="Units")
-    align: EnumProperty(name="Align", items=ALIGN_ITEMS, default="AUTO")
-    neutral_frame: IntProperty(
-        name="Neutral Frame",
-        min=0,
-        description="Index (from 0) of the imported sample where the face is at rest "
-        "(counted after frame range and resampling)",
-    )
-    neutral_frame_end: IntProperty(
-        name="Neutral End",
-        default=-1,
-        min=-1,
-        description="-1: the neutral pose is the Neutral Frame; else the last sample "
-        "of the range [Neutral Frame, Neutral End] it is averaged over",
-    )
-    gain: FloatProperty(
-        name="Gain",
-        default=1.0,
-        min=0.0,
-        soft_max=3.0,
-        description="All marker motion is multiplied by this at bake time",
-    )
+    # align, neutral_frame, neutral_frame_end and gain: the import's options (added below, options_ui).
     # Retargeting: what the last import did (3D tracks).
     stabilized: BoolProperty(name="Stabilized", default=False)
     stable_markers: StringProperty(
@@ -332,5 +233,14 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
     user_track: StringProperty(options={"HIDDEN"})
     user_blend: StringProperty(options={"HIDDEN"})
 
+
+# What the last import used; the panel edits the neutral range and the gain before a re-bake.
+add_properties(
+    FACELBS_PG_settings,
+    import_properties(
+        ("align", "neutral_frame", "neutral_frame_end", "gain"),
+        gain={"description": "All marker motion is multiplied by this at bake time"},
+    ),
+)
 
 CLASSES = (FACELBS_PG_gap, FACELBS_PG_marker, FACELBS_PG_take, FACELBS_PG_settings)

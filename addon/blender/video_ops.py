@@ -21,7 +21,7 @@ from ..core.capture.readers.common import OptionError
 from ..core.errors import FaceLBSError
 from . import clip as clipmod
 from . import pipeline
-from .operators import _active_mesh, _FaceOperator
+from .operators import FaceOperator, active_mesh
 from .progress import Progress
 
 VIDEO_GLOB = ";".join(f"*{e}" for e in dict.fromkeys(VIDEO_EXTENSIONS + IMAGE_EXTENSIONS))
@@ -114,7 +114,7 @@ def apply_track(context, ob, track, *, write_clip=True, neutral_frame=0, set_sce
     return result
 
 
-class FACELBS_OT_extract_video(_FaceOperator, bpy.types.Operator):
+class FACELBS_OT_extract_video(FaceOperator, bpy.types.Operator):
     """Find the face's marker dots in a video or image sequence, track them and import them onto the active
     face (Esc cancels)"""
 
@@ -226,7 +226,7 @@ class FACELBS_OT_extract_video(_FaceOperator, bpy.types.Operator):
         return {"FINISHED"}
 
     def execute(self, context):
-        ob = _active_mesh(context)
+        ob = active_mesh(context)
         try:
             ex = open_extraction(self.filepath, default_rate=pipeline.scene_fps(context.scene), **self._options())
         except FaceLBSError as err:

@@ -48,13 +48,11 @@ try:
     buf = np.empty(3 * n, dtype=np.float32)
     ob.data.vertices.foreach_get("co", buf)
     neutral = sample.place_markers(buf.reshape(n, 3).astype(np.float64), layout="SUZANNE")
-    opts, _ = cli.accepted_kwargs(api.pipeline.import_track, {"stabilize": True, "head_motion": "EMPTY"})
-    head = len(opts) == 2
-    take = sample.sample_performance(neutral, rate=24.0, seconds=2.0, seed=2, head_motion=head,
+    take = sample.sample_performance(neutral, rate=24.0, seconds=2.0, seed=2, head_motion=True,
                                      head_turn=12.0, head_nod=4.0)
     sample.write_csv(take, out / "take.csv")
     cli.run_pipeline(api, ob, str(out / "take.csv"), align="NONE", falloff="PAPER_AXIS",
-                     stabilize=True if head else None, head_motion="EMPTY" if head else None,
+                     stabilize=True, head_motion="EMPTY",
                      take_name="farm", scene=sc)
     sc.frame_end = 48
     sc.render.resolution_x = sc.render.resolution_y = size
@@ -69,7 +67,7 @@ try:
         sc.frame_set(f)
         sc.render.filepath = str(out / f"bake_{name}.png")
         bpy.ops.render.render(write_still=True)
-    print("RESULT " + json.dumps({"frames": frames, "head": head, "n_keys": ob.facelbs.n_keys,
+    print("RESULT " + json.dumps({"frames": frames, "head": True, "n_keys": ob.facelbs.n_keys,
                                   "n_verts": n}))
 finally:
     api.unregister()

@@ -781,3 +781,36 @@ def test_real_trc_with_unlabelled_columns(scene, shared_data):
     names = [m.name for m in s.markers]
     assert len(names) > 33 and names[33] == "Unlabeled1"
     assert all(len(m.gaps) or m.gap_fraction == 1.0 for m in s.markers[33:])  # they come and go
+
+
+def test_operator_dialog_and_cli_come_from_import_options(scene):
+    """One declaration: every ImportOptions field is an operator property with its default, choices and
+    words, the dialog draws each in its section, and the command line has a flag for each it offers."""
+    import sys
+    from pathlib import Path
+
+    from addon.core.take.options import ImportOptions, option_fields
+
+    rna = bpy.ops.facelbs.import_track.get_rna_type().properties
+    for f, opt in option_fields():
+        p = rna[f.name]
+        assert p.name == opt.label and p.description == opt.description, f.name
+        assert p.default == f.default, f.name
+        if opt.items:
+            assert [i.identifier for i in p.enum_items] == [i[0] for i in opt.items], f.name
+    # The operator's values make exactly the options, and a changed value comes through.
+    op = _op_self(gain=2.5, rate_mode="TIME", markers="A, B")
+    from addon.blender import options_ui
+
+    got = options_ui.options_of(op)
+    assert got == ImportOptions(gain=2.5, rate_mode="TIME", markers="A, B")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+    import facelbs as cli
+
+    flags = {a.dest for a in cli.build_parser()._actions}
+    assert {f.name for f, opt in option_fields() if opt.cli} <= flags
+    args = cli.build_parser().parse_args(
+        ["--mesh", "x.obj", "--track", "t.csv", "--rate-mode", "time", "--no-fill-gaps", "--gain", "2"]
+    )
+    args.neutral_value, args.take_name = 0, None
+    assert cli.import_options(args) == ImportOptions(rate_mode="TIME", fill_gaps=False, gain=2.0)

@@ -28,7 +28,7 @@ from addon.blender import clip as clipmod  # noqa: E402
 from addon.core.capture import sample  # noqa: E402
 from addon.core.deform import meshgeom  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
-from addon.core.retarget import project2d  # noqa: E402
+from addon.core.retarget import place2d, project2d  # noqa: E402
 from addon.core.track import Track  # noqa: E402
 
 F = 40  # frames of the take
@@ -324,7 +324,7 @@ def test_no_feature_points_fits_the_markers_box_to_the_front(scene, tmp_path):
     )
     assert rel(d_got, d_true @ A, float(np.abs(d_got).max())) < 1e-9
     # The box of the markers fills the front region on its tighter axis.
-    lo, hi, _vis, _local = retarget2d._front_region(retarget2d.face_mesh(ob)[0], project2d.front_basis("-Y"))
+    lo, hi, _vis, _local = place2d.front_region(retarget2d.face_mesh(ob)[0], project2d.front_basis("-Y"))
     ext = np.ptp(np.stack([r.feature_points[:, 0], r.feature_points[:, 2]], 1), axis=0)
     assert np.isclose(ext / (hi - lo), 1.0, atol=1e-9).any() and (ext <= (hi - lo) * (1 + 1e-9)).all()
 

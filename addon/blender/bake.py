@@ -1,0 +1,310 @@
+"""The bake: the vertex groups and the marker curves as they are now -> shape keys FaceLBS.<marker>.<axis>
+and their value curves in the take's own action. dF and the key scales come from the core
+(take.plan.bake_offsets / bake_keys); this room reads the curves and groups and writes keys in bulk."""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from ..core.deform import weights
+from ..core.errors import FaceLBSError
+from ..core.take.plan import bake_keys, bake_offsets
+from . import anim, vgroups
+from .faceobjects import (
+    AXES,
+    FCURVE_GROUP,
+    KEY_PREFIX,
+    SCALES_PROP,
+    Result,
+    check_face,
+    check_track,
+    cover_frames,
+    key_name,
+    key_path,
+    marker_empties,
+    marker_names,
+    rest_positions,
+)
+from .progress import Progress
+from .takes import (
+    assign_take,
+    ensure_take,
+    fcurve_abs_max,
+    keys_used,
+    push_user_action,
+    scale_fcurve,
+    take_channelbag,
+)
+
+
+def bake_frames(ob) -> np.ndarray:
+    """Scene frames of the take's samples (where markers and shape keys are keyed)."""
+    s = ob.facelbs
+    return s.key_frame_start + np.arange(s.n_frames, dtype=np.float64) * s.frame_step
+
+
+def sample_markers(ob, frames=None) -> np.ndarray:
+    """(F, M, 3) face-local marker positions from the marker empties' location curves.
+
+    Reads the curves as they are now (an animator's edits count), linear
+    between keys, held past the ends; an axis with no curve holds its location.
+    NaN for markers whose empty is gone.
+    """
+    names = marker_names(ob)
+    frames = bake_frames(ob) if frames is None else np.asarray(frames, dtype=np.float64)
+    empties = marker_empties(ob)
+    out = np.full((len(frames), len(names), 3), np.nan)
+    for j, m in enumerate(names):
+        e = empties.get(m)
+        if e is None:
+            continue
+        for a in range(3):
+            cur = anim.read_fcurve(e, "location", a)
+            if cur is None or len(cur[0]) == 0:
+                out[:, j, a] = e.location[a]
+            else:
+                order = np.argsort(cur[0], kind="stable")
+                out[:, j, a] = np.interp(frames, cur[0][order], cur[1][order])
+    return out
+
+
+def _key_frames(e) -> np.ndarray:
+    """Sorted frames of all keys on an empty's location curves (any axis)."""
+    got = [anim.read_fcurve(e, "location", a) for a in range(3)]
+    keys = [g[0] for g in got if g is not None and len(g[0])]
+    return np.sort(np.concatenate(keys)) if keys else np.zeros(0)
+
+
+def gap_mask(ob, frames=None) -> np.ndarray:
+    """(F, M) bool at ``frames`` (the bake frames if None): True where the bake holds marker m at
+    its neutral offset (dF = 0) because there is no data for it.
+
+    The scheme, chosen to survive saving and to follow the animator's edits: the import keys a
+    marker empty only on samples it has data for and stores the runs it had none for (after gap
+    filling) on the marker (``ob.facelbs.markers[m].gaps``, sample indices). A stored run is a gap
+    for as long as the marker's location curves have no key inside it (between the samples around
+    it); once the animator keys the marker anywhere in the run, their curve is data there like any
+    other. Key spacing alone is not used: thinning keys (Decimate, Clean, deleting by hand) would
+    then turn smooth stretches into gaps that pop the face to rest.
+    """
+    s = ob.facelbs
+    frames = bake_frames(ob) if frames is None else np.asarray(frames, dtype=np.float64)
+    out = np.zeros((len(frames), len(s.markers)), dtype=bool)
+    step = float(s.frame_step)
+    half = 0.5 * abs(step)
+    empties = marker_empties(ob)
+    for j, item in enumerate(s.markers):
+        k = len(item.gaps)
+        if k == 0:
+            continue
+        start = np.empty(k, dtype=np.int32)
+        length = np.empty(k, dtype=np.int32)
+        item.gaps.foreach_get("start", start)
+        item.gaps.foreach_get("length", length)
+        end = start.astype(np.int64) + length - 1
+        lo = s.key_frame_start + start * step - half
+        hi = s.key_frame_start + end * step + half
+        # Nothing before the first sample or after the last one either.
+        lo[start <= 0] = -np.inf
+        hi[end >= s.n_frames - 1] = np.inf
+        e = empties.get(item.name)
+        keys = _key_frames(e) if e is not None else np.zeros(0)
+        keyed = np.zeros(k, dtype=bool)
+        if len(keys):
+            i = np.searchsorted(keys, lo, side="right")  # the first key after lo
+            keyed = (i < len(keys)) & (keys[np.minimum(i, len(keys) - 1)] < hi)
+        for a, b in zip(lo[~keyed], hi[~keyed]):
+            out[(frames > a) & (frames < b), j] = True
+    return out
+
+
+def neutral_sample_range(ob) -> tuple:
+    """(start, end) sample indices of the take's neutral pose (end == start: one sample)."""
+    s = ob.facelbs
+    nf, ne = s.neutral_frame, s.neutral_frame_end
+    if not 0 <= nf < s.n_frames:
+        raise FaceLBSError(f"neutral frame {nf} is outside the take (0..{s.n_frames - 1})")
+    if ne < 0:
+        return nf, nf
+    if not nf <= ne < s.n_frames:
+        raise FaceLBSError(
+            f"the neutral range {nf}-{ne} is not inside the take (0..{s.n_frames - 1}) or ends before it starts"
+        )
+    return nf, ne
+
+
+def marker_gains(ob) -> np.ndarray:
+    """(M,) what bake multiplies each marker's motion by: the take's gain times the marker's."""
+    s = ob.facelbs
+    g = np.empty(len(s.markers), dtype=np.float32)
+    s.markers.foreach_get("gain", g)
+    return g.astype(np.float64) * float(s.gain)
+
+
+def _bake_plan(ob, names):
+    """[(marker index, axis, group name)] from the groups as they are now, plus warnings."""
+    plan, warnings = [], []
+    vg = ob.vertex_groups
+    for j, m in enumerate(names):
+        per_axis = weights.group_names(m, "PAPER_AXIS")
+        single = weights.group_names(m, "LINEAR")[0]
+        present = [g in vg for g in per_axis]
+        if any(present):
+            for a, g in enumerate(per_axis):
+                if present[a]:
+                    plan.append((j, a, g))
+                else:
+                    warnings.append(f"marker {m!r}: no group {g!r}, so no motion on {AXES[a]}")
+        elif single in vg:
+            plan += [(j, a, single) for a in range(3)]
+        else:
+            warnings.append(f"marker {m!r} has no FP.{m} group: it contributes nothing")
+    return plan, warnings
+
+
+def _bake_inputs(ob):
+    """(names, frames, dF, held, gains, groups to key [(j, a, group)], warnings) of the face's take now."""
+    s = check_track(ob)
+    names = marker_names(ob)
+    rng = neutral_sample_range(ob)
+    gains = marker_gains(ob)
+    plan, warnings = _bake_plan(ob, names)
+    if not plan:
+        raise FaceLBSError(
+            f"no FP.* vertex groups for the markers of {s.take!r} on {ob.name!r}: "
+            "build clusters first (FaceLBS panel, step 3)"
+        )
+    empties = marker_empties(ob)
+    warnings += [f"marker {m!r} has no marker empty: it contributes nothing" for m in names if m not in empties]
+    frames = bake_frames(ob)
+    # Gains are applied here, not at import, so animators can tweak them and re-bake; where a marker
+    # has no data it holds its neutral offset (see gap_mask).
+    held = gap_mask(ob, frames)
+    dF = bake_offsets(sample_markers(ob, frames), rng, gains, held)
+    return names, frames, dF, held, gains, plan, warnings
+
+
+def _face_key(ob):
+    """The face's Key, relative, with a Basis (made, and remembered as made, if there was none)."""
+    me = ob.data
+    if me.shape_keys is not None and not me.shape_keys.use_relative:
+        raise FaceLBSError(
+            f"the shape keys of {ob.name!r} are absolute ('Relative' is off): FaceLBS needs relative shape keys"
+        )
+    if me.shape_keys is None:
+        ob.shape_key_add(name="Basis", from_mix=False)
+        ob.facelbs.made_basis = True
+    return me.shape_keys
+
+
+def _drop_stale(ob, key, wanted, others, scales):
+    """This take's curves for keys it no longer has; the keys themselves go once no take uses them."""
+    ref = key.reference_key
+    stale = {kb.name for kb in key.key_blocks if kb.name.startswith(KEY_PREFIX) and kb != ref and kb.name not in wanted}
+    if not stale:
+        return
+    stale_paths = {key_path(n) for n in stale}
+    anim.remove_fcurves(key, lambda fc: fc.data_path in stale_paths)
+    for n in stale - keys_used(key, others):
+        ob.shape_key_remove(key.key_blocks[n])
+        scales.pop(n, None)
+
+
+def _shared_scale(name, sc, scales, others) -> tuple:
+    """(the key's common scale, curves re-normalised): the largest motion of any take on this key.
+    Raising it divides the other takes' curves by the same factor, so what they evaluate to stays."""
+    path = key_path(name)
+    old = scales.get(name)
+    n = 0
+    if old is not None:
+        theirs = [fc for fc in (bag.fcurves.find(path, index=0) for bag in others) if fc is not None]
+        for fc in theirs:
+            sc = max(sc, fcurve_abs_max(fc) * old)
+        if sc != old:
+            for fc in theirs:
+                scale_fcurve(fc, old / sc)
+                n += 1
+    return sc, n
+
+
+def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> int:
+    """The shape keys (data and value curves) of ``wanted``; the number of other takes' curves rescaled."""
+    ref = key.reference_key
+    gnames = sorted({g for (_j, _a, g) in wanted.values()})
+    col = {g: i for i, g in enumerate(gnames)}
+    W = vgroups.read_groups(ob, gnames) if gnames else None
+    basis = rest_positions(ob).astype(np.float32)
+    co = basis.copy()
+    prog.step()
+    n_rescaled = 0
+    for name, (j, a, g) in wanted.items():
+        sc, n = _shared_scale(name, float(scale[j, a]), scales, others)
+        n_rescaled += n
+        scales[name] = sc
+        kb = key.key_blocks.get(name)
+        if kb is None:
+            kb = ob.shape_key_add(name=name, from_mix=False)
+        # Only axis a differs from the basis: offset that column, write, restore it.
+        co[:, a] += W[:, col[g]] * np.float32(sc)
+        kb.points.foreach_set("co", co.ravel())
+        co[:, a] = basis[:, a]
+        kb.relative_key = ref
+        kb.vertex_group = ""
+        kb.slider_min = -1.0
+        kb.slider_max = 1.0
+        kb.mute = False
+        anim.write_fcurve(key, key_path(name), 0, frames, dF[:, j, a] / sc, group=FCURVE_GROUP,
+                          default_action_name=act.name)  # fmt: skip
+        prog.step()
+    return n_rescaled
+
+
+def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene) -> str:
+    msg = f"Baked {len(wanted)} shape keys, frames {frames[0]:g}-{frames[-1]:g} into action {act.name!r}"
+    if pushed:
+        msg += f"; {pushed}"
+    if n_rescaled:
+        msg += f"; {n_rescaled} curves of other takes re-normalised to the shared key scales (same result)"
+    n_held = int(held.any(axis=0).sum())
+    if n_held:
+        msg += f"; {n_held} markers held at rest in their gaps ({int(held.sum())} marker-frames)"
+    extended = cover_frames(scene, frames[-1])
+    if extended:
+        msg += f"; {extended}"
+    if np.any(gains != 1.0):
+        msg += f"; gain {s.gain:g}" + (", per-marker gains" if np.ptp(gains) > 0 else "")
+    return msg
+
+
+def bake(ob, *, scene=None, context=None) -> Result:
+    """Shape keys FaceLBS.<marker>.<axis> and their value curves from the current groups and marker curves."""
+    check_face(ob)
+    s = check_track(ob)
+    scene = scene if scene is not None else bpy.context.scene
+    names, frames, dF, held, gains, plan, warnings = _bake_inputs(ob)
+    keys, scale = bake_keys(dF, plan)
+    wanted = {key_name(names[j], a): (j, a, g) for j, a, g in keys}
+    key = _face_key(ob)
+    take = s.take or "take"
+    pushed = push_user_action(ob, key)
+    item = ensure_take(ob, key, take)
+    act = item.action
+    assign_take(key, act)
+    others = [bag for bag in (take_channelbag(t.action) for t in s.takes if t.name != take) if bag is not None]
+    scales = dict(key[SCALES_PROP].to_dict()) if SCALES_PROP in key else {}
+    with Progress(len(wanted) + 2, context) as prog:
+        _drop_stale(ob, key, wanted, others, scales)
+        n_rescaled = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
+        key[SCALES_PROP] = scales
+        prog.step()
+    ob.data.update()
+    s.n_keys = item.n_keys = len(wanted)
+    s.bake_frame_start = item.frame_start = float(frames[0])
+    s.bake_frame_end = item.frame_end = float(frames[-1])
+    item.n_markers = len(names)
+    s.take_index = list(s.takes).index(item)
+    msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
+    info = {"keys": list(wanted), "frames": frames, "dF": dF, "scales": scale, "held": held, "gains": gains,
+            "action": act, "key_scales": {k: scales[k] for k in wanted}}  # fmt: skip
+    return Result(msg, warnings, info)

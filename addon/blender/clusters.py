@@ -1,0 +1,105 @@
+"""Feature points and clusters on the face: snapping the feature-point empties, and the paper's fp-NN
+clusters (or GEODESIC / SMOOTH weights) written as vertex groups FP.<marker>[.X/.Y/.Z]."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.deform import weights
+from ..core.errors import FaceLBSError
+from . import vgroups
+from .faceobjects import (
+    SNAP_ELEMENTS,
+    Result,
+    all_group_names,
+    check_face,
+    check_track,
+    feature_points,
+    local_positions,
+    marker_names,
+    mesh_connectivity,
+    place,
+    rest_positions,
+)
+from .progress import Progress
+
+
+def snap_feature_points(ob) -> Result:
+    """Move every feature point onto the mesh vertex nearest its current position."""
+    check_face(ob)
+    check_track(ob)
+    fps = feature_points(ob)
+    if not fps:
+        raise FaceLBSError(f"{ob.name!r} has no feature points: import a track first")
+    rest = rest_positions(ob)
+    if len(rest) == 0:
+        raise FaceLBSError(f"{ob.name!r} has no vertices")
+    objs = list(fps.values())
+    idx = weights.nearest_vertices(rest, local_positions(ob, objs))
+    for o, vi in zip(objs, idx):
+        place(ob, o, rest[vi])
+    return Result(f"Snapped {len(objs)} feature points to vertices", info={"vertices": idx})
+
+
+def set_snapping(scene, settings, enable):
+    """Scene snapping to vertices / nearest face while on; the user's own setting back when off."""
+    ts = scene.tool_settings
+    applied = settings.snap_applied
+    if enable and not applied:
+        settings.saved_use_snap = ts.use_snap
+        settings.saved_snap_elements = ",".join(sorted(ts.snap_elements))
+        ts.use_snap = True
+        ts.snap_elements = SNAP_ELEMENTS
+        settings.snap_applied = True
+    elif not enable and applied:
+        ts.use_snap = settings.saved_use_snap
+        ts.snap_elements = set(filter(None, settings.saved_snap_elements.split(","))) or {"INCREMENT"}
+        settings.snap_applied = False
+
+
+def build_clusters(ob, *, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="", context=None) -> Result:
+    """fp-NN clusters around the feature points' current positions, as vertex groups."""
+    check_face(ob)
+    s = check_track(ob)
+    names = marker_names(ob)
+    fps = feature_points(ob)
+    use = [m for m in names if m in fps]
+    if not use:
+        raise FaceLBSError(f"{ob.name!r} has no feature points: re-import the track")
+    warnings = [f"marker {m!r} has no feature point: no cluster" for m in names if m not in fps]
+    rest = rest_positions(ob)
+    if len(rest) == 0:
+        raise FaceLBSError(f"{ob.name!r} has no vertices")
+    mask = None
+    if mask_group:
+        if mask_group not in ob.vertex_groups:
+            raise FaceLBSError(f"mask group {mask_group!r} is not a vertex group of {ob.name!r}")
+        mask = vgroups.read_groups(ob, [mask_group])[:, 0] > 0
+        if not mask.any():
+            raise FaceLBSError(f"mask group {mask_group!r} has no vertices with weight > 0")
+    pos = local_positions(ob, [fps[m] for m in use])
+    with Progress(len(use) + 1, context) as prog:
+        edges, tris = mesh_connectivity(ob) if (method == "GEODESIC" or falloff == "SMOOTH") else (None, None)
+        cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=mask, edges=edges, tris=tris)
+        prog.step()
+        # Only this take's names: a user's group that merely starts with FP. stays.
+        vgroups.remove_groups(ob, all_group_names(names))
+        n_groups = 0
+        for j, m in enumerate(use):
+            gnames = weights.group_names(m, falloff)
+            vgroups.write_groups(ob, {g: cw.group_values(j, c) for c, g in enumerate(gnames)})
+            n_groups += len(gnames)
+            prog.step()
+    for j, m in enumerate(use):
+        place(ob, fps[m], rest[cw.centroid_index[j]])
+
+    s.cluster_method = s.built_method = method
+    s.cluster_falloff = s.built_falloff = falloff
+    s.cluster_mask_group = s.built_mask_group = mask_group
+    s.n_groups = n_groups
+    sizes = np.bincount(cw.labels[cw.labels >= 0], minlength=len(use))
+    msg = (
+        f"Built {len(use)} clusters ({falloff}, {n_groups} groups) over "
+        f"{int((cw.labels >= 0).sum())} vertices; smallest {int(sizes.min())}, largest {int(sizes.max())}"
+    )
+    return Result(msg, warnings, {"clusters": cw, "markers": use})
