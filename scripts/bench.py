@@ -283,7 +283,7 @@ def bench_bake(ctx):
 
 
 def bench_c3d_load(ctx):
-    """Issue 3: a 100-marker x 100,000-frame float C3D (160 MB) loads in <= 1 s."""
+    """A 100-marker x 100,000-frame float C3D (160 MB) loads in <= 1 s."""
     from addon.core.capture.readers import c3d
     from addon.core.track import Track, load_track
 
@@ -342,7 +342,7 @@ def _bench_video(path, n_frames, width=1280, height=720, fps=30.0, seed=2):
 
 
 def bench_video(ctx):
-    """Issue 5: face markers from video, decoding included, >= 200 frames/s for 33 dots in 720p."""
+    """Face markers from video, decoding included, >= 200 frames/s for 33 dots in 720p."""
     import cv2
 
     from addon.core.capture import video
@@ -384,7 +384,7 @@ def mesh_edges(ob):
 
 
 def bench_clusters_smooth(ctx):
-    """Issue 7: GEODESIC + SMOOTH weights (surface distances, dense per-marker weights) in <= 5 s."""
+    """GEODESIC + SMOOTH weights (surface distances, dense per-marker weights) in <= 5 s."""
     rest = pipeline.rest_positions(ctx.ob)
     names, pos = feature_positions(ctx.ob)
     cw = None

@@ -1,4 +1,4 @@
-"""Import options (issue 3, "Real capture formats"): gap filling, jitter filter, rate mapping,
+"""Import options: gap filling, jitter filter, rate mapping,
 frame range and offset, marker selection, prefixes, units; gaps that hold the neutral offset in
 the bake; the import summary; File > Import and drag-and-drop; real capture files end to end."""
 
@@ -571,7 +571,7 @@ def test_import_dialog_lays_out_every_option_in_sections():
         "include_unlabeled",
         "units",
         "take_name",
-    }  # take_name: issue 6 takes
+    }
     assert drawn == expected
 
 

@@ -1,4 +1,4 @@
-"""Distances over the mesh surface and seam-free per-marker weights (issue 7).
+"""Distances over the mesh surface and seam-free per-marker weights.
 
 Pure numpy + scipy (scipy imported lazily inside the functions), never bpy.
 

@@ -4,7 +4,7 @@ Pamungkas, Suyoto, Gunanto, "Linear Deformation on 3D Face Model for Facial
 Animation": every vertex joins the cluster of its nearest feature point; inside
 a cluster the weight on axis a is w_a = 1 - n_a / n_max,a with n_a = |v_a - c_a|.
 
-Beyond the paper (issue 7): method GEODESIC measures "nearest" over the mesh
+Beyond the paper: method GEODESIC measures "nearest" over the mesh
 surface, so parts not connected to a feature point get no cluster; falloff
 SMOOTH gives every marker a seam-free weight over the surface
 (surface_weights.py), one dense column per marker.

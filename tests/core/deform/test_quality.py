@@ -1,4 +1,4 @@
-"""scripts/quality.py on the ICT FaceKit neutral -> mouthSmile_L pair (issue 7), and on expressions
+"""scripts/quality.py on the ICT FaceKit neutral -> mouthSmile_L pair, and on expressions
 the weights were not chosen on: the mirrored smile and smooth fields built here."""
 
 import importlib.util

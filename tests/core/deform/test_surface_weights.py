@@ -1,4 +1,4 @@
-"""GEODESIC clustering and SMOOTH weights (issue 7): range, sum, continuity, locality, unreachable parts."""
+"""GEODESIC clustering and SMOOTH weights: range, sum, continuity, locality, unreachable parts."""
 
 import numpy as np
 import pytest
