@@ -5,13 +5,13 @@ Python (tests, the CLI's pure parts, pipelines without bpy).
 """
 
 
-def register():
+def register() -> None:
     from . import blender
 
     blender.register()
 
 
-def unregister():
+def unregister() -> None:
     from . import blender
 
     blender.unregister()

@@ -21,7 +21,7 @@ CLASSES = (
 )  # its sub-panel after the main panel
 
 
-def register():
+def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
     bpy.types.Object.facelbs = bpy.props.PointerProperty(type=props.FACELBS_PG_settings)
@@ -31,7 +31,7 @@ def register():
     menu.append(operators.menu_func_import)
 
 
-def unregister():
+def unregister() -> None:
     bpy.types.TOPBAR_MT_file_import.remove(operators.menu_func_import)
     mapping_ui.unregister_properties()
     if hasattr(bpy.types.Object, "facelbs"):

@@ -15,7 +15,7 @@ from bpy_extras import anim_utils
 _INTERP = {"CONSTANT": 0, "LINEAR": 1, "BEZIER": 2}
 
 
-def ensure_action(id_block, default_name: str):
+def ensure_action(id_block, default_name: str) -> tuple:
     """The id's assigned action and slot; creates and assigns an action if there is none.
 
     An existing action is reused, never replaced: the user's animation on this
@@ -35,7 +35,7 @@ def ensure_action(id_block, default_name: str):
     return action, adt.action_slot
 
 
-def channelbag(id_block):
+def channelbag(id_block) -> object:
     """Channelbag of the id's assigned action slot, or None."""
     adt = id_block.animation_data
     if adt is None or adt.action is None or adt.action_slot is None:
@@ -48,7 +48,7 @@ def fcurves(id_block) -> list:
     return list(bag.fcurves) if bag is not None else []
 
 
-def find_fcurve(id_block, data_path: str, index: int = 0):
+def find_fcurve(id_block, data_path: str, index: int = 0) -> object:
     bag = channelbag(id_block)
     return bag.fcurves.find(data_path, index=index) if bag is not None else None
 
@@ -63,7 +63,7 @@ def write_fcurve(
     group=None,
     default_action_name="FaceLBS",
     interpolation="LINEAR",
-):
+) -> object:
     """Replace the keys of one curve with (frames, values), in bulk."""
     action, _slot = ensure_action(id_block, default_action_name)
     fc = action.fcurve_ensure_for_datablock(id_block, data_path, index=index)
@@ -94,7 +94,7 @@ def write_fcurve(
     return fc
 
 
-def read_fcurve(id_block, data_path: str, index: int = 0):
+def read_fcurve(id_block, data_path: str, index: int = 0) -> tuple | None:
     """(frames, values) float64 of one curve's keys, or None if it does not exist."""
     fc = find_fcurve(id_block, data_path, index)
     if fc is None:

@@ -41,7 +41,7 @@ def snap_feature_points(ob) -> Result:
     return Result(f"Snapped {len(objs)} feature points to vertices", info={"vertices": idx})
 
 
-def set_snapping(scene, settings, enable):
+def set_snapping(scene, settings, enable) -> None:
     """Scene snapping to vertices / nearest face while on; the user's own setting back when off."""
     ts = scene.tool_settings
     applied = settings.snap_applied

@@ -52,7 +52,7 @@ class Result:
     info: dict = field(default_factory=dict)
 
 
-def check_face(ob):
+def check_face(ob) -> None:
     if ob is None:
         raise FaceLBSError("no active object: select the face mesh")
     if ob.type != "MESH":
@@ -62,7 +62,7 @@ def check_face(ob):
         raise FaceLBSError(f"{ob.name!r} is in Edit Mode: switch to Object Mode first")
 
 
-def check_track(ob):
+def check_track(ob) -> object:
     s = ob.facelbs
     if not s.has_track or len(s.markers) == 0:
         raise FaceLBSError(f"{ob.name!r} has no FaceLBS track: import a track first (FaceLBS panel, step 1)")
@@ -77,7 +77,7 @@ def marker_names(ob) -> list:
     return [m.name for m in ob.facelbs.markers]
 
 
-def mesh_connectivity(ob):
+def mesh_connectivity(ob) -> tuple:
     """(edges (e, 2), triangles (t, 3) or None) of the face mesh, read in bulk.
 
     Triangles add the quads' diagonals to the surface graph (evener geodesic
@@ -103,7 +103,7 @@ def rest_positions(ob) -> np.ndarray:
     return buf.reshape(n, 3).astype(np.float64)
 
 
-def mesh_triangles(ob):
+def mesh_triangles(ob) -> np.ndarray | None:
     """(T, 3) int vertex indices of the mesh's loop triangles, or None for a point cloud."""
     me = ob.data
     me.calc_loop_triangles()
@@ -128,7 +128,7 @@ def feature_points(ob) -> dict:
     return empties_of_role(ob, ROLE_FEATURE)
 
 
-def remove_empties(objs):
+def remove_empties(objs) -> None:
     """Remove the add-on's empties and their marker actions that nothing else uses."""
     actions = []
     for o in list(objs):
@@ -143,7 +143,7 @@ def remove_empties(objs):
                 bpy.data.actions.remove(act)
 
 
-def new_empty(ob, coll, name, role, marker, display, size):
+def new_empty(ob, coll, name, role, marker, display, size) -> object:
     e = bpy.data.objects.new(name, None)
     e.empty_display_type = display
     e.empty_display_size = size
@@ -156,7 +156,7 @@ def new_empty(ob, coll, name, role, marker, display, size):
     return e
 
 
-def face_collection(ob, scene):
+def face_collection(ob, scene) -> object:
     s = ob.facelbs
     coll = s.collection
     if coll is None:
@@ -177,7 +177,7 @@ def local_positions(ob, objs) -> np.ndarray:
     return out.reshape(-1, 3)
 
 
-def place(ob, o, local):
+def place(ob, o, local) -> None:
     mw = o.matrix_world.copy()
     mw.translation = ob.matrix_world @ Vector(tuple(local))
     o.matrix_world = mw
@@ -230,7 +230,7 @@ def action_is_empty(action) -> bool:
     return all(len(bag.fcurves) == 0 for layer in action.layers for strip in layer.strips for bag in strip.channelbags)
 
 
-def check_marker_names(names, path):
+def check_marker_names(names, path) -> None:
     seen = set()
     for m in names:
         if not str(m).strip():

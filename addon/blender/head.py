@@ -43,7 +43,7 @@ def remove_head_motion(ob) -> int:
     return n
 
 
-def key_head_motion(ob, coll, frames, head, diag):
+def key_head_motion(ob, coll, frames, head, diag) -> object:
     """The '<face>.HEAD' empty keyed with the head motion and the face's Child Of constraint on it."""
     from scipy.spatial.transform import Rotation
 

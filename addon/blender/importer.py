@@ -307,7 +307,7 @@ def _pct(x) -> str:
     return f"{100 * x:.2f}%"
 
 
-def store_retarget(s, rt, units):
+def store_retarget(s, rt, units) -> None:
     """The retargeting report on ob.facelbs (take) and its marker items."""
     s.stabilized = s.aligned = s.local_scale = False
     s.stable_markers = s.stabilize_summary = s.align_summary = s.align_orientation = ""

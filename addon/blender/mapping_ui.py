@@ -114,7 +114,7 @@ def pairs_dict(pg) -> dict:
     return {p.marker: p.feature_point for p in pg.pairs if p.marker.strip() and p.feature_point.strip()}
 
 
-def set_pairs(pg, items):
+def set_pairs(pg, items) -> None:
     """Replace the pairs by ``items`` [(marker, feature point)], in that order."""
     pg.pairs.clear()
     for marker, fp in items:
@@ -128,7 +128,7 @@ def _names(text) -> list:
     return pipeline.parse_marker_list(text) or []
 
 
-def load_into(pg, doc, label):
+def load_into(pg, doc, label) -> None:
     """A checked mapping document (core.mapping.load_mapping) into the pairs, stable markers and layout."""
     set_pairs(pg, list(doc["mapping"].items()))
     pg.stable = ", ".join(doc.get("stable", ()))
@@ -516,12 +516,12 @@ CLASSES = (
 )
 
 
-def register_properties():
+def register_properties() -> None:
     """Object.facelbs_mapping (after CLASSES are registered)."""
     bpy.types.Object.facelbs_mapping = PointerProperty(type=FACELBS_PG_mapping)
 
 
-def unregister_properties():
+def unregister_properties() -> None:
     """Remove Object.facelbs_mapping (before CLASSES are unregistered)."""
     if hasattr(bpy.types.Object, "facelbs_mapping"):
         del bpy.types.Object.facelbs_mapping

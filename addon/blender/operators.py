@@ -15,7 +15,7 @@ def _track_glob() -> str:
     return ";".join(f"*{e}" for e in exts) or "*.csv"
 
 
-def active_mesh(context):
+def active_mesh(context) -> object:
     ob = context.active_object
     return ob if ob is not None and ob.type == "MESH" else None
 
@@ -102,7 +102,7 @@ IMPORT_MENU_TEXT = _menu_text()
 VIDEO_MENU_TEXT = "Facial Markers from Video (.mp4, .mov, images, ...)"
 
 
-def menu_func_import(self, context):
+def menu_func_import(self, context) -> None:
     """File > Import entries (appended to TOPBAR_MT_file_import on register)."""
     self.layout.operator(FACELBS_OT_import_track.bl_idname, text=IMPORT_MENU_TEXT)
     # Videos also import through the entry above; this one shows progress and can be cancelled.

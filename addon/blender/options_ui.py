@@ -39,7 +39,7 @@ def import_properties(names=None, **overrides) -> dict:
     return out
 
 
-def add_properties(cls, props: dict):
+def add_properties(cls, props: dict) -> type:
     """Give an operator or property group class these properties (before it is registered)."""
     ann = cls.__dict__.get("__annotations__")
     if ann is None:
@@ -61,7 +61,7 @@ def _active(op, opt) -> bool:
     return v != "NONE" if isinstance(v, str) else bool(v)
 
 
-def draw_section(op, layout, section):
+def draw_section(op, layout, section) -> None:
     """One section of the import dialog: each option of it, dimmed while the option it follows is off."""
     col = layout.column()
     for f, opt in option_fields():
@@ -72,7 +72,7 @@ def draw_section(op, layout, section):
         row.prop(op, f.name, text=opt.text or opt.label)
 
 
-def draw_import_options(op, layout):
+def draw_import_options(op, layout) -> None:
     """The import dialog (and the file browser's side bar): the sections of ImportOptions, in order."""
     layout.use_property_split = True
     layout.use_property_decorate = False

@@ -52,7 +52,7 @@ DEPTH_MODES = project2d.DEPTH_MODES
 VIEW_AXES = ("-Y", "+Y", "-X", "+X", "-Z", "+Z")
 
 
-def face_mesh(ob):
+def face_mesh(ob) -> tuple:
     """(rest vertices (N, 3) float64, triangles (T, 3) int64), face-local: what the feature points sit on."""
     verts = faceobjects.rest_positions(ob)
     me = ob.data
@@ -116,7 +116,7 @@ def existing_feature_points(ob) -> dict:
 def place_feature_points(
     ob, names, neutral_2d, *, targets=None, view_axis="-Y", up_axis=None, existing=None, mesh=None, caster=None,
     guessed=(),
-):  # fmt: skip
+) -> tuple:  # fmt: skip
     """place2d.place_feature_points on ``ob``: (feature points (M, 3), their SOURCES, the layout used).
 
     existing defaults to the face's feature-point empties, mesh to its rest mesh, caster to a
@@ -165,7 +165,7 @@ def lift(
     mapping=None,
     feature_points=None,
     ray_cast=None,
-):
+) -> tuple:
     """A 2D track (pixels) as face-local 3D marker positions on ``ob``: (positions (F, M, 3), notes).
 
     neutral_index: the track sample (from 0) where the face is at rest. depth:

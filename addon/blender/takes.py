@@ -37,7 +37,7 @@ def fcurve_abs_max(fc) -> float:
     return float(np.abs(co[1::2]).max())
 
 
-def scale_fcurve(fc, factor):
+def scale_fcurve(fc, factor) -> None:
     """Multiply a curve's values (keys and handles) by factor, in bulk."""
     kp = fc.keyframe_points
     n = len(kp)
@@ -50,7 +50,7 @@ def scale_fcurve(fc, factor):
         kp.foreach_set(prop, buf)
 
 
-def take_slot(action, create_for=None):
+def take_slot(action, create_for=None) -> object:
     """The action's slot for a Key (created for ``create_for`` if missing), or None."""
     slot = next((sl for sl in action.slots if sl.target_id_type in ("KEY", "UNSPECIFIED")), None)
     if slot is None and create_for is not None:
@@ -58,7 +58,7 @@ def take_slot(action, create_for=None):
     return slot
 
 
-def take_channelbag(action):
+def take_channelbag(action) -> object:
     if action is None:
         return None
     slot = take_slot(action)
@@ -75,7 +75,7 @@ def is_take_action(action) -> bool:
     return action is not None and action.get(ROLE) == ROLE_KEY_ACTION
 
 
-def find_take(ob, take):
+def find_take(ob, take) -> int:
     """Index of the take named ``take`` in ob.facelbs.takes, or -1."""
     for i, t in enumerate(ob.facelbs.takes):
         if t.name == take:
@@ -93,7 +93,7 @@ def active_take(ob) -> str:
     return next((t.name for t in ob.facelbs.takes if t.action == act), "")
 
 
-def ensure_take(ob, key, take):
+def ensure_take(ob, key, take) -> object:
     """The takes item for ``take`` with a live action (created, tagged, with a slot for the Key)."""
     s = ob.facelbs
     i = find_take(ob, take)
@@ -116,7 +116,7 @@ def ensure_take(ob, key, take):
     return item
 
 
-def assign_take(key, action):
+def assign_take(key, action) -> None:
     adt = key.animation_data or key.animation_data_create()
     if adt.action != action:
         adt.action = action
@@ -159,7 +159,7 @@ def push_user_action(ob, key) -> str:
     return f"your shape-key action {ua.name!r} now plays from the NLA track {track.name!r}"
 
 
-def restore_user_action(ob, key):
+def restore_user_action(ob, key) -> None:
     """Undo push_user_action: the user's action active again, our NLA track gone."""
     s = ob.facelbs
     ua = s.user_action

@@ -19,6 +19,7 @@ from ..core.capture import video
 from ..core.capture.media import IMAGE_EXTENSIONS, VIDEO_EXTENSIONS
 from ..core.capture.readers.common import OptionError
 from ..core.errors import FaceLBSError
+from ..core.track import Track
 from . import clip as clipmod
 from . import pipeline
 from .operators import FaceOperator, active_mesh
@@ -70,7 +71,7 @@ def open_extraction(path, *, default_rate=None, **options) -> video.MarkerExtrac
         raise FaceLBSError(str(e), path=path) from None
 
 
-def run_steps(ex, progress=None, max_seconds=STEP_SECONDS):
+def run_steps(ex, progress=None, max_seconds=STEP_SECONDS) -> Track:
     """Run an extraction to its Track. progress(fraction) after each step; returning False cancels:
     the extraction is closed and ExtractionCancelled raised."""
     try:

@@ -24,7 +24,7 @@ __all__ = [
 _DEGENERATE = 1e-12
 
 
-def rotation_2d(angle):
+def rotation_2d(angle) -> np.ndarray:
     """(..., 2, 2) rotation matrices of angles (radians, counter-clockwise in y-up coordinates)."""
     c, s = np.cos(angle), np.sin(angle)
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
@@ -123,7 +123,7 @@ def as_points(a, what, dims=2) -> np.ndarray:
     return p
 
 
-def fit_similarity_2d_batch(src, dst, w):
+def fit_similarity_2d_batch(src, dst, w) -> tuple:
     """Weighted proper 2D similarity per leading index: src, dst (..., M, 2), w (..., M) >= 0.
 
     Closed form of Umeyama in 2D: with centred points, a = sum w x.y and
@@ -188,7 +188,7 @@ def fit_similarity_2d(src, dst, weights=None, *, y_down=False) -> Sim2D:
     return replace(sim, residuals=res)
 
 
-def weighted_umeyama(src, dst, wn):
+def weighted_umeyama(src, dst, wn) -> tuple:
     """The shared core of the weighted Umeyama fits dst ~ s R src + t (stabilize and align).
 
     src (F, K, 3) or (K, 3), dst (F, K, 3); wn (F, K) weights summing to 1 per set. Returns the best

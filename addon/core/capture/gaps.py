@@ -28,7 +28,7 @@ MOSTLY_MISSING = 0.5
 _SHOWN_GAPS = 5
 
 
-def runs(mask: np.ndarray):
+def runs(mask: np.ndarray) -> tuple:
     """(starts, lengths) of the runs of True in a 1-D bool array."""
     d = np.diff(np.concatenate(([0], mask.astype(np.int8), [0])))
     starts = np.flatnonzero(d == 1)
@@ -131,7 +131,7 @@ def _fill_segment(x: np.ndarray, valid: np.ndarray, targets: np.ndarray, method:
     return f(targets)
 
 
-def fill_gaps(track: Track, max_gap: int = 10, method: str = "cubic"):
+def fill_gaps(track: Track, max_gap: int = 10, method: str = "cubic") -> tuple:
     """Interpolate interior gaps of at most ``max_gap`` frames, per marker and axis.
 
     method: 'cubic' (a cubic spline through the valid samples of the marker

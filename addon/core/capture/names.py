@@ -182,7 +182,7 @@ def match_names(source_names, target_names) -> dict:
     return {s: result[s] for s in src if s in result}
 
 
-def parse_marker_list(markers):
+def parse_marker_list(markers) -> list | None:
     """Names from 'A, B,C' (or a list of names), in order, once each; None when none is given."""
     if markers is None:
         return None

@@ -167,7 +167,7 @@ def process(
     filter_order=2,
     filter_beta=0.0,
     resample_method="linear",
-):
+) -> tuple:
     """The import pipeline; returns (new Track, summarize() dict with a 'steps' list).
 
     Order: strip prefixes (strip_prefixes=True) -> select markers (markers: a

@@ -160,7 +160,7 @@ def _axis_vector(spec: str, what: str) -> np.ndarray:
     return v
 
 
-def face_frame(front_axis="-Y", up_axis="Z"):
+def face_frame(front_axis="-Y", up_axis="Z") -> tuple:
     """(left, up, front) unit vectors; left = up x front (the character's left)."""
     f = _axis_vector(front_axis, "front axis")
     u = _axis_vector(up_axis, "up axis")

@@ -66,7 +66,7 @@ def _dot(a, b):
     return np.einsum("...i,...i->...", a, b)
 
 
-def group_argmin(group, values, n_groups):
+def group_argmin(group, values, n_groups) -> tuple:
     """Per group: the smallest value (inf if the group is empty) and the index of it in ``values`` (-1)."""
     best = np.full(n_groups, np.inf)
     arg = np.full(n_groups, -1, dtype=np.int64)
@@ -100,7 +100,7 @@ def _closest_on_segments(p, a, b):
     return a + np.clip(u, 0.0, 1.0)[:, None] * ab
 
 
-def closest_on_triangles(p, a, b, c):
+def closest_on_triangles(p, a, b, c) -> tuple:
     """Closest point on triangle (a, b, c) to p, row by row (Ericson, Real-Time Collision Detection 5.1.5).
 
     All arguments are (n, 3). Degenerate (zero-area) triangles fall back to
@@ -538,7 +538,7 @@ def _moller_trumbore(o, d, a, e1, e2, scale, two_sided):
 # --------------------------------------------------------------------------- module API
 
 
-def closest_points(points, verts, tris, *, index=None, exact=True):
+def closest_points(points, verts, tris, *, index=None, exact=True) -> tuple:
     """(closest (K, 3), tri (K,), dist (K,)): exact closest point on the mesh to each point.
 
     Pass ``index=MeshIndex(verts, tris)`` to reuse the search structures across calls.
@@ -548,7 +548,7 @@ def closest_points(points, verts, tris, *, index=None, exact=True):
     return idx.closest_points(points, exact=exact)
 
 
-def ray_cast(origins, directions, verts, tris, *, index=None, max_dist=np.inf, two_sided=True):
+def ray_cast(origins, directions, verts, tris, *, index=None, max_dist=np.inf, two_sided=True) -> tuple:
     """(hit points (K, 3), hit mask (K,), tri index (K,), distance (K,)) of the first hit of each ray.
 
     Misses: NaN point, tri -1, distance inf. See MeshIndex.ray_cast.
@@ -570,7 +570,7 @@ def vertex_normals(verts, tris) -> np.ndarray:
     return np.where(ln[:, None] > 0, out / np.where(ln > 0, ln, 1.0)[:, None], 0.0)
 
 
-def load_obj(path):
+def load_obj(path) -> tuple:
     """(verts (N, 3) float64, tris (T, 3) int64) of a Wavefront OBJ; polygons are fan-triangulated.
 
     Reads ``v`` and ``f`` lines (``f`` corners as v, v/vt, v//vn or v/vt/vn,

@@ -73,7 +73,7 @@ def mesh_edges(n_verts, edges=None, tris=None) -> np.ndarray:
     return np.stack([key // n_verts, key % n_verts], axis=1)
 
 
-def mesh_graph(verts, edges=None, tris=None, mask=None):
+def mesh_graph(verts, edges=None, tris=None, mask=None) -> object:
     """Symmetric CSR matrix of edge lengths; edges leaving ``mask`` are dropped (paths stay inside it)."""
     import scipy.sparse as sp
 
@@ -91,7 +91,7 @@ def mesh_graph(verts, edges=None, tris=None, mask=None):
     return (g + g.T).tocsr()
 
 
-def nearest_source(graph, sources):
+def nearest_source(graph, sources) -> tuple:
     """(distance, label) of every vertex to its nearest source over the graph; label -1 where unreachable.
 
     label is the position in ``sources``; a vertex listed twice belongs to its last position.
@@ -124,7 +124,7 @@ def component_labels(graph) -> np.ndarray:
     return csgraph.connected_components(graph, directed=False)[1]
 
 
-def marker_distances(verts, graph, sources, method="GEODESIC", neighbours=NEIGHBOURS):
+def marker_distances(verts, graph, sources, method="GEODESIC", neighbours=NEIGHBOURS) -> np.ndarray:
     """(dist (n, m), radius (m,)) for the SMOOTH weights.
 
     dist[:, j] is the distance from marker j over the surface (GEODESIC) or in
@@ -208,7 +208,7 @@ def smooth_weights(dist, radius, sources, power=POWER, tau=TAU) -> np.ndarray:
     return w
 
 
-def surface_weights(verts, sources, edges=None, tris=None, mask=None, method="GEODESIC"):
+def surface_weights(verts, sources, edges=None, tris=None, mask=None, method="GEODESIC") -> np.ndarray:
     """(n, m) SMOOTH weights of markers at vertex indices ``sources`` (the whole pipeline)."""
     graph = mesh_graph(verts, edges, tris, mask)
     dist, radius = marker_distances(verts, graph, sources, method=method)

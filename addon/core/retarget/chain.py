@@ -93,7 +93,7 @@ def _safe_units(units):
     return units
 
 
-def fit_in_mesh_frames(neutral, rest, tris, names, units, up_axis, orientation, frames):
+def fit_in_mesh_frames(neutral, rest, tris, names, units, up_axis, orientation, frames) -> core_align.AlignResult:
     """align.auto_align in the first mesh frame of ``frames`` that gives a clean fit (else the best)."""
     index = MeshIndex(rest, tris)
     orient = None if orientation in (None, "", "AUTO") else orientation

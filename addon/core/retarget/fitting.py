@@ -21,7 +21,7 @@ OUTLIER = 0.05  # a marker farther than this x face size off the surface is an o
 CONVERGED = 1e-8  # largest parameter step (radians, log-scale, face sizes) that counts as converged
 
 
-def rodrigues(w):
+def rodrigues(w) -> np.ndarray:
     """(C, 3, 3) rotations by the rotation vectors w (C, 3)."""
     th = np.linalg.norm(w, axis=1)
     k = np.where(th[:, None] > 1e-300, w / np.where(th > 0, th, 1.0)[:, None], 0.0)
@@ -32,11 +32,11 @@ def rodrigues(w):
     return np.eye(3)[None] + s * K + (1 - c) * (K @ K)
 
 
-def transform(p, s, R, t):
+def transform(p, s, R, t) -> np.ndarray:
     return s[:, None, None] * np.einsum("cij,mj->cmi", R, p) + t[:, None, :]
 
 
-def trim_weights(d, keep):
+def trim_weights(d, keep) -> np.ndarray:
     """(C, M) weight 1 for each candidate's ``keep`` closest markers, 0 for the rest."""
     w = np.zeros_like(d)
     idx = np.argsort(d, axis=1)[:, :keep]
@@ -44,7 +44,7 @@ def trim_weights(d, keep):
     return w
 
 
-def umeyama(p, c, w, s_lo, s_hi):
+def umeyama(p, c, w, s_lo, s_hi) -> tuple:
     """Weighted similarity (s, R, t) per candidate taking p (M, 3) onto c (C, M, 3).
 
     Minimises sum w |s R p + t - c|^2 / s^2, the misfit in the markers' own units
@@ -58,7 +58,7 @@ def umeyama(p, c, w, s_lo, s_hi):
     return s, R, t
 
 
-def plane_step(p, s, R, t, c, n, w, s_lo, s_hi, lam=1e-3, mu=1e-9):
+def plane_step(p, s, R, t, c, n, w, s_lo, s_hi, lam=1e-3, mu=1e-9) -> tuple:
     """One Gauss-Newton step of point-to-plane (plus lam x point-to-point) ICP with scale, per candidate.
 
     Residuals are divided by the markers' current spread (scale included in the

@@ -250,14 +250,14 @@ class NameConstraints:
 # --------------------------------------------------------------------------- start-pose frames
 
 
-def front_region(verts, frame):
+def front_region(verts, frame) -> tuple:
     """Vertices in the front half of the mesh's depth along its front axis."""
     d = verts @ frame[:, 2]
     lo, hi = d.min(), d.max()
     return verts[d >= hi - 0.5 * (hi - lo)]
 
 
-def pca_frame(x):
+def pca_frame(x) -> np.ndarray:
     """Principal axes (columns, largest variance first) as a proper rotation."""
     _, _, vt = np.linalg.svd(x - x.mean(axis=0), full_matrices=False)
     e = vt.T.copy()

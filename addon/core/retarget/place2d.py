@@ -12,6 +12,7 @@ The feature point of each marker, face-local, is found in this order:
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,7 +37,7 @@ FRONT_DEPTH = 0.4
 _SHOWN = 6
 
 
-def mesh_caster(verts, tris):
+def mesh_caster(verts, tris) -> Callable:
     """A ray caster on the mesh with meshgeom's first-hit ray casting (the pure-Python default)."""
     index = meshgeom.MeshIndex(verts, tris)
 
@@ -46,7 +47,7 @@ def mesh_caster(verts, tris):
     return cast
 
 
-def front_region(verts, basis):
+def front_region(verts, basis) -> tuple:
     """(lo (2,), hi (2,)) of the front part of the mesh in (u, v), and the seen-vertex mask."""
     u, v, w = basis
     local = verts @ np.stack([u, v, w], axis=1)
@@ -70,7 +71,7 @@ def box_similarity(neutral_2d, lo, hi) -> project2d.Sim2D:
     return project2d.Sim2D(s, np.eye(2), t)
 
 
-def on_surface(uv, basis, verts, caster, vis, local):
+def on_surface(uv, basis, verts, caster, vis, local) -> tuple:
     """3D points on the front of the mesh at front-plane coordinates uv (K, 2), and the rays that missed.
 
     A ray along -w from in front of the mesh gives the depth; where it misses (off
@@ -99,7 +100,7 @@ def on_surface(uv, basis, verts, caster, vis, local):
 
 def layout_positions(
     verts, view_axis, up_axis, targets, want, neutral_2d, known_idx, known_fp, basis, skip=frozenset()
-):
+) -> tuple:
     """Positions of the layout-named feature points ``want`` (indices) and the layout used, or (None, None).
 
     Each of sample.LAYOUTS is placed on the mesh; the one whose positions (with the
@@ -143,7 +144,7 @@ def place_feature_points(
     mesh,
     caster=None,
     guessed=(),
-):
+) -> tuple:
     """Face-local feature point (M, 3) of each marker, and where each came from (SOURCES), and the layout used.
 
     neutral_2d (M, 2): the markers' pixels at the neutral frame, y up, all finite.
@@ -229,7 +230,7 @@ def error_at(err: FaceLBSError, path) -> FaceLBSError:
     return FaceLBSError(err.message, path=path, line=err.line, column=err.column, frame=err.frame, marker=err.marker)
 
 
-def resolve_stable(stable, names, targets, notes):
+def resolve_stable(stable, names, targets, notes) -> list:
     """Track marker names of ``stable`` (marker or feature-point names), those of the track only."""
     if not stable:
         return []

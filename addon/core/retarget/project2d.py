@@ -61,7 +61,7 @@ def default_up(view_axis: str) -> str:
     return "Y" if s == "Z" else "Z"
 
 
-def front_basis(view_axis: str = "-Y", up_axis: str | None = None):
+def front_basis(view_axis: str = "-Y", up_axis: str | None = None) -> tuple:
     """(u, v, w) unit vectors (3,) of the front plane for a face looking along ``view_axis``.
 
     u = image right (the character's left), v = image up, w = towards the camera;
@@ -120,7 +120,7 @@ def _hold(ok):
     return np.where(idx < 0, first, idx)
 
 
-def stabilize_2d(positions2d, neutral_2d, stable_idx, *, min_markers=2):
+def stabilize_2d(positions2d, neutral_2d, stable_idx, *, min_markers=2) -> tuple:
     """Remove head motion in the image: per frame, the similarity taking the stable markers back to neutral.
 
     positions2d (F, M, 2) pixels, NaN for gaps; neutral_2d (M, 2); stable_idx:
@@ -322,7 +322,7 @@ def motion_3d_from_2d(
     occlusion_tol=1e-4,
     return_info=False,
     ray_cast=None,
-):
+) -> tuple:
     """3D marker positions (F, M, 3) in mesh space from a 2D take (F, M, 2) pixels.
 
     Per frame, each marker's displacement from neutral_2d, mapped through
@@ -427,7 +427,7 @@ def lift_track(
     occlusion_tol=1e-4,
     ray_cast=None,
     map_weights=None,
-):
+) -> tuple:
     """A 2D Track (pixels) as a 3D Track in mesh space, moving the feature points (M, 3).
 
     neutral_index: the track index (0-based) of the neutral frame; every marker

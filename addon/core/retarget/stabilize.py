@@ -257,7 +257,7 @@ def neutral_pose(positions, neutral, names=None, first_frame=0) -> np.ndarray:
 # ---------------------------------------------------------------- rigid fit
 
 
-def rigid_fit(src, dst, weights=None, with_scale=False):
+def rigid_fit(src, dst, weights=None, with_scale=False) -> tuple:
     """(R, t, s) with dst ~ s * R @ src + t in the (weighted) least-squares sense (Kabsch / Umeyama).
 
     src, dst: (K, 3) corresponding points. weights: (K,) >= 0 or None. Rows with

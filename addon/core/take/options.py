@@ -409,7 +409,7 @@ def option_fields() -> tuple:
 OPTION_NAMES = tuple(f.name for f in fields(ImportOptions))
 
 
-def default(name: str):
+def default(name: str) -> object:
     f = next(f for f in fields(ImportOptions) if f.name == name)
     return f.default if f.default is not MISSING else None
 

@@ -77,7 +77,7 @@ def sample_frames(n, rate, scene_fps, first) -> tuple:
     return first + np.arange(n, dtype=np.float64) * step, step
 
 
-def check_track(track: Track):
+def check_track(track: Track) -> None:
     """A Track an import can use: samples, a positive rate, 2 or 3 coordinates."""
     src = track.source or None
     if track.n_markers == 0 or track.n_frames == 0:

@@ -16,6 +16,7 @@ import os
 import struct
 
 from ...errors import FaceLBSError, TrackFormatError
+from ..track import Track
 from .common import SNIFF_BYTES, UNITS, OptionError, Reader, check_options, describe_head, head_text, read_bytes
 
 __all__ = [
@@ -71,7 +72,7 @@ _UNEXPECTED = (
 )
 
 
-def read_track(path, *, default_rate=None, units=None, up_axis=None, **options):
+def read_track(path, *, default_rate=None, units=None, up_axis=None, **options) -> Track:
     """Read any supported marker-track file into a Track.
 
     default_rate: the scene fps, used when the file has no timing (the Track then

@@ -34,7 +34,7 @@ _UNITS = {
 }
 
 
-def unit_code(word: str):
+def unit_code(word: str) -> str:
     """'mm' / 'cm' / 'm' for a length-unit word (any case, singular or plural), else None."""
     return _UNITS.get(word.strip().lower())
 

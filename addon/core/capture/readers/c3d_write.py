@@ -75,7 +75,7 @@ def _ints_to_words(v: int) -> list:
 
 def write_c3d(
     path, track, *, processor="intel", storage="float", analog_channels=0, analog_samples_per_frame=2, gap_blocks=0
-):
+) -> None:
     """Write a Track as a C3D file.
 
     processor: 'intel', 'dec' or 'sgi' ('mips'): byte order and float encoding.

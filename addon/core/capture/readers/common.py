@@ -179,7 +179,7 @@ def decode_text(data: bytes, path, expected: str = "CSV text") -> tuple:
     return text.lstrip("\ufeff"), warnings
 
 
-def check_options(default_rate, units, up_axis):
+def check_options(default_rate, units, up_axis) -> None:
     """Validate the caller's options (programming errors, hence OptionError, a ValueError)."""
     if default_rate is not None:
         ok = isinstance(default_rate, (int, float, np.integer, np.floating)) and not isinstance(default_rate, bool)
