@@ -7,6 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...errors import TrackFormatError
+from .common import UNIT_WORDS
 
 _NAN_WORDS = {"nan", "+nan", "-nan"}
 # Rows per loadtxt call: a bad cell costs a cell-by-cell rescan of its block only.
@@ -15,28 +16,10 @@ _BLOCK = 256
 # is sized from the frame numbers, so one damaged number must not make it huge.
 _MAX_EXTRA_FRAMES = 100
 
-_UNITS = {
-    "mm": "mm",
-    "millimeter": "mm",
-    "millimeters": "mm",
-    "millimetre": "mm",
-    "millimetres": "mm",
-    "cm": "cm",
-    "centimeter": "cm",
-    "centimeters": "cm",
-    "centimetre": "cm",
-    "centimetres": "cm",
-    "m": "m",
-    "meter": "m",
-    "meters": "m",
-    "metre": "m",
-    "metres": "m",
-}
-
 
 def unit_code(word: str) -> str:
     """'mm' / 'cm' / 'm' for a length-unit word (any case, singular or plural), else None."""
-    return _UNITS.get(word.strip().lower())
+    return UNIT_WORDS.get(word.strip().lower())
 
 
 def split_lines(text: str) -> list:

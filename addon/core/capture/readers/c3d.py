@@ -31,28 +31,7 @@ from ..track import Track
 from .c3d_format import BLOCK, KEY, PROCESSORS, Format, dec_to_ieee
 from .c3d_format import ieee_to_dec as ieee_to_dec  # re-exported: c3d.ieee_to_dec is the public path
 from .c3d_write import write_c3d as write_c3d  # re-exported: c3d.write_c3d is the public path
-from .common import MAGIC, UNITS, OptionError, Reader, fallback_rate, looks_binary, read_bytes
-
-_UNIT_WORDS = {
-    "mm": "mm",
-    "millimeter": "mm",
-    "millimeters": "mm",
-    "millimetre": "mm",
-    "millimetres": "mm",
-    "cm": "cm",
-    "centimeter": "cm",
-    "centimeters": "cm",
-    "centimetre": "cm",
-    "centimetres": "cm",
-    "m": "m",
-    "meter": "m",
-    "meters": "m",
-    "metre": "m",
-    "metres": "m",
-    "px": "px",
-    "pixels": "px",
-}
-
+from .common import MAGIC, UNIT_WORDS, UNITS, OptionError, Reader, fallback_rate, looks_binary, read_bytes
 
 # ---------------------------------------------------------------- subject prefixes
 
@@ -599,7 +578,7 @@ def _units(params: _Params, warnings: list) -> str:
     if raw is None:
         warnings.append("the C3D has no POINT:UNITS; units unknown (C3D files are usually in mm)")
         return "unknown"
-    units = _UNIT_WORDS.get(raw.lower())
+    units = UNIT_WORDS.get(raw.lower())
     if units is None or units not in UNITS:
         warnings.append(f"POINT:UNITS {raw!r} is not a length unit this version knows; units unknown")
         return "unknown"

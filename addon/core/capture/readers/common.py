@@ -32,6 +32,26 @@ class OptionError(ValueError):
 # Enough to recognise any format by its first bytes and to see a CSV header line.
 SNIFF_BYTES = 64 * 1024
 UNITS = ("m", "cm", "mm", "px", "unknown")
+# How files spell the units (C3D POINT:UNITS, TRC and Motive headers), lower case.
+UNIT_WORDS = {
+    "mm": "mm",
+    "millimeter": "mm",
+    "millimeters": "mm",
+    "millimetre": "mm",
+    "millimetres": "mm",
+    "cm": "cm",
+    "centimeter": "cm",
+    "centimeters": "cm",
+    "centimetre": "cm",
+    "centimetres": "cm",
+    "m": "m",
+    "meter": "m",
+    "meters": "m",
+    "metre": "m",
+    "metres": "m",
+    "px": "px",
+    "pixels": "px",
+}
 UP_AXES = ("Y", "Z")
 # Used when the file has no timing and the caller gives no scene rate.
 FALLBACK_RATE = 24.0
