@@ -19,6 +19,8 @@ class Track:
     units: 'm', 'cm', 'mm', 'px' or 'unknown'. up_axis: 'Y', 'Z' or None.
     source: the file it was read from. format: the reader that read it ('csv', ...).
     warnings: things the user should know (assumed rate, gaps filled in, ignored columns).
+    confidence: None, or float (frames, markers) 0..1 per sample: how sure a reader is that the
+    sample is its marker's (video: 0 in gaps, under 0.5 doubtful); dropped by a change of shape.
     """
 
     names: list
@@ -31,6 +33,7 @@ class Track:
     rate_from_file: bool = True
     warnings: list = field(default_factory=list)
     format: str = ""
+    confidence: np.ndarray | None = None
 
     @property
     def n_frames(self) -> int:

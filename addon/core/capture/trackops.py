@@ -14,8 +14,17 @@ from .track import Track
 def derive(track: Track, positions=None, **changes) -> Track:
     """A copy of ``track`` with new positions (copied if not given) and its own names/warnings lists."""
     pos = np.array(track.positions, dtype=np.float64, copy=True) if positions is None else positions
+    conf = changes.pop("confidence", track.confidence)
+    # Per-sample confidence only while the samples are the same ones (not resampled, not re-chosen).
+    if conf is not None and np.shape(conf) != pos.shape[:2]:
+        conf = None
     return dataclasses.replace(
-        track, positions=pos, names=list(changes.pop("names", track.names)), warnings=list(track.warnings), **changes
+        track,
+        positions=pos,
+        names=list(changes.pop("names", track.names)),
+        warnings=list(track.warnings),
+        confidence=conf,
+        **changes,
     )
 
 

@@ -1,10 +1,17 @@
-"""Dots in one image. A dot is a small round blob that differs from the skin around it: the skin is
-a coarse median of the frame (shading and any skin tone drop out), blobs are found at reduced
-resolution, and each is measured on the full frame (sub-pixel centre, radius, roundness, contrast).
-``color='auto'`` takes dots brighter than the skin or of another colour (darker spots: pupils,
-nostrils, brows are ignored); 'bright', 'dark' or a colour narrow it down. Blobs of the wrong size,
-shape or surroundings (an edge's fringe, the inside of the lips) are not dots. Limits: dots that
-touch merge and are dropped; a dot of the backdrop's colour at the face's outline passes for its fringe.
+"""Dots in one image. A dot is a small blob that differs from the skin around it: the skin is a
+coarse median of the frame (shading and any skin tone drop out), blobs are found at reduced
+resolution, and each is measured on the full frame (sub-pixel centre, an ellipse fit, contrast).
+``color='auto'`` takes dots brighter than the skin or of another colour (grey darker spots: pupils,
+nostrils, brows are ignored; a dull paint darker than the skin is not); 'bright', 'dark', a colour
+name, (r, g, b) or '#rrggbb' narrow it down. A dot may be an ellipse down to a quarter as wide as
+long (a dot at a grazing angle) or a straight streak (motion blur: its centroid is the dot's centre
+in mid-exposure) if it is even, symmetric and without a waist (shape.py); blobs of the wrong size,
+shape or surroundings (an edge's fringe, the inside of the lips, two dots touching) are not dots.
+The first frame detected teaches the paint, the skin and the layout (paint.py): candidates off the
+face's skin, far from the others or of a colour few others have are dropped and said in ``notes``,
+and later frames keep only blobs of that paint on that skin. Limits: dots that touch are dropped;
+a dot of the backdrop's colour at the face's outline passes for its fringe; dots in deep shade
+(contrast under the threshold, 20 levels at least) are not seen.
 """
 
 from __future__ import annotations
@@ -19,20 +26,20 @@ from ...errors import FaceLBSError
 from ..readers.common import OptionError
 from .naming import reading_order
 from .opencv import load_cv2
+from .paint import cell_chroma, face_region, learn_paint
+from .settings import COLORS, DetectSettings, default_max_radius, positive_number
+from .shape import blob_shape, dot_weights
 
-# Named dot colours (r, g, b) as face paint and marker stickers look on camera; only the
-# hue and saturation count (chroma = each channel over the brightest), not the brightness.
-COLORS = {
-    "white": (255, 255, 255),
-    "red": (220, 40, 40),
-    "green": (50, 200, 60),
-    "blue": (40, 100, 230),
-    "yellow": (240, 220, 40),
-    "cyan": (40, 210, 230),
-    "magenta": (220, 50, 200),
-    "orange": (250, 140, 30),
-}
-_MODES = ("auto", "bright", "dark")
+__all__ = [
+    "COLORS",
+    "DetectSettings",
+    "Detections",
+    "Detector",
+    "default_max_radius",
+    "detect_markers",
+    "positive_number",
+    "to_track_xy",
+]
 
 # Markerness (0-255 units: how far a pixel's colour is from the skin around it)
 # below which nothing is a dot, whatever the noise estimate says.
@@ -46,105 +53,24 @@ _MAX_CANDIDATES = 1000
 _MAX_UNEVEN = 0.35
 # Effective radius accepted, relative to min_radius / max_radius (anti-aliasing and blur).
 _RADIUS_SLACK = (0.75, 1.3)
-
-
-# ---------------------------------------------------------------- settings
-
-
-@dataclass(frozen=True)
-class DetectSettings:
-    """How dots are told from skin. Make one with ``DetectSettings.make(**options)``.
-
-    mode: 'auto', 'bright', 'dark' or 'color' (then ``target`` is the dot's
-    colour as b, g, r fractions of its brightest channel). Radii are in pixels of
-    the full frame; threshold in markerness units (0-255; None = auto);
-    roi: (x, y, width, height) in image pixels from the top-left corner, or None;
-    scale: the frame is searched at 1/scale resolution (centres are always measured at full);
-    min_roundness: minor/major axis ratio of a dot (0.45 lets a dot seen at 60 degrees pass).
-    """
-
-    mode: str = "auto"
-    target: tuple | None = None
-    min_radius: float = 2.0
-    max_radius: float | None = None
-    threshold: float | None = None
-    roi: tuple | None = None
-    scale: int | str = "auto"
-    min_roundness: float = 0.45
-
-    @staticmethod
-    def make(
-        color="auto", min_radius=2.0, max_radius=None, threshold=None, roi=None, scale="auto", min_roundness=0.45
-    ) -> DetectSettings:
-        mode, target = _parse_color(color)
-        min_radius = positive_number(min_radius, "min_radius")
-        if max_radius is not None:
-            max_radius = positive_number(max_radius, "max_radius")
-            if max_radius < min_radius:
-                raise OptionError(f"max_radius ({max_radius:g}) is smaller than min_radius ({min_radius:g})")
-        if threshold is not None:
-            threshold = positive_number(threshold, "threshold")
-        if roi is not None:
-            roi = _parse_roi(roi)
-        if scale != "auto":
-            if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or int(scale) not in (1, 2, 4):
-                raise OptionError(f"scale must be 'auto', 1, 2 or 4, got {scale!r}")
-            scale = int(scale)
-        r = _number(min_roundness, "min_roundness")
-        if not 0.0 <= r <= 1.0:
-            raise OptionError(f"min_roundness must be between 0 and 1, got {min_roundness!r}")
-        return DetectSettings(mode, target, min_radius, max_radius, threshold, roi, scale, r)
-
-
-def _number(v, what) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not math.isfinite(v):
-        raise OptionError(f"{what} must be a finite number, got {v!r}")
-    return float(v)
-
-
-def positive_number(v, what) -> float:
-    v = _number(v, what)
-    if v <= 0:
-        raise OptionError(f"{what} must be positive, got {v!r}")
-    return v
-
-
-def _parse_color(color):
-    if isinstance(color, str):
-        c = color.strip().lower()
-        if c in _MODES:
-            return c, None
-        if c in COLORS:
-            rgb = COLORS[c]
-        else:
-            raise OptionError(
-                f"color must be one of {', '.join(_MODES + tuple(COLORS))} or an (r, g, b) tuple, got {color!r}"
-            )
-    else:
-        try:
-            rgb = tuple(float(x) for x in color)
-        except TypeError:
-            raise OptionError(f"color must be a name or an (r, g, b) tuple, got {color!r}") from None
-        if len(rgb) != 3 or not all(math.isfinite(x) and 0 <= x <= 255 for x in rgb) or max(rgb) <= 0:
-            raise OptionError(f"an (r, g, b) color has three values from 0 to 255, not all 0; got {color!r}")
-    r, g, b = rgb
-    top = max(rgb)
-    return "color", (b / top, g / top, r / top)
-
-
-def _parse_roi(roi):
-    try:
-        x, y, w, h = (int(round(float(v))) for v in roi)
-    except (TypeError, ValueError):
-        raise OptionError(f"roi must be (x, y, width, height) in pixels, got {roi!r}") from None
-    if x < 0 or y < 0 or w <= 0 or h <= 0:
-        raise OptionError(f"roi must be (x, y, width, height) with x, y >= 0 and a positive size, got {roi!r}")
-    return (x, y, w, h)
-
-
-def default_max_radius(width, height) -> float:
-    """The default largest dot radius: 2% of the frame's shorter side, at least 6 px."""
-    return max(6.0, 0.02 * min(width, height))
+# Below this roundness (minor / major axis) a blob has to prove itself a dot: an ellipse fit's
+# fill at least _MIN_FILL (1 = evenly filled, a Gaussian bump of texture 0.5), its weights along
+# the major axis symmetric (|skew| at most _MAX_SKEW: a lopsided smear would shift the centre) and
+# without a dip in the middle (kurtosis at least _MIN_KURTOSIS: 1.8 for an even streak, 2 for a
+# disc, about 1.7 for two dots side by side).
+_ROUND = 0.45
+_MIN_FILL = 0.6
+_MAX_SKEW = 0.25
+_MIN_KURTOSIS = 1.72
+# A motion-blurred streak is at most this many dot radii long (half length over the largest radius).
+_STREAK = 4.0
+# Two dots that touch make one blob with a waist: a blob less round than _NO_DIP whose weight
+# across its centre falls short of its widest slice by more than _MAX_DIP is no dot (its centre
+# would be between the two).
+_NO_DIP = 0.8
+# A blob touching another with less than this fraction of the dots' contrast is a piece of something.
+_PIECE = 0.6
+_MAX_DIP = 0.1
 
 
 # ---------------------------------------------------------------- detection
@@ -153,15 +79,51 @@ def default_max_radius(width, height) -> float:
 @dataclass
 class Detections:
     """The dots of one frame: centres (K, 2) in OpenCV pixels (x right, y down, pixel centres at
-    whole numbers), effective radius (K,), roundness (K,) and contrast (K,)."""
+    whole numbers), effective radius (K,), roundness (K,: minor / major axis of the ellipse fit),
+    contrast (K,), elongation (K,: major / minor axis; above about 2.2 a foreshortened or a
+    motion-blurred dot, whose centre is the streak's centroid), score (K,: confidence 0..1, from the
+    contrast over the threshold, the fill of the ellipse and 0.6 for an elongated blob), direction
+    (K, 3: the unit BGR colour difference from the skin), major (K,: half length, px) and cells
+    (K, 9, 3: the coarse skin around it, BGR, its own cell first)."""
 
     xy: np.ndarray
     radius: np.ndarray
     roundness: np.ndarray
     contrast: np.ndarray
+    elongation: np.ndarray | None = None
+    score: np.ndarray | None = None
+    direction: np.ndarray | None = None
+    major: np.ndarray | None = None
+    cells: np.ndarray | None = None
+
+    def __post_init__(self):
+        K = len(self.xy)
+        if self.elongation is None:
+            self.elongation = 1.0 / np.maximum(self.roundness, 1e-6)
+        if self.score is None:
+            self.score = np.ones(K)
+        if self.direction is None:
+            self.direction = np.zeros((K, 3))
+        if self.major is None:
+            self.major = np.asarray(self.radius, dtype=np.float64).copy()
+        if self.cells is None:
+            self.cells = np.zeros((K, 9, 3))
 
     def __len__(self):
         return int(len(self.xy))
+
+    def take(self, which) -> Detections:
+        """The detections picked by a bool mask or an index array."""
+        return Detections(*(getattr(self, f)[which] for f in _FIELDS))
+
+
+_FIELDS = ("xy", "radius", "roundness", "contrast", "elongation", "score", "direction", "major", "cells")
+
+
+def _concat(parts) -> Detections:
+    if len(parts) == 1:
+        return parts[0]
+    return Detections(*(np.concatenate([getattr(p, f) for p in parts]) for f in _FIELDS))
 
 
 def _empty_detections() -> Detections:
@@ -214,6 +176,12 @@ class Detector:
         self.max_area = math.pi * (_RADIUS_SLACK[1] * r_det + 1.0) ** 2
         self.min_area = max(1.0, 0.3 * math.pi * (self.min_r / s) ** 2)
         self.max_side = int(math.ceil(2 * _RADIUS_SLACK[1] * r_det)) + 3
+        self.max_streak_side = int(math.ceil(2 * _STREAK * _RADIUS_SLACK[1] * r_det)) + 3
+        # A streak: a dot's disc swept along its length.
+        self.max_streak_area = self.max_area * (1.0 + 4.0 * _STREAK / math.pi)
+        self.paint = None  # the dots' paint and skin, learned from the first frame detected
+        self.learning = True
+        self.notes = []
         self.threshold = settings.threshold
         self._scratch = threading.local()
         if settings.mode == "color":
@@ -247,15 +215,7 @@ class Detector:
         most two cells across, so a 5 x 5 median never sees it): (chroma as uint8 with the
         brightest channel 255, brightness uint8, both per search pixel; the coarse median BGR)."""
         cv2 = self.cv2
-        c = small
-        for k in range(self.halvings):
-            h, w = c.shape[:2]
-            if h < 10 or w < 10:
-                break
-            c = cv2.resize(
-                c, (w // 2, h // 2), dst=self._buf(f"half{k}", (h // 2, w // 2, 3)), interpolation=cv2.INTER_AREA
-            )
-        bg = cv2.medianBlur(c, 5)  # small; handed on with the markerness (the edge check)
+        bg = self._coarse(small)  # small; handed on with the markerness (the edge check)
         b, g, r = cv2.split(bg)
         bv = cv2.max(cv2.max(b, g), r)
         chroma = cv2.divide(bg, cv2.merge([bv, bv, bv]), scale=255.0)
@@ -266,6 +226,19 @@ class Detector:
             cv2.resize(bv, size, dst=self._buf("bv", hw), interpolation=cv2.INTER_LINEAR),
             bg,
         )
+
+    def _coarse(self, small):
+        """The coarse median background (BGR uint8) of a search image."""
+        cv2 = self.cv2
+        c = small
+        for k in range(self.halvings):
+            h, w = c.shape[:2]
+            if h < 10 or w < 10:
+                break
+            c = cv2.resize(
+                c, (w // 2, h // 2), dst=self._buf(f"half{k}", (h // 2, w // 2, 3)), interpolation=cv2.INTER_AREA
+            )
+        return cv2.medianBlur(c, 5)
 
     def markerness(self, small):
         """uint8 image: how much each search pixel looks like a dot (0 = skin).
@@ -300,6 +273,10 @@ class Detector:
             return cv2.subtract(v, bv)
         if mode == "dark":
             return cv2.subtract(bv, v)
+        # How grey each pixel is (255 = grey), before b, g, r are reused: only grey darkness
+        # (pupils, nostrils, brows, hair) is discounted, not a dull paint's.
+        grey = cv2.subtract(v, cv2.min(cv2.min(b, g, dst=buf("mn", hw)), r, dst=buf("mn", hw)), dst=buf("mn", hw))
+        grey = cv2.subtract(255, cv2.divide(grey, v, dst=grey, scale=255.0), dst=grey)
         v3 = cv2.merge([v, v, v], dst=buf("v3", hw + (3,)))
         skin = cv2.multiply(chroma, v3, dst=buf("skin", hw + (3,)), scale=1.0 / 255.0)
         diff = cv2.absdiff(small, skin, dst=buf("diff", hw + (3,)))
@@ -308,15 +285,18 @@ class Detector:
         darker = cv2.subtract(bv, v, dst=buf("darker", hw))
         if mode == "color":
             # Weighed by nearness to the wanted colour: 1 at its chroma, 0 from 40% of the
-            # brightness away (green paint is not blue paint, however far both are from skin).
+            # brightness away (green paint is not blue paint, however far both are from skin);
+            # darkness discounted as much as the wanted colour is grey (a named colour is paint).
             tb, tg, tr = (float(x) for x in self.target)
             want = cv2.multiply(v3, (tb, tg, tr, 0.0), dst=skin)
             ab, ag, ar = cv2.split(cv2.absdiff(small, want, dst=diff), [dg, dr, buf("a", hw)])
             a = cv2.divide(cv2.max(cv2.max(ab, ag, dst=ab), ar, dst=ab), v, dst=ab, scale=255.0)
             near = cv2.subtract(255, cv2.multiply(a, 2.5, dst=a), dst=a)
-            return cv2.multiply(cv2.subtract(e, darker, dst=e), near, scale=1.0 / 255.0)
+            discount = cv2.multiply(darker, 1.0 - (max(self.target) - min(self.target)), dst=darker)
+            return cv2.multiply(cv2.subtract(e, discount, dst=e), near, scale=1.0 / 255.0)
         bright = cv2.subtract(v, bv, dst=buf("bright", hw))
-        return cv2.max(bright, cv2.subtract(e, darker, dst=e))
+        discount = cv2.multiply(darker, grey, dst=darker, scale=1.0 / 255.0)
+        return cv2.max(bright, cv2.subtract(e, discount, dst=e))
 
     def _markerness_of(self, colour, skin):
         """markerness() of given colours against given skin colours (float BGR, ..., 3)."""
@@ -334,26 +314,96 @@ class Detector:
         darker = np.maximum(bv - v, 0.0)
         if mode == "color":
             a = np.abs(x - self.target * v[..., None]).max(-1) / np.maximum(v, 1.0)
-            return np.maximum(e - darker, 0.0) * np.clip(1.0 - 2.5 * a, 0.0, 1.0)
-        return np.maximum(v - bv, e - darker)
+            discount = darker * (1.0 - (self.target.max() - self.target.min()))
+            return np.maximum(e - discount, 0.0) * np.clip(1.0 - 2.5 * a, 0.0, 1.0)
+        grey = x.min(-1) / np.maximum(v, 1.0)
+        return np.maximum(v - bv, e - darker * grey)
 
-    def _edge_veto(self, xy, colour, bg):
-        """True for blobs that look like some background cell near them: an edge's fringe, not a dot.
+    def _prepare_windows(self, frame, windows):
+        """prepare() only inside the box around all windows (frame pixels x0, y0, x1, y1), or the
+        whole prepare() when that box is most of the frame: the markerness is 0 outside it."""
+        cv2 = self.cv2
+        wins = self._search_windows(windows)
+        if not wins:
+            return np.zeros((self.det_h, self.det_w), np.uint8), self._coarse(self._search_image(frame))
+        x0, y0 = min(w[0] for w in wins), min(w[1] for w in wins)
+        x1, y1 = max(w[2] for w in wins), max(w[3] for w in wins)
+        if (x1 - x0) * (y1 - y0) > 0.6 * self.det_w * self.det_h:
+            return self.prepare(frame)
+        small = self._search_image(frame)
+        coarse = self._coarse(small)
+        b, g, r = cv2.split(coarse)
+        bv_c = cv2.max(cv2.max(b, g), r)
+        chroma_c = cv2.divide(coarse, cv2.merge([bv_c, bv_c, bv_c]), scale=255.0)
+        sx, sy = coarse.shape[1] / self.det_w, coarse.shape[0] / self.det_h
+        # The same sampling as resize(INTER_LINEAR) of the whole coarse image, for this box.
+        M = np.array([[sx, 0.0, sx * (x0 + 0.5) - 0.5], [0.0, sy, sy * (y0 + 0.5) - 0.5]])
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        size = (x1 - x0, y1 - y0)
+        ch = cv2.warpAffine(chroma_c, M, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        bv = cv2.warpAffine(bv_c, M, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        m = np.zeros((self.det_h, self.det_w), np.uint8)
+        m[y0:y1, x0:x1] = self._markerness(np.ascontiguousarray(small[y0:y1, x0:x1]), ch, bv)
+        return m, coarse
 
-        A dot differs from all the skin around it; the fringe along an edge (the face's outline
-        against the backdrop, where the smooth background mixes both sides) matches the
-        background of its own side a cell away.
-        """
+    def _search_windows(self, windows):
+        """Frame-pixel windows -> search-pixel (x0, y0, x1, y1), clipped, a dot's size wider, empty ones left out."""
+        s, pad = self.s, int(math.ceil(self.max_r / self.s)) + 1
+        out = []
+        for w in windows:
+            x0, y0, x1, y1 = (float(v) for v in w)
+            a = max(0, int((x0 - self.x0) // s) - pad)
+            b = max(0, int((y0 - self.y0) // s) - pad)
+            c = min(self.det_w, int(-(-(x1 - self.x0) // s)) + pad)
+            d = min(self.det_h, int(-(-(y1 - self.y0) // s)) + pad)
+            if c - a >= 2 and d - b >= 2:
+                out.append((a, b, c, d))
+        return out
+
+    def _mask(self, m, windows=None):
+        """The dot mask (0/1 uint8) of a markerness image: above the threshold and above half the
+        strongest markerness within a dot radius (a dot's mask is its core whatever its contrast,
+        and a dot that touches a fainter fringe, an edge's halo or uneven shading, comes off it)."""
+        cv2 = self.cv2
+        thr = int(min(254, math.floor(self.threshold)))
+        hw = m.shape[:2]
+        _t, above = cv2.threshold(m, thr, 1, cv2.THRESH_BINARY, dst=self._buf("above", hw))
+        half = cv2.dilate(m, self.peak_kernel, dst=self._buf("half", hw), borderType=cv2.BORDER_REPLICATE)
+        np.right_shift(half, 1, out=half)
+        mask = cv2.min(above, cv2.compare(m, half, cv2.CMP_GT, dst=half), dst=above)
+        if windows is not None:
+            keep = np.zeros(hw, np.uint8)
+            for x0, y0, x1, y1 in self._search_windows(windows):
+                keep[y0:y1, x0:x1] = 1
+            mask = cv2.min(mask, keep, dst=mask)
+        return mask
+
+    def _cell_ij(self, xy, bg):
+        """(K, 9, 2) row and column of the coarse cells around each centre, its own cell first."""
         ch, cw = bg.shape[:2]
         s = self.s
         xd = (xy[:, 0] - self.x0 + 0.5) / s
         yd = (xy[:, 1] - self.y0 + 0.5) / s
         ci = np.floor(yd * ch / self.det_h).astype(np.int64)
         cj = np.floor(xd * cw / self.det_w).astype(np.int64)
-        off = np.arange(-1, 2)
+        off = np.array([0, -1, 1])
         ii = np.clip(ci[:, None, None] + off[None, :, None], 0, ch - 1)
         jj = np.clip(cj[:, None, None] + off[None, None, :], 0, cw - 1)
-        cells = bg[ii, jj].reshape(len(xy), -1, 3)
+        ii, jj = np.broadcast_arrays(ii, jj)
+        return np.stack([ii.reshape(len(xy), -1), jj.reshape(len(xy), -1)], axis=-1)
+
+    def _cells(self, xy, bg):
+        """The coarse background cells (K, 9, 3) BGR around each centre, its own cell first."""
+        ij = self._cell_ij(xy, bg)
+        return bg[ij[..., 0], ij[..., 1]].astype(np.float64)
+
+    def _edge_veto(self, colour, cells):
+        """True for blobs that look like some background cell near them: an edge's fringe, not a dot.
+
+        A dot differs from all the skin around it; the fringe along an edge (the face's outline
+        against the backdrop, where the smooth background mixes both sides) matches the
+        background of its own side a cell away.
+        """
         return self._markerness_of(colour[:, None, :], cells).min(1) < self.threshold
 
     def calibrate(self, frame, prepared=None):
@@ -370,22 +420,21 @@ class Detector:
 
     # -- blobs
 
-    def detect(self, frame, *, prepared=None, diagnose=False):
-        """Detections in one BGR uint8 frame of this detector's size (prepared: prepare(frame), if done)."""
-        cv2 = self.cv2
+    def detect(self, frame, *, prepared=None, diagnose=False, windows=None):
+        """Detections in one BGR uint8 frame of this detector's size (prepared: prepare(frame), if done).
+
+        windows: [(x0, y0, x1, y1), ...] frame pixels (OpenCV: x right, y down) to search in, e.g.
+        around each predicted dot; None = the whole frame (or roi). The first frame detected (with no
+        paint learned yet: see learn) teaches the paint and the skin, and the layout check drops the
+        candidates that do not fit (said in ``notes``).
+        """
+        if windows is not None and prepared is None:
+            prepared = self._prepare_windows(frame, windows)
         prepared = prepared or self.prepare(frame)
         if self.threshold is None:
             self.calibrate(frame, prepared)
         m, coarse = prepared
-        thr = int(min(254, math.floor(self.threshold)))
-        hw = m.shape[:2]
-        _t, above = cv2.threshold(m, thr, 1, cv2.THRESH_BINARY, dst=self._buf("above", hw))
-        # Each pixel also has to exceed half the strongest markerness within a dot radius of it:
-        # a dot's mask is its core whatever its contrast, and a dot that touches a fainter
-        # fringe (an edge's halo, uneven shading) comes off it.
-        half = cv2.dilate(m, self.peak_kernel, dst=self._buf("half", hw), borderType=cv2.BORDER_REPLICATE)
-        np.right_shift(half, 1, out=half)
-        mask = cv2.min(above, cv2.compare(m, half, cv2.CMP_GT, dst=half), dst=above)
+        mask = self._mask(m, windows)
         info = {
             "peak": int(m.max()) if m.size else 0,
             "threshold": self.threshold,
@@ -394,33 +443,82 @@ class Detector:
             "round_ok": 0,
             "not_edge": 0,
         }
-        empty = _empty_detections()
         x0, y0, bw, bh = self._boxes(mask)
         info["blobs"] = len(x0)
-        idx = np.flatnonzero((bw <= self.max_side) & (bh <= self.max_side) & (bw * bh >= self.min_area))
-        if idx.size > _MAX_CANDIDATES:
-            # A frame of noise: the largest blobs (dots are the biggest small things).
-            idx = idx[np.argsort(-(bw * bh)[idx], kind="stable")[:_MAX_CANDIDATES]]
-        if idx.size == 0:
-            return (empty, info) if diagnose else empty
-        boxes = np.stack([x0[idx], y0[idx], bw[idx], bh[idx]], axis=1).astype(np.int64)
-        det, area, colour, uneven = self._measure(frame, mask, boxes)
-        size_ok = (area >= self.min_area) & (area <= self.max_area) & (area >= 0.3 * boxes[:, 2] * boxes[:, 3])
-        info["size_ok"] = int(size_ok.sum())
-        ok = (
-            size_ok
-            & (det.radius >= _RADIUS_SLACK[0] * self.min_r)
-            & (det.radius <= _RADIUS_SLACK[1] * self.max_r)
-            & (det.roundness >= self.st.min_roundness)
-            & (det.contrast >= 0.5 * self.threshold)
-        )
-        info["round_ok"] = int(ok.sum())
+        parts = []
+        for lo, hi in ((0, self.max_side), (self.max_side, self.max_streak_side)):
+            big = np.maximum(bw, bh)
+            idx = np.flatnonzero((big > lo) & (big <= hi) & (bw * bh >= self.min_area))
+            if idx.size > _MAX_CANDIDATES:
+                # A frame of noise: the largest blobs (dots are the biggest small things).
+                idx = idx[np.argsort(-(bw * bh)[idx], kind="stable")[:_MAX_CANDIDATES]]
+            if idx.size:
+                boxes = np.stack([x0[idx], y0[idx], bw[idx], bh[idx]], axis=1).astype(np.int64)
+                parts.append(self._classify(frame, mask, boxes, coarse, info))
+        out = _concat(parts) if parts else _empty_detections()
+        if self.paint is None and self.learning:
+            out = self.learn(out, coarse)
+        elif self.paint is not None and len(out):
+            keep = self.paint.is_paint(out.direction) & self.paint.on_skin(cell_chroma(out.cells))
+            out = out.take(keep)
+        info["not_edge"] = len(out)
+        return (out, info) if diagnose else out
+
+    def learn(self, det, coarse=None):
+        """Learn the paint, the skin and the layout from one frame's detections (the neutral frame's;
+        coarse: its coarse background, prepare(frame)[1], for the face region); returns the
+        detections that are dots. Candidates dropped are said in ``self.notes``."""
+        chroma = cell_chroma(det.cells)
+        on_face = None
+        if coarse is not None and len(det):
+            skin = np.median(chroma[:, 0], axis=0)
+            on_face = face_region(
+                cell_chroma(coarse), self._cell_ij(det.xy, coarse), skin, self.cv2.connectedComponents
+            )
+        paint, keep, reasons = learn_paint(det.xy, det.direction, det.major, chroma, on_face, det.contrast)
+        for k, why in sorted(reasons.items()):
+            x, y = det.xy[k]
+            at = f"({x + 0.5:.0f}, {self.H - (y + 0.5):.0f}) px (y up)"
+            self.notes.append(f"a dot-like spot at {at} is {why}: not a marker")
+        self.paint = paint
+        return det.take(keep)
+
+    def _classify(self, frame, mask, boxes, coarse, info):
+        """The blobs in boxes that are dots: even ellipses of a dot's size, or straight even smears of one."""
+        xy, sh, contrast, area, colour, u, uneven, touch = self._measure(frame, mask, boxes)
+        box_fill = (area >= 0.3 * boxes[:, 2] * boxes[:, 3]) & (np.maximum(boxes[:, 2], boxes[:, 3]) <= self.max_side)
+        size_ok = (area >= self.min_area) & (area <= self.max_streak_area)
+        info["size_ok"] += int(size_ok.sum())
+        round_ = sh.roundness
+        radius = np.sqrt(np.maximum(sh.m0, 0.0) / (math.pi * np.maximum(contrast, 1e-9)))
+        lo, hi = _RADIUS_SLACK[0] * self.min_r, _RADIUS_SLACK[1] * self.max_r
+        # Round enough: a dot as ever (its effective radius of the right size, filling its box).
+        dot = (round_ >= max(_ROUND, self.st.min_roundness)) & (radius >= lo) & (radius <= hi)
+        dot &= box_fill & (area <= self.max_area) & ((round_ >= _NO_DIP) | (sh.dip <= _MAX_DIP))
+        # Longer: a dot at a grazing angle (its half length a dot's radius) or smeared by motion (its
+        # half width a dot's radius), and either way even, symmetric and without a dip: not a
+        # texture's streak, an eye's corner or two dots touching.
+        even = (sh.fill >= _MIN_FILL) & (np.abs(sh.skew) <= _MAX_SKEW) & (sh.kurtosis >= _MIN_KURTOSIS)
+        even &= sh.dip <= _MAX_DIP
+        # (touching another blob: a streak or an ellipse cut short by a stronger neighbour is off centre)
+        slim = even & (round_ < _ROUND) & ~touch
+        ellipse = slim & (round_ >= self.st.min_roundness) & (sh.major >= lo) & (sh.major <= hi)
+        # Streaks only once the dots' size is known (not on the neutral frame, which is still).
+        wlo, whi = (np.inf, 0.0) if self.paint is None else (0.6 * self.paint.radius, 1.4 * self.paint.radius)
+        streak = slim & (sh.minor >= wlo) & (sh.minor <= whi) & (sh.major <= _STREAK * hi)
+        cells = self._cells(xy, coarse)
+        ok = size_ok & (dot | ellipse | streak) & (contrast >= 0.5 * self.threshold)
+        if self.paint is not None:
+            # A faint piece against another blob: a streak's end cut off by a stronger neighbour.
+            ok &= ~(touch & (contrast < _PIECE * self.paint.contrast))
+        info["round_ok"] += int(ok.sum())
         ok &= ~uneven
         if ok.any():
-            ok[ok] = ~self._edge_veto(det.xy[ok], colour[ok], coarse)
-        info["not_edge"] = int(ok.sum())
-        out = Detections(det.xy[ok], det.radius[ok], det.roundness[ok], det.contrast[ok])
-        return (out, info) if diagnose else out
+            ok[ok] = ~self._edge_veto(colour[ok], cells[ok])
+        score = np.clip(contrast / (1.5 * self.threshold), 0.0, 1.0) * np.clip(sh.fill / 0.8, 0.0, 1.0)
+        score = np.where(round_ >= _ROUND, score, 0.6 * score)
+        elong = sh.major / np.maximum(sh.minor, 1e-6)
+        return Detections(xy, radius, round_, contrast, elong, score, u, sh.major, cells).take(ok)
 
     def _boxes(self, mask):
         """(x, y, width, height) int arrays of the blobs of a binary mask, from their outer contours.
@@ -447,23 +545,24 @@ class Detector:
         )
 
     def _measure(self, frame, mask, boxes):
-        """Full-resolution centroids of blobs (intensity-weighted moments) and their search-pixel areas.
+        """Full-resolution centroids of blobs (intensity-weighted moments), their shapes and search-pixel areas.
 
         boxes: (K, 4) x, y, width, height in search pixels. Each blob gets a square patch of
         the frame; its own mask pixels (the thresholded blob, grown by the anti-aliased rim)
         weigh each pixel by its colour difference from the patch's background, projected on
-        the blob's own colour difference (signed, so noise averages out).
+        the blob's own colour difference (signed, so noise averages out). Returns (xy (K, 2),
+        BlobShape, contrast, area, colour (BGR of the strongest pixel), unit colour difference
+        from the skin (K, 3), uneven (K,) bool, touching another blob (K,) bool).
         """
         K = len(boxes)
-        pix, own, grown, bgm, ox, oy, area = self._patches(frame, mask, boxes)
+        pix, own, grown, bgm, ox, oy, area, touch = self._patches(frame, mask, boxes)
         S = pix.shape[1]
         f = pix.reshape(K, S * S, 3).astype(np.float32)
         nb = bgm.reshape(K, 1, S * S).sum(-1)
-        wfull, contrast, colour = _dot_weights(f, own, bgm, nb)
+        wfull, contrast, colour, u = dot_weights(f, own, bgm, nb)
         w = (wfull * grown.reshape(K, -1)).reshape(K, S, S)
-        m0, mx, my, roundness = _moments(w)
-        radius = np.sqrt(np.maximum(m0, 0.0) / (math.pi * np.maximum(contrast, 1e-9)))
-        xy = np.stack([ox + mx, oy + my], axis=1)
+        sh = blob_shape(w, contrast, profile_below=_NO_DIP)
+        xy = np.stack([ox + sh.cx, oy + sh.cy], axis=1)
         # How uneven the background right around the blob is, for its contrast: skin is even, the
         # inside of a larger feature (lips, an eye) the blob is a bit of is not.
         # Robust (median): a sliver of a neighbouring feature at the patch's edge does not count.
@@ -471,16 +570,16 @@ class Detector:
         # band is: a count, no sort.
         above = (np.abs(wfull) > (_MAX_UNEVEN / 1.4826) * contrast[:, None]) & bgm.reshape(K, -1)
         uneven = above.sum(-1) * 2 > nb[:, 0]
-        bad = ~(m0 > 0) | ~(nb[:, 0] > 0) | ~np.isfinite(xy).all(axis=1)
+        bad = ~(sh.m0 > 0) | ~(nb[:, 0] > 0) | ~np.isfinite(xy).all(axis=1)
         contrast = np.where(bad, 0.0, contrast)
-        return Detections(xy, radius, roundness, contrast), area, colour, uneven
+        return xy, sh, contrast, area, colour, u, uneven, touch
 
     def _patches(self, frame, mask, boxes):
         """A square frame patch per blob, all of one size S, and its masks.
 
         Returns (pixels (K, S, S, 3), the blob's own mask pixels, those grown by the anti-aliased
         rim, the background band around them (all (K, S, S) bool), the patches' frame x and y,
-        the blobs' areas in search pixels).
+        the blobs' areas in search pixels, whether the rim meets another blob (K,)).
         """
         s = self.s
         bx, by, bw, bh = boxes.T
@@ -507,7 +606,9 @@ class Detector:
             other = np.repeat(np.repeat(other_d, s, axis=1), s, axis=2)
         else:
             own, other = own_d, other_d
-        grown = self._dilate(own, pad) & ~other
+        grown = self._dilate(own, pad)
+        touch = (grown & other).any(axis=(1, 2))
+        grown &= ~other
         # The background: a band of `ring` pixels around the grown blob (patches are as large as
         # the frame's largest blob; farther pixels may be another feature).
         ar_f = np.arange(S)
@@ -517,7 +618,7 @@ class Detector:
             (ar_f[None, :] >= lo_c[:, None]) & (ar_f[None, :] < hi_c[:, None])
         )[:, None, :]
         bgm = band & ~grown & ~other
-        return pix, own, grown, bgm, ox, oy, area
+        return pix, own, grown, bgm, ox, oy, area, touch
 
     def _dilate(self, mask, r):
         """Square dilation of each (S, S) patch of a (K, S, S) stack by r pixels."""
@@ -530,47 +631,6 @@ class Detector:
         tall[:, :S] = mask
         out = cv2.dilate(tall.reshape(K * (S + r), S), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
         return out.reshape(K, S + r, S)[:, :S].astype(bool)
-
-
-def _dot_weights(f, own, bgm, nb):
-    """Each patch pixel's weight: its colour difference from the patch's background, projected on the
-    blob's own (signed). f: (K, S*S, 3) float32 pixels; own, bgm: the blob's and the background's
-    masks; nb: (K, 1) background pixel counts. Returns (weights (K, S*S), the blob's contrast (its
-    strongest weight), its colour there (BGR))."""
-    K, n = f.shape[:2]
-    bg = (bgm.reshape(K, 1, n).astype(np.float32) @ f)[:, 0] / np.maximum(nb, 1)
-    no = np.maximum(own.reshape(K, -1).sum(-1), 1)
-    core = (own.reshape(K, 1, n).astype(np.float32) @ f)[:, 0] / no[:, None] - bg
-    norm = np.sqrt((core * core).sum(-1))
-    u = core / np.maximum(norm, 1e-6)[:, None]
-    wfull = (f @ u[:, :, None])[:, :, 0] - (bg * u).sum(-1)[:, None]  # (K, S*S)
-    in_own = np.where(own.reshape(K, -1), wfull, -np.inf)
-    peak = in_own.argmax(-1)
-    contrast = np.maximum(in_own[np.arange(K), peak], 0.0)
-    colour = f[np.arange(K), peak].astype(np.float64)  # the blob's strongest pixel (BGR)
-    return wfull, contrast, colour
-
-
-def _moments(w):
-    """(mass, centre x, centre y, roundness: minor / major axis) of each patch of a (K, S, S) weight stack."""
-    S = w.shape[1]
-    m0 = w.sum(axis=(1, 2), dtype=np.float64)
-    safe = np.where(m0 > 0, m0, 1.0)
-    wx = w.sum(axis=1, dtype=np.float64)  # per column
-    wy = w.sum(axis=2, dtype=np.float64)  # per row
-    ar = np.arange(S, dtype=np.float64)
-    mx = wx @ ar / safe
-    my = wy @ ar / safe
-    dx = ar[None, :] - mx[:, None]
-    dy = ar[None, :] - my[:, None]
-    mxx = (wx * dx * dx).sum(1) / safe
-    myy = (wy * dy * dy).sum(1) / safe
-    mxy = np.einsum("kij,ki,kj->k", w, dy.astype(np.float32), dx.astype(np.float32)) / safe
-    half_tr = 0.5 * (mxx + myy)
-    disc = np.sqrt(np.maximum((0.5 * (mxx - myy)) ** 2 + mxy * mxy, 0.0))
-    l1, l2 = half_tr + disc, half_tr - disc
-    roundness = np.sqrt(np.clip(l2, 0.0, None) / np.where(l1 > 0, l1, 1.0))
-    return m0, mx, my, roundness
 
 
 def detect_markers(image, **options) -> np.ndarray:

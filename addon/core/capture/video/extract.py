@@ -1,6 +1,8 @@
 """The driver: a video or image sequence in, a 2D Track out (pixels, y up from the bottom edge as
 Blender's movie-clip tracks; first_frame 1 for a video, the first file's number for a sequence).
 ``MarkerExtraction`` works in steps for a modal operator; ``extract_track`` loops over it.
+The detector learns the dots' paint on the neutral frame (the frames before it are sorted once it is
+known); the frames after it are tracked as they are read (the decoding thread is the slower one).
 """
 
 from __future__ import annotations
@@ -18,9 +20,12 @@ from .detect import Detector, DetectSettings, positive_number, to_track_xy
 from .frames import FrameSource
 from .naming import layout_points, name_markers
 from .opencv import load_cv2
-from .tracking import track_detections
+from .paint import cell_chroma
+from .tracking import DOUBTFUL, Follower, TrackingResult
 
 FORMAT = "video"
+# A take longer than this many frames drops the neutral frame's spots that no other frame has.
+SEEN_AGAIN_FRAMES = 12
 
 
 class ExtractionCancelled(FaceLBSError):
@@ -47,6 +52,19 @@ def _extract_options(neutral_frame=0, layout=None, gate=None, **detect) -> _Opti
     except TypeError as e:
         raise OptionError(f"unknown video option: {e}") from None
     return _Options(int(neutral_frame), layout, gate, settings)
+
+
+def doubtful_notes(names, doubtful) -> list:
+    """The report's line on samples found but doubtful (F, M) bool: how many, and where most."""
+    if not doubtful.any():
+        return []
+    per = doubtful.sum(0)
+    worst = np.argsort(-per, kind="stable")[:5]
+    return [
+        f"{int(doubtful.sum())} samples doubtful (confidence under {DOUBTFUL:g}: far from where the other "
+        f"markers put them, or close to another marker's place); most in "
+        + ", ".join(f"{names[j]} ({int(per[j])})" for j in worst if per[j])
+    ]
 
 
 class MarkerExtraction:
@@ -80,6 +98,8 @@ class MarkerExtraction:
             self.close()
             raise
         self._dets = []
+        self._follower = None
+        self._forward = []  # (positions, confidence) of the frames after the neutral one
         self._info = None
         self._done = False
         self._result = None
@@ -137,11 +157,7 @@ class MarkerExtraction:
                         path=self.path,
                         frame=len(self._dets),
                     )
-                k = len(self._dets)
-                det, info = self._detector.detect(frame, prepared=prepared, diagnose=True)
-                if k == self.options.neutral_frame:
-                    self._info = info
-                self._dets.append(det)
+                self._dets.append(self._detect(frame, prepared))
                 if max_seconds is not None and time.perf_counter() - t0 >= max_seconds:
                     break
         except cv2.error as e:
@@ -152,6 +168,67 @@ class MarkerExtraction:
             cv2.setNumThreads(threads)
         return not self._done
 
+    def _detect(self, frame, prepared):
+        """One frame's detections. The paint is learned on the neutral frame: the frames before it
+        are kept whole and sorted once it is known (result)."""
+        k, neutral, d = len(self._dets), self.options.neutral_frame, self._detector
+        if k == 0 and neutral > 0:
+            d.learning = False
+        det, info = d.detect(frame, prepared=prepared, diagnose=True)
+        if k == neutral:
+            if neutral > 0:
+                det = d.learn(det, (prepared or d.prepare(frame))[1])
+            self._info = info
+            self._follower = Follower(det, gate=self.options.gate)
+        elif k > neutral:
+            # Tracked as read: the decoding thread is the slower, this one has time to spare.
+            self._forward.append(self._follower.step(det))
+        return det
+
+    def _tracking(self, dets) -> TrackingResult:
+        """The forward run done while reading, the frames before the neutral one followed backwards."""
+        n = self.options.neutral_frame
+        fol = self._follower
+        N = fol.n_markers
+        pos = np.full((len(dets), N, 2), np.nan)
+        conf = np.zeros((len(dets), N))
+        pos[n], conf[n] = fol.layout.ref, 1.0
+        for t, (p, c) in enumerate(self._forward, start=n + 1):
+            pos[t], conf[t] = p, c
+        back = Follower(dets[n], gate=self.options.gate)
+        for t in range(n - 1, -1, -1):
+            pos[t], conf[t] = back.step(dets[t])
+        return TrackingResult(pos, conf)
+
+    def _seen_again(self, tracked) -> np.ndarray:
+        """(N,) bool: the neutral frame's dots found on some other frame too. In a take of a dozen
+        frames or more, a spot on the neutral frame alone is noise (said in ``notes``)."""
+        n = self.options.neutral_frame
+        found = np.isfinite(tracked.positions[..., 0])
+        found[n] = False
+        keep = found.any(0)
+        if len(found) <= SEEN_AGAIN_FRAMES or keep.all():
+            return np.ones(found.shape[1], dtype=bool)
+        for x, y in tracked.positions[n][~keep]:
+            self._detector.notes.append(
+                f"a dot-like spot at ({x + 0.5:.0f}, {self.height - (y + 0.5):.0f}) px (y up) on the neutral "
+                f"frame is not on any other frame: not a marker"
+            )
+        return keep
+
+    def _paint_only(self, dets):
+        """The frames before the neutral one with only the learned paint's dots on its skin."""
+        paint = self._detector.paint
+        n = min(self.options.neutral_frame, len(dets))
+        if paint is None or n == 0:
+            return dets
+        out = list(dets)
+        for t in range(n):
+            det = dets[t]
+            if len(det):
+                out[t] = det.take(paint.is_paint(det.direction) & paint.on_skin(cell_chroma(det.cells)))
+        return out
+
     def result(self) -> Track:
         """The Track (after step() returned False). Raises FaceLBSError when the neutral frame has no markers."""
         while self.step(256):
@@ -159,7 +236,7 @@ class MarkerExtraction:
         if self._result is not None:
             return self._result
         opt = self.options
-        dets = self._dets
+        dets = self._paint_only(self._dets)
         F = len(dets)
         src = self._source
         if opt.neutral_frame >= F:
@@ -169,9 +246,14 @@ class MarkerExtraction:
         ref = dets[opt.neutral_frame]
         if len(ref) == 0:
             raise FaceLBSError(self._no_markers_message(), path=self.path, frame=opt.neutral_frame)
-        xy_cv = track_detections([d.xy for d in dets], opt.neutral_frame, gate=opt.gate)
+        tracked = self._tracking(dets)
+        keep = self._seen_again(tracked)
+        if not keep.all():
+            ref = ref.take(keep)
+            tracked = TrackingResult(tracked.positions[:, keep], tracked.confidence[:, keep])
         order, names, warnings = name_markers(to_track_xy(ref.xy, self.height), ref.xy, opt.layout)
-        xy_cv = xy_cv[:, order]
+        xy_cv = tracked.positions[:, order]
+        conf = tracked.confidence[:, order]
         pos = np.stack([xy_cv[..., 0] + 0.5, self.height - (xy_cv[..., 1] + 0.5)], axis=-1)
         notes = [
             f"markers found in the video: positions are pixels of the {self.width}x{self.height} frame, "
@@ -179,7 +261,7 @@ class MarkerExtraction:
             f"{len(names)} markers on the neutral frame (index {opt.neutral_frame}); dot threshold "
             f"{self._detector.threshold:.0f}",
         ]
-        notes += src.warnings + warnings
+        notes += src.warnings + warnings + list(self._detector.notes)
         gaps = np.isnan(pos[..., 0])
         if gaps.any():
             per = gaps.sum(0)
@@ -188,6 +270,7 @@ class MarkerExtraction:
                 f"{100 * gaps.mean():.1f}% gaps (blinks, occlusions, dots not found); most in "
                 + ", ".join(f"{names[j]} ({int(per[j])} frame{'s' if per[j] != 1 else ''})" for j in worst if per[j])
             )
+        notes += doubtful_notes(names, np.isfinite(pos[..., 0]) & (conf < DOUBTFUL))
         if src.kind == "video" and src.n_frames and abs(src.n_frames - F) > 1:
             notes.append(f"the video holds {F} frames, its header said {src.n_frames}")
         self._result = Track(
@@ -201,6 +284,7 @@ class MarkerExtraction:
             rate_from_file=bool(src.rate_from_file),
             warnings=notes,
             format=FORMAT,
+            confidence=conf,
         )
         return self._result
 
@@ -256,7 +340,7 @@ def extract_track(
     threshold=None,
     roi=None,
     scale="auto",
-    min_roundness=0.45,
+    min_roundness=DetectSettings.min_roundness,
 ) -> Track:
     """The face markers of a video or image sequence as a 2D Track (pixels, y up; see the module notes).
 
@@ -273,7 +357,10 @@ def extract_track(
     shorter side, at least 6); threshold: markerness (0-255) a dot must exceed (default:
     from the first frame's noise, at least 20); roi: (x, y, width, height) pixels from the
     top-left corner; scale: search at 1/1, 1/2 or 1/4 resolution ('auto': the coarsest that
-    keeps min_radius a pixel and 360 rows); min_roundness: minor/major axis ratio (0..1).
+    keeps min_radius a pixel and 360 rows); min_roundness: minor/major axis ratio (0..1; 0.25 lets a
+    dot at a grazing angle pass, see DetectSettings).
+    The Track's warnings say the spots that were dropped (off the face, of another colour, on the
+    neutral frame alone) and the samples found but doubtful (Track.confidence under DOUBTFUL).
     Raises FaceLBSError (TrackFormatError) for a file that cannot be read or decoded and
     for a neutral frame without dots (saying what to adjust).
     """

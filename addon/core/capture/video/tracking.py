@@ -1,195 +1,246 @@
 """Markers followed through a take: identities come from the neutral frame's dots, then each frame
 (forwards, then backwards) every marker's position is predicted (constant velocity) and detections
 are assigned by an optimal (Hungarian) assignment within a gate of half its nearest-neighbour
-distance, so two markers never trade identity. An unmatched marker is a gap (NaN); a lost one is
-looked for where its neighbours' rigid motion puts it, so it gets its identity back.
+distance, so one detection feeds one marker at most. Every match is then checked against the layout
+of the face (where the motion of its neighbours puts the marker, identity.local_predictions): one
+far from it is another dot and becomes a gap. A marker without its own detection is a gap, never a
+carried position; a lost one is found again only where its neighbours put it, on a dot nobody else
+claims and nearer to that prediction than to any other marker's (or, lost for long, where the
+neighbours' motion from the neutral frame puts it, with the same tests). When most markers find nothing
+(a jump, the first sharp frame after motion blur), the whole face is registered onto the frame's
+dots first (identity.register), so no block of markers shifts one dot over.
+Each sample gets a confidence 0..1 (identity.confidence).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-BIG = 1e18
+from .identity import Layout, apply_motion, assign, confidence, face_motion, local_predictions, match_score, register
+
+# A frame where fewer markers than this fraction find a dot near their prediction is registered anew.
+REGISTER_BELOW = 0.7
+# A match within this fraction of its gate of the prediction, on a frame where every marker has one,
+# needs no layout check (most frames).
+SURE_FRACTION = 0.25
+# A dot found again must be this much nearer its own marker's prediction than any other's.
+AMBIGUITY_RATIO = 0.5
+# Samples under this confidence are reported as doubtful (kept, flagged); a marker found again
+# after a gap needs at least this much, and any sample under DROP is a gap.
+DOUBTFUL = 0.5
+DROP = 0.25
 
 
-def _assign(pred, det, gate):
-    """Detection index per predicted point (-1: none within its gate), by optimal assignment.
+@dataclass
+class TrackingResult:
+    """positions (F, N, 2), NaN in gaps; confidence (F, N) 0..1, 0 in gaps."""
 
-    A dummy 'no detection' per point, at the cost of its gate squared, means no point takes a
-    detection farther than its gate, and the total squared distance is the least possible.
+    positions: np.ndarray
+    confidence: np.ndarray
+
+    @property
+    def doubtful(self) -> np.ndarray:
+        """(F, N) bool: samples found but with a confidence under DOUBTFUL."""
+        return np.isfinite(self.positions[..., 0]) & (self.confidence < DOUBTFUL)
+
+
+def frame_points(frame):
+    """(xy (K, 2), score (K,) or None) of one frame's detections: a Detections (its ``score``, the
+    detector's confidence 0..1, if it has one) or a plain (K, 2) array."""
+    xy = getattr(frame, "xy", frame)
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    score = getattr(frame, "score", None)
+    if score is not None:
+        score = np.asarray(score, dtype=np.float64).reshape(-1)
+        if score.shape != (len(xy),):
+            score = None
+    return xy, score
+
+
+class _Run:
+    """One direction's state: every marker's estimate (seen or predicted) and velocity."""
+
+    def __init__(self, layout, gate, tol):
+        self.layout = layout
+        self.g, self.tol = gate, tol
+        N = len(layout.ref)
+        self.est = layout.ref.copy()
+        self.vel = np.zeros((N, 2))
+        self.seen = np.ones(N, bool)
+        # Each marker's anchor: its position and its neighbours' on the frame it was last seen,
+        # and whether each neighbour was seen there too.
+        self.anchor = layout.ref.copy()
+        self.anchor_nb = layout.ref[layout.nbrs]
+        self.anchor_seen = np.ones(layout.nbrs.shape, bool)
+
+    def step(self, det, score):
+        """This frame's positions (N, 2; NaN: a gap) and confidence (N,)."""
+        N = len(self.est)
+        P = self.est + self.vel
+        if len(det) == 0:
+            return self._advance(np.full((N, 2), np.nan), None, False), np.zeros(N)
+        m = assign(P, det, self.g)
+        registered = False
+        if N >= 3 and (m >= 0).sum() < REGISTER_BELOW * N:
+            motion, sc = register(P, det, self.g, self.layout.spacing)
+            if motion is not None and sc > float(match_score(P, det, self.g)) + 0.5:
+                P = apply_motion(motion, P)
+                m = assign(P, det, self.g)
+                registered = True
+        cur = np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
+        off = np.linalg.norm(cur - P, axis=1)
+        if (m >= 0).all() and (off < SURE_FRACTION * self.g).all():
+            own = P
+        else:
+            m, own = self._check(P, det, m, off)
+            cur = np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
+        s = None if score is None else np.where(m >= 0, score[np.maximum(m, 0)], 0.0)
+        conf = confidence(cur, own, own, self.tol, s)
+        drop = (conf < DROP) | (~self.seen & (conf < DOUBTFUL))
+        cur[drop] = np.nan
+        conf[drop] = 0.0
+        return self._advance(cur, own, registered), conf
+
+    def _layout(self, cur, found):
+        w = np.where(found[self.layout.nbrs], np.where(self.anchor_seen, 1.0, 0.3), 0.0)
+        motion = face_motion(self.est, cur, found, self.layout.spacing)
+        return local_predictions(self.anchor, self.anchor_nb, cur, w, self.layout, motion)
+
+    def _check(self, P, det, m, off):
+        """Matches checked against the layout, lost markers looked for where it puts them.
+        Returns the matches (N,) and every marker's prediction (N, 2)."""
+        N = len(P)
+        found = m >= 0
+        cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+        L = self._layout(cur, found)
+        r = np.linalg.norm(cur - L, axis=1)
+        checked = np.isfinite(r)
+        # A match the layout cannot check (no neighbour found) stands only if it is close to its
+        # prediction on a frame where most markers found theirs.
+        trusted = (off < SURE_FRACTION * self.g) & (found.sum() >= 0.5 * N)
+        bad = found & np.where(checked, r > self.tol, ~trusted)
+        if bad.any():
+            m = np.where(bad, -1, m)
+            found = m >= 0
+            cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+            L = self._layout(cur, found)
+        own = np.where(np.isfinite(L).all(1, keepdims=True), L, P)
+        self._reacquire(det, m, L, cur, own)
+        if (m < 0).any():
+            # Markers lost for long have stale anchors: where the face's motion from the neutral
+            # frame puts them (the same tests).
+            found = m >= 0
+            cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+            lay = self.layout
+            motion = face_motion(lay.ref, cur, found, lay.spacing)
+            if motion is not None:
+                w = found[lay.nbrs].astype(np.float64)
+                R = local_predictions(lay.ref, lay.ref[lay.nbrs], cur, w, lay, motion)
+                guess = np.where(found[:, None], own, R)
+                self._reacquire(det, m, R, cur, guess)
+                own = np.where(((m >= 0) & ~found)[:, None], R, own)
+        return m, own
+
+    def _reacquire(self, det, m, L, cur, own):
+        """Lost markers (m -1) matched, in place, to a free detection near their prediction L (N, 2),
+        nearer it than to any other marker's (their dots or predictions); own[j] becomes L[j]."""
+        found = m >= 0
+        lost = np.flatnonzero(~found & np.isfinite(L).all(1))
+        free = np.setdiff1d(np.arange(len(det)), m[found])
+        if not (lost.size and free.size):
+            return
+        m2 = assign(L[lost], det[free], self.tol[lost])
+        others = np.where(found[:, None], cur, own)
+        for i in np.flatnonzero(m2 >= 0):
+            j, k = lost[i], free[m2[i]]
+            d = np.linalg.norm(others - det[k], axis=1)
+            d[j] = np.inf
+            if np.linalg.norm(det[k] - L[j]) < AMBIGUITY_RATIO * np.nanmin(d):
+                m[j], own[j] = k, L[j]
+
+    def _advance(self, cur, own, registered):
+        found = np.isfinite(cur).all(1)
+        steady = found & self.seen
+        v = cur - self.est
+        if registered:
+            pass  # the jump is not a velocity
+        elif steady.sum() >= 3:
+            mean = np.median(v[steady], axis=0)
+            self.vel = np.where(steady[:, None], v, mean)
+        else:
+            self.vel = np.where(steady[:, None], v, 0.5 * self.vel)
+        pred = own if own is not None else self.est + self.vel
+        self.est = np.where(found[:, None], cur, np.where(np.isfinite(pred).all(1, keepdims=True), pred, self.est))
+        self.seen = found
+        self.anchor[found] = cur[found]
+        self.anchor_nb[found] = self.est[self.layout.nbrs[found]]
+        self.anchor_seen[found] = found[self.layout.nbrs[found]]
+        return cur
+
+
+def _gates(layout, gate, gate_fraction, reacquire_fraction):
+    """Every marker's gate and reacquisition tolerance (N,), pixels (see track_markers)."""
+    N = len(layout.ref)
+    if gate is not None:
+        return np.full(N, float(gate)), np.full(N, 2.0 * float(gate))
+    spread = float(np.ptp(layout.ref, axis=0).max()) if N > 1 else 100.0
+    nn = np.where(np.isfinite(layout.spacing), layout.spacing, max(spread, 20.0))
+    return np.maximum(gate_fraction * nn, 1.5), np.maximum(reacquire_fraction * nn, 1.5)
+
+
+class Follower:
+    """The markers of one frame (the neutral one) followed through the frames next to it, one at a
+    time and in one direction (a reader can track while it reads); options as track_markers.
+
+        fol = Follower(frames[n])
+        pos, conf = fol.step(frames[n + 1])   # (N, 2) NaN in a gap, (N,)
+        pos, conf = fol.step(frames[n + 2])   # ... (another Follower for frames n - 1, n - 2, ...)
     """
-    from scipy.optimize import linear_sum_assignment
 
-    A, K = len(pred), len(det)
-    out = np.full(A, -1, dtype=np.int64)
-    if A == 0 or K == 0:
-        return out
-    d2 = ((pred[:, None, :] - det[None, :, :]) ** 2).sum(-1)
-    g2 = gate * gate
-    far = ~(d2 <= g2[:, None])
-    cost = np.full((A, K + A), BIG)
-    cost[:, :K] = np.where(far, BIG, d2)
-    cost[np.arange(A), K + np.arange(A)] = g2
-    r, c = linear_sum_assignment(cost)
-    real = c < K
-    real[real] &= ~far[r[real], c[real]]
-    out[r[real]] = c[real]
-    return out
+    def __init__(self, neutral, *, gate=None, gate_fraction=0.5, reacquire_fraction=0.3, neighbours=6):
+        self.layout = Layout.of(frame_points(neutral)[0], neighbours)
+        self.n_markers = len(self.layout.ref)
+        self._run = None
+        if self.n_markers:
+            g, tol = _gates(self.layout, gate, gate_fraction, reacquire_fraction)
+            self._run = _Run(self.layout, g, tol)
+
+    def step(self, frame):
+        """The next frame's positions (N, 2; NaN: a gap) and confidence (N,) of the markers."""
+        if self._run is None:
+            return np.zeros((0, 2)), np.zeros(0)
+        return self._run.step(*frame_points(frame))
 
 
-def _global_shift(pred, det, gate, lost):
-    """A translation of all predictions that brings more of them within their gate of a detection
-    than the predictions themselves, or None.
-
-    For a jump of the whole face (the first frames of a fast move, a camera bump): matched to the
-    nearest dots, a near-regular layout then trades identities with its neighbours as a block, and
-    only the markers at its edge find nothing. Each detection minus the prediction of such a
-    marker is a candidate shift.
-    """
-    cand = (det[None, :, :] - pred[lost][:, None, :]).reshape(-1, 2)
-    g2 = (gate * gate)[None, :]
-    best, best_n = None, 0
-    for i in range(0, len(cand), 64):
-        c = cand[i : i + 64]
-        moved = pred[None, :, :] + c[:, None, :]  # (C, A, 2)
-        d2 = ((moved[:, :, None, :] - det[None, None, :, :]) ** 2).sum(-1).min(-1)  # (C, A)
-        n = (d2 <= g2).sum(1)
-        j = int(np.argmax(n))
-        if n[j] > best_n:
-            best_n, best = int(n[j]), c[j]
-    return best, best_n
-
-
-def _neighbour_prediction(last, seen_pos, cur, nbrs):
-    """Where each marker's neighbours' rigid motion puts it.
-
-    last (N, 2): each marker's last known position; seen_pos (N, k, 2): its neighbours'
-    positions on the frame it was last seen; cur (N, 2): every marker's position now (NaN: not
-    matched). A similarity per marker from its neighbours then to now (translation if only one
-    neighbour is usable). NaN where none is.
-    """
-    from ...transforms import fit_similarity_2d_batch
-
-    dst = cur[nbrs]  # (N, k, 2)
-    w = (np.isfinite(seen_pos).all(-1) & np.isfinite(dst).all(-1)).astype(np.float64)
-    src0 = np.where(w[..., None] > 0, seen_pos, 0.0)
-    dst0 = np.where(w[..., None] > 0, dst, 0.0)
-    n = w.sum(-1)
-    out = np.full_like(last, np.nan)
-    if not n.any():
-        return out
-    s, R, t, ok = fit_similarity_2d_batch(src0, dst0, w)
-    sim = s[:, None] * np.einsum("nab,nb->na", R, last) + t
-    # A scale far from 1 between consecutive frames is a bad fit (two neighbours close together).
-    good = (n >= 2) & ok & (s > 0.5) & (s < 2.0)
-    out[good] = sim[good]
-    one = (n >= 1) & ~good
-    if one.any():
-        shift = ((dst0 - src0) * w[..., None]).sum(1) / np.maximum(n, 1)[:, None]
-        out[one] = last[one] + shift[one]
-    return out
-
-
-def track_detections(frames, neutral=0, *, gate=None, gate_fraction=0.5, reacquire_fraction=1.0, neighbours=6):
+def track_markers(frames, neutral=0, **options) -> TrackingResult:
     """Follow the markers of frame ``neutral`` through a take of per-frame detections.
 
-    frames: a list of (K_t, 2) arrays of dot centres (any pixel convention). Returns (F, N, 2)
-    with N = len(frames[neutral]), column j the marker found at frames[neutral][j]; NaN where a
-    marker was not found. gate: the farthest a marker may be from its prediction (pixels; default
-    ``gate_fraction`` of its distance to its nearest neighbour on the neutral frame);
-    reacquire_fraction: the same for a marker lost and found again by its neighbours' motion.
+    frames: per frame a Detections or a (K_t, 2) array of dot centres (any pixel convention).
+    Column j of the result is the marker found at frames[neutral][j]. Options (Follower's):
+    gate: the farthest a marker may be from its prediction (pixels; default ``gate_fraction``, 0.5,
+    of its distance to its nearest neighbour on the neutral frame); reacquire_fraction (0.3, of that
+    distance; 2 * gate if a gate is given): the farthest a match may be from where its neighbours'
+    motion puts it, and a marker lost may be found again; neighbours: how many (6) make the layout.
     """
     F = len(frames)
-    ref = np.asarray(frames[neutral], dtype=np.float64).reshape(-1, 2)
-    N = len(ref)
+    fwd = Follower(frames[neutral], **options)
+    N = fwd.n_markers
     pos = np.full((F, N, 2), np.nan)
+    conf = np.zeros((F, N))
     if N == 0:
-        return pos
-    pos[neutral] = ref
-    if N > 1:
-        d = np.sqrt(((ref[:, None] - ref[None]) ** 2).sum(-1))
-        np.fill_diagonal(d, np.inf)
-        nn = d.min(1)
-        k = min(neighbours, N - 1)
-        nbrs = np.argsort(d, axis=1, kind="stable")[:, :k]
-    else:
-        nn = np.full(1, np.inf)
-        nbrs = np.zeros((1, 0), dtype=np.int64)
-    if gate is not None:
-        g = np.full(N, float(gate))
-        g2 = np.full(N, 2.0 * float(gate))
-    else:
-        spread = float(np.ptp(ref, axis=0).max()) if N > 1 else 100.0
-        nn = np.where(np.isfinite(nn), nn, max(spread, 20.0))
-        g = np.maximum(gate_fraction * nn, 1.5)
-        g2 = np.maximum(reacquire_fraction * nn, g)
-    for order in (range(neutral + 1, F), range(neutral - 1, -1, -1)):
-        _track_run(frames, pos, order, neutral, g, g2, nbrs)
-    return pos
+        return TrackingResult(pos, conf)
+    pos[neutral] = fwd.layout.ref
+    conf[neutral] = 1.0
+    for t in range(neutral + 1, F):
+        pos[t], conf[t] = fwd.step(frames[t])
+    back = Follower(frames[neutral], **options)
+    for t in range(neutral - 1, -1, -1):
+        pos[t], conf[t] = back.step(frames[t])
+    return TrackingResult(pos, conf)
 
 
-def _track_run(frames, pos, order, neutral, g, g2, nbrs):
-    N = pos.shape[1]
-    last = pos[neutral].copy()
-    seen_at = np.full(N, neutral, dtype=np.int64)
-    vel = np.zeros((N, 2))
-    prev = neutral
-    idx = np.arange(N)
-    for t in order:
-        det = np.asarray(frames[t], dtype=np.float64).reshape(-1, 2)
-        K = len(det)
-        match = np.full(N, -1, dtype=np.int64)
-        active = seen_at == prev
-        if K:
-            a = np.flatnonzero(active)
-            if a.size:
-                pred = last[a] + vel[a]
-                m = _assign(pred, det, g[a])
-                if a.size >= 3 and (m < 0).any():
-                    shift, n = _global_shift(pred, det, g[a], m < 0)
-                    if n > (m >= 0).sum():
-                        m2 = _assign(pred + shift, det, g[a])
-                        if (m2 >= 0).sum() > (m >= 0).sum():
-                            m = m2
-                match[a] = m
-            cur = np.where((match >= 0)[:, None], det[np.maximum(match, 0)], np.nan)
-            # Every marker found, each well inside its gate: nothing to check (most frames).
-            sure = bool(
-                active.all() and (match >= 0).all() and (np.linalg.norm(cur - (last + vel), axis=1) < 0.25 * g).all()
-            )
-            if sure:
-                npred = cur
-            elif nbrs.shape[1]:
-                seen_pos = pos[seen_at[:, None], nbrs]  # (N, k, 2)
-                npred = _neighbour_prediction(last, seen_pos, cur, nbrs)
-                # Rigid-motion check: a match far from where the neighbours put the marker is
-                # another dot (the marker's own is hidden and something else showed up).
-                off = np.linalg.norm(cur - npred, axis=1)
-                bad = (match >= 0) & np.isfinite(off) & (off > g2)
-                match[bad] = -1
-            else:
-                npred = np.full((N, 2), np.nan)
-            lost = np.flatnonzero(match < 0)
-            if lost.size and not sure:
-                free = np.setdiff1d(np.arange(K), match[match >= 0], assume_unique=False)
-                if free.size:
-                    p2 = np.where(np.isfinite(npred[lost]), npred[lost], last[lost])
-                    m2 = _assign(p2, det[free], g2[lost])
-                    hit = m2 >= 0
-                    match[lost[hit]] = free[m2[hit]]
-        found = np.flatnonzero(match >= 0)
-        if found.size:
-            new = det[match[found]]
-            steady = seen_at[found] == prev
-            v = np.zeros((found.size, 2))
-            v[steady] = new[steady] - last[found[steady]]
-            if (~steady).any() and steady.any():
-                # Found again: move on with the face's mean motion, not from a standstill.
-                v[~steady] = v[steady].mean(0)
-            vel[found] = v
-            last[found] = new
-            seen_at[found] = t
-            pos[t, found] = new
-        gone = np.setdiff1d(idx, found)
-        vel[gone] = 0.0
-        prev = t
+def track_detections(frames, neutral=0, **options) -> np.ndarray:
+    """The positions (F, N, 2) of track_markers (same options), NaN where a marker was not found."""
+    return track_markers(frames, neutral, **options).positions
