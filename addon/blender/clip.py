@@ -28,6 +28,7 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, StringProperty
 
+from ..core.capture.video.tracking import DOUBTFUL
 from ..core.errors import FaceLBSError
 from ..core.track import Track
 from . import options_ui, pipeline
@@ -245,9 +246,12 @@ def _check_clip_track(clip, track) -> list:
     return names
 
 
-def _write_markers(clip, obj, t, m, pj, ok, clip_frames, size, span):
-    """One track's markers from a marker's pixels pj (F, 2): a sample each, a muted one opening each gap."""
+def _write_markers(clip, obj, t, m, pj, ok, clip_frames, size, span, doubtful=None):
+    """One track's markers from a marker's pixels pj (F, 2): a sample each, a muted one opening each gap;
+    a doubtful sample (low confidence) is a muted marker at its place, for the user to review."""
     rows, keep = _marker_rows(ok)
+    if doubtful is not None:
+        keep = keep & ~doubtful[rows]
     want = clip_frames[rows]
     co = (_filled(pj, ok, 0.5 * size)[rows] / size).astype(np.float32)
     if t is None:
@@ -283,7 +287,8 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
     Row i lands on scene frame ``frame_start + i`` (default ``track.first_frame``,
     track_from_clip's convention), i.e. clip frame ``frame_start + i - clip.frame_start + 1``.
     Each sample becomes a marker (offset 0); each gap starts with a muted marker
-    so Blender shows it as a gap. tracking_object: a name (made if missing) or
+    so Blender shows it as a gap; a sample whose ``track.confidence`` is below the
+    extractor's DOUBTFUL is written muted (disabled, to review). tracking_object: a name (made if missing) or
     None/'' for the camera. A track of the same name already there is an error
     unless ``replace``, which rewrites its markers. Returns the track names.
     track_from_clip reads the result back exactly (to float32, Blender's storage).
@@ -315,8 +320,11 @@ def write_clip_tracks(clip, track, tracking_object=None, *, frame_start=None, re
     p = np.asarray(track.positions, dtype=np.float64)
     valid = np.isfinite(p).all(axis=2)
     clip_frames = c0 + np.arange(track.n_frames, dtype=np.int64)
+    conf = getattr(track, "confidence", None)
+    doubtful = valid & (np.asarray(conf) < DOUBTFUL) if conf is not None else None
     for j, m in enumerate(names):
-        _write_markers(clip, obj, existing.get(m), m, p[:, j], valid[:, j], clip_frames, size, (c0, c_end))
+        dj = doubtful[:, j] if doubtful is not None else None
+        _write_markers(clip, obj, existing.get(m), m, p[:, j], valid[:, j], clip_frames, size, (c0, c_end), dj)
     clip.update_tag()
     return names
 

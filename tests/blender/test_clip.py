@@ -302,6 +302,33 @@ def test_written_gaps_show_as_gaps_in_blender(scene, clip):
     assert len(tracks["Ear"].markers) == 2
 
 
+def test_doubtful_samples_are_written_as_disabled_markers(scene, clip):
+    """A sample the extractor is not sure of (confidence below DOUBTFUL) is a muted marker at its place:
+    the Movie Clip Editor shows it disabled for review, and a re-import takes it as a gap."""
+    import dataclasses
+
+    from addon.core.capture.video.tracking import DOUBTFUL
+
+    clip.frame_start = 3
+    src = holey_track(first_frame=5)
+    ok = np.isfinite(src.positions).all(axis=2)
+    conf = np.where(ok, 0.9, 0.0)
+    doubtful = np.zeros_like(ok)
+    doubtful[[2, 6], 0] = ok[[2, 6], 0]
+    assert doubtful.sum() == 2
+    conf[doubtful] = 0.5 * DOUBTFUL
+    clipmod.write_clip_tracks(clip, dataclasses.replace(src, confidence=conf), "Review")
+    t = clip.tracking.objects["Review"].tracks[src.names[0]]
+    for i in np.flatnonzero(doubtful[:, 0]):
+        m = t.markers.find_frame(3 + int(i), exact=True)
+        assert m is not None and m.mute
+        np.testing.assert_allclose(np.array(m.co) * SIZE, src.positions[i, 0], rtol=1e-6, atol=1e-5)
+    back = clipmod.track_from_clip(clip, "Review")
+    assert np.isnan(back.positions[doubtful[:, 0], 0]).all()
+    kept = ok[:, 0] & ~doubtful[:, 0]
+    assert np.isfinite(back.positions[kept, 0]).all()
+
+
 def test_write_refuses_to_overwrite_unless_replace(scene, clip):
     src = holey_track(first_frame=1)
     clipmod.write_clip_tracks(clip, src)
