@@ -26,7 +26,7 @@ from ...errors import FaceLBSError
 from ..readers.common import OptionError
 from .naming import reading_order
 from .opencv import load_cv2
-from .paint import cell_chroma, face_region, learn_paint
+from .paint import cell_chroma, crowded, face_region, learn_paint, near_any
 from .settings import COLORS, DetectSettings, default_max_radius, positive_number
 from .shape import blob_shape, dot_weights
 
@@ -443,8 +443,32 @@ class Detector:
             "round_ok": 0,
             "not_edge": 0,
         }
-        x0, y0, bw, bh = self._boxes(mask)
-        info["blobs"] = len(x0)
+        boxes = self._boxes(mask)
+        info["blobs"] = len(boxes[0])
+        out = self._candidates(frame, mask, boxes, coarse, info)
+        if self.paint is not None and self._split_by_paint(frame, mask, coarse, boxes):
+            # Only whole round dots from a cut blob: a streak's piece is off its centre.
+            more = self._new_dots(self._candidates(frame, mask, self._boxes(mask), coarse, info), out)
+            out = _concat([out, more.take(self.paint.whole_dots(more.roundness >= _ROUND, more.major, more.contrast))])
+        if self.paint is None and self.learning:
+            first, n = out, len(self.notes)
+            out = self.learn(first, coarse)
+            if self.paint is not None and self._split_by_paint(frame, mask, coarse, boxes):
+                # Big blobs cut to the paint just learned: learnt again with the dots found in them.
+                more = self._new_dots(self._candidates(frame, mask, self._boxes(mask), coarse, info), first)
+                if len(more):
+                    del self.notes[n:]
+                    self.paint = None
+                    out = self.learn(_concat([first, more]), coarse)
+        elif self.paint is not None and len(out):
+            keep = self.paint.is_paint(out.direction) & self.paint.on_skin(cell_chroma(out.cells))
+            out = out.take(keep & ~crowded(out.xy, 2.0 * self.paint.radius))
+        info["not_edge"] = len(out)
+        return (out, info) if diagnose else out
+
+    def _candidates(self, frame, mask, boxes, coarse, info):
+        """The dots among a mask's blobs (boxes: _boxes(mask)), dot-sized ones and streak-sized ones."""
+        x0, y0, bw, bh = boxes
         parts = []
         for lo, hi in ((0, self.max_side), (self.max_side, self.max_streak_side)):
             big = np.maximum(bw, bh)
@@ -453,16 +477,30 @@ class Detector:
                 # A frame of noise: the largest blobs (dots are the biggest small things).
                 idx = idx[np.argsort(-(bw * bh)[idx], kind="stable")[:_MAX_CANDIDATES]]
             if idx.size:
-                boxes = np.stack([x0[idx], y0[idx], bw[idx], bh[idx]], axis=1).astype(np.int64)
-                parts.append(self._classify(frame, mask, boxes, coarse, info))
-        out = _concat(parts) if parts else _empty_detections()
-        if self.paint is None and self.learning:
-            out = self.learn(out, coarse)
-        elif self.paint is not None and len(out):
-            keep = self.paint.is_paint(out.direction) & self.paint.on_skin(cell_chroma(out.cells))
-            out = out.take(keep)
-        info["not_edge"] = len(out)
-        return (out, info) if diagnose else out
+                b = np.stack([x0[idx], y0[idx], bw[idx], bh[idx]], axis=1).astype(np.int64)
+                parts.append(self._classify(frame, mask, b, coarse, info))
+        return _concat(parts) if parts else _empty_detections()
+
+    def _split_by_paint(self, frame, mask, coarse, boxes):
+        """Blobs too big for a dot (a dot touching the eye's white) cut down, in the mask, to the
+        pixels of the learned paint (Paint.pixels). True if there was any."""
+        x0, y0, bw, bh = boxes
+        big = np.flatnonzero(np.maximum(bw, bh) > self.max_side)
+        if not big.size:
+            return False
+        (ch, cw), s = coarse.shape[:2], self.s
+        for i in big:
+            a, b, w, h = int(x0[i]), int(y0[i]), int(bw[i]), int(bh[i])
+            rows, cols = np.arange(b, b + h), np.arange(a, a + w)
+            px = frame[(self.y0 + rows * s)[:, None], (self.x0 + cols * s)[None, :]].astype(np.float32)
+            bg = coarse[(rows * ch // self.det_h)[:, None], (cols * cw // self.det_w)[None, :]]
+            mask[b : b + h, a : a + w] &= self.paint.pixels(px, bg).astype(np.uint8)
+        return True
+
+    def _new_dots(self, more, out):
+        """Detections of more of the learned paint and skin farther than a dot from all of out."""
+        keep = self.paint.is_paint(more.direction) & self.paint.on_skin(cell_chroma(more.cells))
+        return more.take(keep & ~near_any(more.xy, out.xy, 2.0 * self.paint.radius))
 
     def learn(self, det, coarse=None):
         """Learn the paint, the skin and the layout from one frame's detections (the neutral frame's;

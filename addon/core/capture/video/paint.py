@@ -23,6 +23,8 @@ _FAR_SPREADS = 3.0
 _ISOLATED = 4.0
 # Fewer candidates than this on the learning frame: too few to tell a layout or a majority.
 _MIN_LEARN = 5
+# A dot cut out of a bigger blob is whole with at least this fraction of the dots' contrast.
+_WHOLE = 0.6
 # Skin chromas kept for the later frames' check.
 _MAX_SKINS = 6
 
@@ -44,12 +46,41 @@ class Paint:
             return np.zeros(0, dtype=bool)
         return (u @ self.directions.T).max(1) >= _PAINT_COS
 
+    def pixels(self, px, bg):
+        """(h, w) bool: pixels px (h, w, 3) whose colour difference from their skin bg points a learned
+        paint's way (a mix of paint and skin still does, a mix with an eye's white does not)."""
+        d = (px.astype(np.float64) - bg).reshape(-1, 3)
+        d /= np.maximum(np.sqrt((d * d).sum(-1)), 1e-6)[:, None]
+        return self.is_paint(d).reshape(px.shape[:2])
+
+    def whole_dots(self, round_, major, contrast):
+        """(K,) bool: round blobs of the learned dots' size and near their contrast (not a piece)."""
+        r = self.radius
+        return round_ & (contrast >= _WHOLE * self.contrast) & (major >= 0.7 * r) & (major <= 1.3 * r)
+
     def on_skin(self, cells):
         """(K,) bool: some coarse cell around each candidate (cells (K, C, 3) chroma) is the skin's."""
         if len(cells) == 0:
             return np.zeros(0, dtype=bool)
         d = np.abs(cells[:, :, None, :] - self.skin[None, None]).max(-1)  # (K, C, S)
         return d.min(axis=(1, 2)) <= _SKIN_TOL
+
+
+def crowded(xy, dist):
+    """(K,) bool: points (K, 2) nearer another than dist: pieces of one blob (a dot cut up by the lips'
+    edge or by its motion), none of them surely its centre."""
+    return near_any(xy, xy, dist, self_too=False)
+
+
+def near_any(xy, other, dist, self_too=True):
+    """(K,) bool: points xy (K, 2) nearer than dist to any of other (L, 2) (self_too=False: other is
+    xy, each point itself left out)."""
+    if len(xy) == 0 or len(other) == 0:
+        return np.zeros(len(xy), dtype=bool)
+    d = np.sqrt(((xy[:, None] - other[None]) ** 2).sum(-1))
+    if not self_too:
+        np.fill_diagonal(d, np.inf)
+    return d.min(1) < dist
 
 
 def cell_chroma(cells):

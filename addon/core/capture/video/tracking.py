@@ -141,7 +141,27 @@ class _Run:
                 guess = np.where(found[:, None], own, R)
                 self._reacquire(det, m, R, cur, guess)
                 own = np.where(((m >= 0) & ~found)[:, None], R, own)
+        self._unclaim(det, m)
         return m, own
+
+    def _unclaim(self, det, m):
+        """Markers unseen on the last frame let go, in place, of a dot that the neutral layout moved by
+        the markers seen on both frames puts nearer another marker: a neighbour's dot, not theirs."""
+        back = np.flatnonzero((m >= 0) & ~self.seen)
+        if not back.size:
+            return
+        kept = (m >= 0) & self.seen
+        lay = self.layout
+        cur = np.where(kept[:, None], det[np.maximum(m, 0)], np.nan)
+        motion = face_motion(lay.ref, cur, kept, lay.spacing)
+        if motion is None:
+            return
+        R = local_predictions(lay.ref, lay.ref[lay.nbrs], cur, kept[lay.nbrs].astype(np.float64), lay, motion)
+        R = np.where(np.isfinite(R).all(1, keepdims=True), R, apply_motion(motion, lay.ref))
+        for j in back:
+            d = np.linalg.norm(R - det[m[j]], axis=1)
+            if int(np.nanargmin(d)) != j:
+                m[j] = -1
 
     def _reacquire(self, det, m, L, cur, own):
         """Lost markers (m -1) matched, in place, to a free detection near their prediction L (N, 2),
