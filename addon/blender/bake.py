@@ -9,6 +9,7 @@ import numpy as np
 
 from ..core.deform import weights
 from ..core.errors import FaceLBSError
+from ..core.retarget.neutral import neutral_range
 from ..core.take.plan import bake_keys, bake_offsets
 from . import anim, vgroups
 from .faceobjects import (
@@ -122,16 +123,7 @@ def gap_mask(ob, frames=None) -> np.ndarray:
 def neutral_sample_range(ob) -> tuple:
     """(start, end) sample indices of the take's neutral pose (end == start: one sample)."""
     s = ob.facelbs
-    nf, ne = s.neutral_frame, s.neutral_frame_end
-    if not 0 <= nf < s.n_frames:
-        raise FaceLBSError(f"neutral frame {nf} is outside the take (0..{s.n_frames - 1})")
-    if ne < 0:
-        return nf, nf
-    if not nf <= ne < s.n_frames:
-        raise FaceLBSError(
-            f"the neutral range {nf}-{ne} is not inside the take (0..{s.n_frames - 1}) or ends before it starts"
-        )
-    return nf, ne
+    return neutral_range(s.neutral_frame, s.neutral_frame_end, s.n_frames)
 
 
 def marker_gains(ob) -> np.ndarray:
@@ -163,9 +155,8 @@ def _bake_plan(ob, names):
     return plan, warnings
 
 
-def _bake_inputs(ob):
+def _bake_inputs(ob, s):
     """(names, frames, dF, held, gains, groups to key [(j, a, group)], warnings) of the face's take now."""
-    s = check_track(ob)
     names = marker_names(ob)
     rng = neutral_sample_range(ob)
     gains = marker_gains(ob)
@@ -282,7 +273,7 @@ def bake(ob, *, scene=None, context=None) -> Result:
     check_face(ob)
     s = check_track(ob)
     scene = scene if scene is not None else bpy.context.scene
-    names, frames, dF, held, gains, plan, warnings = _bake_inputs(ob)
+    names, frames, dF, held, gains, plan, warnings = _bake_inputs(ob, s)
     keys, scale = bake_keys(dF, plan)
     wanted = {key_name(names[j], a): (j, a, g) for j, a, g in keys}
     key = _face_key(ob)

@@ -17,7 +17,7 @@ from ..core.capture.names import parse_marker_list
 from ..core.errors import FaceLBSError
 from ..core.retarget.neutral import neutral_range
 from ..core.take.options import FILL_METHODS, FILTER_METHODS, OPTION_NAMES, UNITS, ImportOptions
-from ..core.take.plan import check_track, face_local, named, plan_take, sample_frames, scene_rate_for, with_path
+from ..core.take.plan import check_track, face_local, named, plan_take, sample_frames, scene_rate_for
 from . import anim
 from .faceobjects import (
     FEATURE_SIZE,
@@ -90,7 +90,7 @@ def _read(path, opts: ImportOptions, fps, reader_options) -> tuple:
             strip_prefixes=opts.strip_prefixes,
         )
     except FaceLBSError as err:
-        raise with_path(err, path) from None
+        raise err.at_path(path) from None
     except ImportError as err:
         # Gap filling (cubic/PCHIP), the jitter filter and downsampling use SciPy.
         raise FaceLBSError(

@@ -40,6 +40,14 @@ class FaceLBSError(Exception):
         w = self.where()
         return f"{w}: {self.message}" if w else self.message
 
+    def at_path(self, path) -> FaceLBSError:
+        """The same error naming the file, when it names none yet (errors raised below the reader)."""
+        if self.path is not None or not path:
+            return self
+        return type(self)(
+            self.message, path=path, line=self.line, column=self.column, frame=self.frame, marker=self.marker
+        )
+
 
 class TrackFormatError(FaceLBSError):
     """A marker-track file that cannot be read."""

@@ -223,13 +223,6 @@ class Lift2DResult:
     notes: list = field(default_factory=list)
 
 
-def error_at(err: FaceLBSError, path) -> FaceLBSError:
-    """The same error naming the file, when it does not name one yet."""
-    if err.path is not None or not path:
-        return err
-    return FaceLBSError(err.message, path=path, line=err.line, column=err.column, frame=err.frame, marker=err.marker)
-
-
 def resolve_stable(stable, names, targets, notes) -> list:
     """Track marker names of ``stable`` (marker or feature-point names), those of the track only."""
     if not stable:
@@ -348,7 +341,7 @@ def lift_2d(
     try:
         targets = core_mapping.apply_mapping(names, mapping) if mapping else [None] * m
     except FaceLBSError as err:
-        raise error_at(err, src_path) from None
+        raise err.at_path(src_path) from None
     targets = [t or nm for t, nm in zip(targets, names)]
     p, use, patched = _pixels(track, nf, y_down, notes, src_path)
     verts, tris = mesh
@@ -379,7 +372,7 @@ def lift_2d(
             map_weights=weights if weights.sum() >= 2 else None,
         )  # fmt: skip
     except FaceLBSError as err:
-        raise error_at(err, src_path) from None
+        raise err.at_path(src_path) from None
     pos = np.full((n, m, 3), np.nan)
     pos[:, use] = out.positions
     pos[nf, patched] = np.nan

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from ..errors import FaceLBSError
@@ -407,11 +407,6 @@ def option_fields() -> tuple:
 
 
 OPTION_NAMES = tuple(f.name for f in fields(ImportOptions))
-
-
-def default(name: str) -> object:
-    f = next(f for f in fields(ImportOptions) if f.name == name)
-    return f.default if f.default is not MISSING else None
 
 
 def _checked(f, value):

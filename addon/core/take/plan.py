@@ -102,13 +102,6 @@ def face_local(track: Track) -> np.ndarray:
     return local
 
 
-def with_path(err: FaceLBSError, path) -> FaceLBSError:
-    """The same error naming the file, for errors that do not know it."""
-    if err.path is not None:
-        return err
-    return type(err)(err.message, path=path, line=err.line, column=err.column, frame=err.frame, marker=err.marker)
-
-
 def _gap_warnings(gaps, names, nf) -> list:
     n_markers = len(names)
     unfilled = [j for j in range(n_markers) if gaps[:, j].any() and not gaps[:, j].all()]
@@ -152,7 +145,7 @@ def plan_take(track: Track, local, rest, tris, options: ImportOptions, *, mesh_f
                 rest=rest, tris=tris if options.align == "AUTO" else None, first_frame=track.first_frame, src=src,
             )  # fmt: skip
         except FaceLBSError as err:
-            raise with_path(err, src) from None
+            raise err.at_path(src) from None
         local = rt.positions
         warnings.extend(rt.warnings)
         if options.head_motion == "EMPTY" and rt.head is None:
