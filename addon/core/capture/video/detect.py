@@ -24,6 +24,7 @@ import numpy as np
 
 from ...errors import FaceLBSError
 from ..readers.common import OptionError
+from .blobs import blob_patches, find_boxes
 from .naming import reading_order
 from .opencv import load_cv2
 from .paint import cell_chroma, crowded, face_region, learn_paint, near_any
@@ -443,19 +444,19 @@ class Detector:
             "round_ok": 0,
             "not_edge": 0,
         }
-        boxes = self._boxes(mask)
+        boxes = find_boxes(self.cv2, mask)
         info["blobs"] = len(boxes[0])
         out = self._candidates(frame, mask, boxes, coarse, info)
         if self.paint is not None and self._split_by_paint(frame, mask, coarse, boxes):
             # Only whole round dots from a cut blob: a streak's piece is off its centre.
-            more = self._new_dots(self._candidates(frame, mask, self._boxes(mask), coarse, info), out)
+            more = self._new_dots(self._candidates(frame, mask, find_boxes(self.cv2, mask), coarse, info), out)
             out = _concat([out, more.take(self.paint.whole_dots(more.roundness >= _ROUND, more.major, more.contrast))])
         if self.paint is None and self.learning:
             first, n = out, len(self.notes)
             out = self.learn(first, coarse)
             if self.paint is not None and self._split_by_paint(frame, mask, coarse, boxes):
                 # Big blobs cut to the paint just learned: learnt again with the dots found in them.
-                more = self._new_dots(self._candidates(frame, mask, self._boxes(mask), coarse, info), first)
+                more = self._new_dots(self._candidates(frame, mask, find_boxes(self.cv2, mask), coarse, info), first)
                 if len(more):
                     del self.notes[n:]
                     self.paint = None
@@ -558,30 +559,6 @@ class Detector:
         elong = sh.major / np.maximum(sh.minor, 1e-6)
         return Detections(xy, radius, round_, contrast, elong, score, u, sh.major, cells).take(ok)
 
-    def _boxes(self, mask):
-        """(x, y, width, height) int arrays of the blobs of a binary mask, from their outer contours.
-
-        Contours are the quickest way to the boxes of a mostly empty mask; RETR_CCOMP keeps every
-        outer contour (a dot can sit in the hole of a ring, e.g. a halo around the face).
-        """
-        cv2 = self.cv2
-        contours, hier = cv2.findContours(mask, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
-        if not contours:
-            z = np.zeros(0, dtype=np.int64)
-            return z, z, z, z
-        contours = [c for c, h in zip(contours, hier[0]) if h[3] < 0]
-        lengths = np.fromiter((len(c) for c in contours), dtype=np.int64, count=len(contours))
-        pts = np.concatenate(contours).reshape(-1, 2).astype(np.int64)
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        x0 = np.minimum.reduceat(pts[:, 0], starts)
-        y0 = np.minimum.reduceat(pts[:, 1], starts)
-        return (
-            x0,
-            y0,
-            np.maximum.reduceat(pts[:, 0], starts) - x0 + 1,
-            np.maximum.reduceat(pts[:, 1], starts) - y0 + 1,
-        )
-
     def _measure(self, frame, mask, boxes):
         """Full-resolution centroids of blobs (intensity-weighted moments), their shapes and search-pixel areas.
 
@@ -593,7 +570,9 @@ class Detector:
         from the skin (K, 3), uneven (K,) bool, touching another blob (K,) bool).
         """
         K = len(boxes)
-        pix, own, grown, bgm, ox, oy, area, touch = self._patches(frame, mask, boxes)
+        pix, own, grown, bgm, ox, oy, area, touch = blob_patches(
+            self.cv2, frame, mask, boxes, self.s, (self.x0, self.y0), (self.det_w, self.det_h)
+        )
         S = pix.shape[1]
         f = pix.reshape(K, S * S, 3).astype(np.float32)
         nb = bgm.reshape(K, 1, S * S).sum(-1)
@@ -611,64 +590,6 @@ class Detector:
         bad = ~(sh.m0 > 0) | ~(nb[:, 0] > 0) | ~np.isfinite(xy).all(axis=1)
         contrast = np.where(bad, 0.0, contrast)
         return xy, sh, contrast, area, colour, u, uneven, touch
-
-    def _patches(self, frame, mask, boxes):
-        """A square frame patch per blob, all of one size S, and its masks.
-
-        Returns (pixels (K, S, S, 3), the blob's own mask pixels, those grown by the anti-aliased
-        rim, the background band around them (all (K, S, S) bool), the patches' frame x and y,
-        the blobs' areas in search pixels, whether the rim meets another blob (K,)).
-        """
-        s = self.s
-        bx, by, bw, bh = boxes.T
-        pad = s + 1  # the rim below the threshold, and a pixel more
-        ring = 2  # background pixels around that
-        margin = -(-(pad + ring) // s)  # search pixels around the box: rim plus background
-        Sd = int(max(bw.max(), bh.max()) + 2 * margin)
-        Sd = min(Sd, self.det_w, self.det_h)
-        S = Sd * s
-        # Patches inside the searched area (shifted inward at its edges, so every slice is whole).
-        px = np.clip(bx + bw // 2 - Sd // 2, 0, self.det_w - Sd)
-        py = np.clip(by + bh // 2 - Sd // 2, 0, self.det_h - Sd)
-        ox, oy = self.x0 + px * s, self.y0 + py * s
-        pix = np.stack([frame[y : y + S, x : x + S] for y, x in zip(oy.tolist(), ox.tolist())])
-        mk = np.stack([mask[y : y + Sd, x : x + Sd] for y, x in zip(py.tolist(), px.tolist())]).astype(bool)
-        ar_d = np.arange(Sd)
-        in_c = (ar_d[None, :] >= (bx - px)[:, None]) & (ar_d[None, :] < (bx - px + bw)[:, None])
-        in_r = (ar_d[None, :] >= (by - py)[:, None]) & (ar_d[None, :] < (by - py + bh)[:, None])
-        own_d = mk & in_r[:, :, None] & in_c[:, None, :]
-        area = own_d.sum(axis=(1, 2)).astype(np.float64)
-        other_d = mk & ~own_d
-        if s > 1:
-            own = np.repeat(np.repeat(own_d, s, axis=1), s, axis=2)
-            other = np.repeat(np.repeat(other_d, s, axis=1), s, axis=2)
-        else:
-            own, other = own_d, other_d
-        grown = self._dilate(own, pad)
-        touch = (grown & other).any(axis=(1, 2))
-        grown &= ~other
-        # The background: a band of `ring` pixels around the grown blob (patches are as large as
-        # the frame's largest blob; farther pixels may be another feature).
-        ar_f = np.arange(S)
-        lo_c, hi_c = (bx - px) * s - pad - ring, (bx - px + bw) * s + pad + ring
-        lo_r, hi_r = (by - py) * s - pad - ring, (by - py + bh) * s + pad + ring
-        band = ((ar_f[None, :] >= lo_r[:, None]) & (ar_f[None, :] < hi_r[:, None]))[:, :, None] & (
-            (ar_f[None, :] >= lo_c[:, None]) & (ar_f[None, :] < hi_c[:, None])
-        )[:, None, :]
-        bgm = band & ~grown & ~other
-        return pix, own, grown, bgm, ox, oy, area, touch
-
-    def _dilate(self, mask, r):
-        """Square dilation of each (S, S) patch of a (K, S, S) stack by r pixels."""
-        if r <= 0:
-            return mask
-        cv2 = self.cv2
-        K, S, _ = mask.shape
-        # The patches one under another with r empty rows between, so none grows into the next.
-        tall = np.zeros((K, S + r, S), dtype=np.uint8)
-        tall[:, :S] = mask
-        out = cv2.dilate(tall.reshape(K * (S + r), S), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
-        return out.reshape(K, S + r, S)[:, :S].astype(bool)
 
 
 def detect_markers(image, **options) -> np.ndarray:
