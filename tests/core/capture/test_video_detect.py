@@ -162,3 +162,20 @@ def test_highlights_are_not_the_paint():
     det = d.detect(img)
     assert len(det) == len(pts) and nearest_errors(det.xy, pts)[1].max() < 0.2
     assert sum("colour few other dots have" in n for n in d.notes) == 2
+
+
+def test_paint_in_shade_is_found_by_its_colour_once_learned():
+    """Dots of a learned green paint inside a deep shadow across the chin (skin and paint at a quarter
+    of their light, no brighter than the skin around and only a few levels from it in any channel):
+    found on the neutral frame as well, at their centres, and nothing else in the shadow."""
+    rng = np.random.default_rng(21)
+    pts = FACE_PTS + rng.uniform(-0.5, 0.5, FACE_PTS.shape)
+    img = dots(face(SKINS["medium"], rng=rng), pts, DULL, 3.8).astype(np.float32)
+    shade = pts[:, 1] > 185  # the three lowest dots, and the skin around them
+    rows = np.arange(img.shape[0])[:, None]
+    img[(rows > 185) & np.ones((1, img.shape[1]), bool)] *= 0.25
+    img = np.clip(img, 0, 255).astype(np.uint8)
+    found = video.detect_markers(img)
+    miss, extra = nearest_errors(found, up(pts))
+    assert shade.sum() == 3 and miss[shade].max() < 0.3, miss[shade]
+    assert len(found) == len(pts) and extra.max() < 0.3, (len(found), extra.max())

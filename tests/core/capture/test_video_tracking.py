@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from addon.core.capture import video
-from addon.core.capture.video import identity, tracking
+from addon.core.capture.video import depth, identity, tracking
 
 # (longitude, latitude) degrees of 30 dots on an ellipsoid head (0, 0: the front).
 DOTS = [
@@ -165,3 +165,63 @@ def test_register_finds_a_jump_of_the_whole_face():
     motion, sc = identity.register(pred, det[rng.permutation(25)], np.full(25, 8.0), np.full(25, 16.0))
     np.testing.assert_allclose(identity.apply_motion(motion, pred), det, atol=1e-6)
     assert sc == pytest.approx(25.0)
+
+
+def _head_depths():
+    lon = np.radians([d[0] for d in DOTS])
+    lat = np.radians([d[1] for d in DOTS])
+    return -HEAD[1] * np.cos(lat) * np.cos(lon)  # towards the camera is negative: the nose's side
+
+
+def test_depth_learned_from_the_tracks_predicts_a_turned_head():
+    """Depths learned from the 2D tracks of a turning head: in the dots' order of true depth, and
+    a hidden dot's place from the others is several times closer than a flat layout's."""
+    truth, facing = head_take(F=90)
+    visible = facing > 0.15
+    cur = np.where(visible[..., None], truth, np.nan)
+    dep = depth.LayoutDepth(truth[0], identity.Layout.of(truth[0]).spacing)
+    for k in range(len(truth)):
+        dep.add(cur[k], visible[k])
+    flat = depth.LayoutDepth(truth[0], identity.Layout.of(truth[0]).spacing)
+    held = 11  # the dot at the front (a nose tip), left out of each frame's fit
+    errs, flat_errs = [], []
+    for k in range(len(truth)):
+        seen = visible[k].copy()
+        seen[held] = False
+        p, q = dep.predict(cur[k], seen), flat.predict(cur[k], seen)
+        if visible[k, held] and p is not None:
+            errs.append(np.linalg.norm(p[held] - truth[k, held]))
+            flat_errs.append(np.linalg.norm(q[held] - truth[k, held]))
+    z = dep.z
+    assert abs(np.corrcoef(z, _head_depths())[0, 1]) > 0.9, z
+    assert np.max(errs) < 2.0 and np.max(flat_errs) > 3 * np.max(errs), (np.max(errs), np.max(flat_errs))
+
+
+def test_a_flat_face_learns_no_depth():
+    """Dots on a plane that slides, turns in the image and scales: no depth to learn, all zeros."""
+    rng = np.random.default_rng(4)
+    ref = rng.uniform(100, 300, (20, 2))
+    dep = depth.LayoutDepth(ref, identity.Layout.of(ref).spacing)
+    for k in range(60):
+        a, s = 0.01 * k, 1 + 0.003 * k
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        cur = s * ref @ R.T + [2.0 * k, -k] + rng.normal(0, 0.1, ref.shape)
+        dep.add(cur, np.ones(20, bool))
+    assert dep.predict(cur, np.ones(20, bool)) is not None
+    np.testing.assert_array_equal(dep.z, 0.0)
+
+
+def test_short_runs_between_gaps_are_gaps():
+    """A marker seen again for 1 or 2 frames between gaps becomes a gap; 3 frames stay, and so do
+    the neutral frame and runs at the take's ends."""
+    F = 14
+    pos = np.zeros((F, 1, 2))
+    seen = np.array([1, 1, 0, 1, 0, 0, 1, 1, 0, 1, 1, 1, 0, 1], bool)
+    pos[~seen] = np.nan
+    conf = seen[:, None].astype(float)
+    p, c = tracking.without_lone_samples(pos, conf, neutral=0)
+    kept = np.isfinite(p[:, 0, 0])
+    np.testing.assert_array_equal(kept, [1, 1, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 0, 1])
+    assert (c[~kept] == 0).all()
+    p, _c = tracking.without_lone_samples(pos, conf, neutral=3)
+    assert np.isfinite(p[3, 0, 0])

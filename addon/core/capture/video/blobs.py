@@ -90,3 +90,19 @@ def dilate_patches(cv2, mask, r):
     tall[:, :S] = mask
     out = cv2.dilate(tall.reshape(K * (S + r), S), np.ones((2 * r + 1, 2 * r + 1), np.uint8))
     return out.reshape(K, S + r, S)[:, :S].astype(bool)
+
+
+def cell_indices(xy, coarse_shape, s, origin, size):
+    """(K, 9, 2) row and column of the coarse cells (a grid of coarse_shape over the search area of
+    size (width, height) search pixels, s frame pixels each, from origin) around each frame centre
+    xy (K, 2), its own cell first."""
+    ch, cw = coarse_shape
+    xd = (xy[:, 0] - origin[0] + 0.5) / s
+    yd = (xy[:, 1] - origin[1] + 0.5) / s
+    ci = np.floor(yd * ch / size[1]).astype(np.int64)
+    cj = np.floor(xd * cw / size[0]).astype(np.int64)
+    off = np.array([0, -1, 1])
+    ii = np.clip(ci[:, None, None] + off[None, :, None], 0, ch - 1)
+    jj = np.clip(cj[:, None, None] + off[None, None, :], 0, cw - 1)
+    ii, jj = np.broadcast_arrays(ii, jj)
+    return np.stack([ii.reshape(len(xy), -1), jj.reshape(len(xy), -1)], axis=-1)

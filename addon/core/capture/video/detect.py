@@ -2,16 +2,16 @@
 coarse median of the frame (shading and any skin tone drop out), blobs are found at reduced
 resolution, and each is measured on the full frame (sub-pixel centre, an ellipse fit, contrast).
 ``color='auto'`` takes dots brighter than the skin or of another colour (grey darker spots: pupils,
-nostrils, brows are ignored; a dull paint darker than the skin is not); 'bright', 'dark', a colour
-name, (r, g, b) or '#rrggbb' narrow it down. A dot may be an ellipse down to a quarter as wide as
-long (a dot at a grazing angle) or a straight streak (motion blur: its centroid is the dot's centre
-in mid-exposure) if it is even, symmetric and without a waist (shape.py); blobs of the wrong size,
-shape or surroundings (an edge's fringe, the inside of the lips, two dots touching) are not dots.
-The first frame detected teaches the paint, the skin and the layout (paint.py): candidates off the
-face's skin, far from the others or of a colour few others have are dropped and said in ``notes``,
-and later frames keep only blobs of that paint on that skin. Limits: dots that touch are dropped;
-a dot of the backdrop's colour at the face's outline passes for its fringe; dots in deep shade
-(contrast under the threshold, 20 levels at least) are not seen.
+nostrils, brows are ignored); 'bright', 'dark', a colour name, (r, g, b) or '#rrggbb' narrow it
+down. A dot may be an ellipse down to a quarter as wide as long (a grazing angle) or a straight
+streak (motion blur: its centroid is the dot's centre in mid-exposure) if it is even, symmetric and
+without a waist (shape.py); blobs of the wrong size, shape or surroundings (an edge's fringe, the
+inside of the lips, two dots touching) are not dots. The first frame detected teaches the paint,
+the skin and the layout (paint.py): candidates off the face's skin, far from the others or of a
+colour few others have are dropped and said in ``notes``; from then on the paint's own
+chromaticity (paintmap.py) finds it in shade, dull or foreshortened, and later frames keep only
+blobs of that paint on that skin. Limits: dots that touch are dropped; grey paint (white, black)
+is found by brightness alone; a dot of the backdrop's colour at the face's outline passes for its fringe.
 """
 
 from __future__ import annotations
@@ -23,13 +23,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ...errors import FaceLBSError
-from ..readers.common import OptionError
-from .blobs import blob_patches, find_boxes
+from . import paintmap
+from .blobs import blob_patches, cell_indices, find_boxes
 from .naming import reading_order
 from .opencv import load_cv2
 from .paint import cell_chroma, crowded, face_region, learn_paint, near_any
-from .settings import COLORS, DetectSettings, default_max_radius, positive_number
-from .shape import blob_shape, dot_weights
+from .settings import COLORS, DetectSettings, as_bgr, default_max_radius, positive_number
+from .shape import blob_shape, dot_weights, plane_fit
 
 __all__ = [
     "COLORS",
@@ -72,9 +72,8 @@ _NO_DIP = 0.8
 # A blob touching another with less than this fraction of the dots' contrast is a piece of something.
 _PIECE = 0.6
 _MAX_DIP = 0.1
-
-
-# ---------------------------------------------------------------- detection
+# A dot on the later frames is at most this many learned dots' half lengths long (or a smear).
+_GROWN = 1.6
 
 
 @dataclass
@@ -83,9 +82,10 @@ class Detections:
     whole numbers), effective radius (K,), roundness (K,: minor / major axis of the ellipse fit),
     contrast (K,), elongation (K,: major / minor axis; above about 2.2 a foreshortened or a
     motion-blurred dot, whose centre is the streak's centroid), score (K,: confidence 0..1, from the
-    contrast over the threshold, the fill of the ellipse and 0.6 for an elongated blob), direction
-    (K, 3: the unit BGR colour difference from the skin), major (K,: half length, px) and cells
-    (K, 9, 3: the coarse skin around it, BGR, its own cell first)."""
+    contrast over the threshold, the fill of the ellipse, 0.9 for an ellipse and 0.6 for a streak), direction
+    (K, 3: the unit BGR colour difference from the skin), major (K,: half length, px), cells
+    (K, 9, 3: the coarse skin around it, BGR, its own cell first) and colour (K, 3: BGR of its
+    strongest pixel)."""
 
     xy: np.ndarray
     radius: np.ndarray
@@ -96,6 +96,7 @@ class Detections:
     direction: np.ndarray | None = None
     major: np.ndarray | None = None
     cells: np.ndarray | None = None
+    colour: np.ndarray | None = None
 
     def __post_init__(self):
         K = len(self.xy)
@@ -109,6 +110,8 @@ class Detections:
             self.major = np.asarray(self.radius, dtype=np.float64).copy()
         if self.cells is None:
             self.cells = np.zeros((K, 9, 3))
+        if self.colour is None:
+            self.colour = np.zeros((K, 3))
 
     def __len__(self):
         return int(len(self.xy))
@@ -118,7 +121,7 @@ class Detections:
         return Detections(*(getattr(self, f)[which] for f in _FIELDS))
 
 
-_FIELDS = ("xy", "radius", "roundness", "contrast", "elongation", "score", "direction", "major", "cells")
+_FIELDS = ("xy", "radius", "roundness", "contrast", "elongation", "score", "direction", "major", "cells", "colour")
 
 
 def _concat(parts) -> Detections:
@@ -181,6 +184,7 @@ class Detector:
         # A streak: a dot's disc swept along its length.
         self.max_streak_area = self.max_area * (1.0 + 4.0 * _STREAK / math.pi)
         self.paint = None  # the dots' paint and skin, learned from the first frame detected
+        self.cover = None  # and the paint's coverage (paintmap.Cover)
         self.learning = True
         self.notes = []
         self.threshold = settings.threshold
@@ -255,12 +259,36 @@ class Detector:
         return self._markerness(small, chroma, bv)
 
     def prepare(self, frame):
-        """(markerness, coarse background) of a frame: the per-pixel work of detect(). It keeps
-        no state but this thread's scratch arrays, so another thread may do it ahead (the
-        decoding thread, see frames.Prefetch)."""
+        """(markerness, coarse background, the paint coverage used) of a frame: the per-pixel work
+        of detect(). It keeps no state but this thread's scratch arrays, so another thread may do
+        it ahead (the decoding thread, see frames.Prefetch); detect() redoes a frame prepared before
+        the paint was learned."""
+        cover = self.cover  # one look: the main thread may learn the paint meanwhile
         small = self._search_image(frame)
         chroma, bv, coarse = self._background(small)
-        return self._markerness(small, chroma, bv), coarse
+        m = self._markerness(small, chroma, bv)
+        if cover is not None:
+            self._add_cover(m, small, coarse, cover, cover.box)
+        return m, coarse, cover
+
+    def _add_cover(self, m, small, coarse, cover, box):
+        """m = max(m, the paint coverage's markerness) inside box (search pixels x0, y0, x1, y1)."""
+        x0, y0 = max(box[0], 0), max(box[1], 0)
+        x1, y1 = min(box[2], self.det_w), min(box[3], self.det_h)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return
+        coef = self._coarse_at(paintmap.coefficients(coarse, cover.chroma), (x0, y0, x1, y1))
+        cov = paintmap.coverage(self.cv2, small[y0:y1, x0:x1], coef, cover.scale)
+        self.cv2.max(m[y0:y1, x0:x1], cov, dst=m[y0:y1, x0:x1])
+
+    def _coarse_at(self, cmap, box):
+        """A coarse map sampled at the search pixels of box, as resize(INTER_LINEAR) of all of it would."""
+        cv2 = self.cv2
+        x0, y0, x1, y1 = box
+        sx, sy = cmap.shape[1] / self.det_w, cmap.shape[0] / self.det_h
+        M = np.array([[sx, 0.0, sx * (x0 + 0.5) - 0.5], [0.0, sy, sy * (y0 + 0.5) - 0.5]])
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        return cv2.warpAffine(cmap, M, (x1 - x0, y1 - y0), flags=flags, borderMode=cv2.BORDER_REPLICATE)
 
     def _markerness(self, small, chroma, bv):
         """The markerness image (a new array: it outlives the scratch, queued for the main thread)."""
@@ -326,7 +354,7 @@ class Detector:
         cv2 = self.cv2
         wins = self._search_windows(windows)
         if not wins:
-            return np.zeros((self.det_h, self.det_w), np.uint8), self._coarse(self._search_image(frame))
+            return np.zeros((self.det_h, self.det_w), np.uint8), self._coarse(self._search_image(frame)), self.cover
         x0, y0 = min(w[0] for w in wins), min(w[1] for w in wins)
         x1, y1 = max(w[2] for w in wins), max(w[3] for w in wins)
         if (x1 - x0) * (y1 - y0) > 0.6 * self.det_w * self.det_h:
@@ -336,16 +364,15 @@ class Detector:
         b, g, r = cv2.split(coarse)
         bv_c = cv2.max(cv2.max(b, g), r)
         chroma_c = cv2.divide(coarse, cv2.merge([bv_c, bv_c, bv_c]), scale=255.0)
-        sx, sy = coarse.shape[1] / self.det_w, coarse.shape[0] / self.det_h
-        # The same sampling as resize(INTER_LINEAR) of the whole coarse image, for this box.
-        M = np.array([[sx, 0.0, sx * (x0 + 0.5) - 0.5], [0.0, sy, sy * (y0 + 0.5) - 0.5]])
-        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        size = (x1 - x0, y1 - y0)
-        ch = cv2.warpAffine(chroma_c, M, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
-        bv = cv2.warpAffine(bv_c, M, size, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+        box = (x0, y0, x1, y1)
+        ch, bv = self._coarse_at(chroma_c, box), self._coarse_at(bv_c, box)
         m = np.zeros((self.det_h, self.det_w), np.uint8)
         m[y0:y1, x0:x1] = self._markerness(np.ascontiguousarray(small[y0:y1, x0:x1]), ch, bv)
-        return m, coarse
+        cover = self.cover
+        if cover is not None:
+            b = cover.box
+            self._add_cover(m, small, coarse, cover, (max(x0, b[0]), max(y0, b[1]), min(x1, b[2]), min(y1, b[3])))
+        return m, coarse, cover
 
     def _search_windows(self, windows):
         """Frame-pixel windows -> search-pixel (x0, y0, x1, y1), clipped, a dot's size wider, empty ones left out."""
@@ -379,23 +406,9 @@ class Detector:
             mask = cv2.min(mask, keep, dst=mask)
         return mask
 
-    def _cell_ij(self, xy, bg):
-        """(K, 9, 2) row and column of the coarse cells around each centre, its own cell first."""
-        ch, cw = bg.shape[:2]
-        s = self.s
-        xd = (xy[:, 0] - self.x0 + 0.5) / s
-        yd = (xy[:, 1] - self.y0 + 0.5) / s
-        ci = np.floor(yd * ch / self.det_h).astype(np.int64)
-        cj = np.floor(xd * cw / self.det_w).astype(np.int64)
-        off = np.array([0, -1, 1])
-        ii = np.clip(ci[:, None, None] + off[None, :, None], 0, ch - 1)
-        jj = np.clip(cj[:, None, None] + off[None, None, :], 0, cw - 1)
-        ii, jj = np.broadcast_arrays(ii, jj)
-        return np.stack([ii.reshape(len(xy), -1), jj.reshape(len(xy), -1)], axis=-1)
-
     def _cells(self, xy, bg):
         """The coarse background cells (K, 9, 3) BGR around each centre, its own cell first."""
-        ij = self._cell_ij(xy, bg)
+        ij = cell_indices(xy, bg.shape[:2], self.s, (self.x0, self.y0), (self.det_w, self.det_h))
         return bg[ij[..., 0], ij[..., 1]].astype(np.float64)
 
     def _edge_veto(self, colour, cells):
@@ -405,7 +418,12 @@ class Detector:
         against the backdrop, where the smooth background mixes both sides) matches the
         background of its own side a cell away.
         """
-        return self._markerness_of(colour[:, None, :], cells).min(1) < self.threshold
+        veto = self._markerness_of(colour[:, None, :], cells).min(1) < self.threshold
+        if self.cover is not None and veto.any():
+            # Paint in shade or dull is no brighter nor more colourful than the skin; it is paint
+            # against each skin cell around it (a fringe is not: it lies between skin and backdrop).
+            veto &= ~self.cover.on_all(colour, cells, self.paint.skin_cells(cell_chroma(cells)))
+        return veto
 
     def calibrate(self, frame, prepared=None):
         """The auto threshold from one frame: far above the markerness of its skin and texture."""
@@ -429,12 +447,14 @@ class Detector:
         paint learned yet: see learn) teaches the paint and the skin, and the layout check drops the
         candidates that do not fit (said in ``notes``).
         """
+        if prepared is not None and prepared[2] is not self.cover:
+            prepared = None  # prepared ahead, before the paint was learned
         if windows is not None and prepared is None:
             prepared = self._prepare_windows(frame, windows)
         prepared = prepared or self.prepare(frame)
         if self.threshold is None:
             self.calibrate(frame, prepared)
-        m, coarse = prepared
+        m, coarse = prepared[:2]
         mask = self._mask(m, windows)
         info = {
             "peak": int(m.max()) if m.size else 0,
@@ -460,9 +480,20 @@ class Detector:
                 if len(more):
                     del self.notes[n:]
                     self.paint = None
+                    first = _concat([first, more])
+                    out = self.learn(first, coarse)
+            if self.cover is not None:
+                # Dots the paint's coverage shows and the first look did not (in shade, at grazing
+                # angles, dull): learnt again with them.
+                m2, _c, _p = self.prepare(frame)
+                mask2 = self._mask(m2)
+                more = self._new_dots(self._candidates(frame, mask2, find_boxes(self.cv2, mask2), coarse, info), out)
+                if len(more):
+                    del self.notes[n:]
+                    self.paint = self.cover = None
                     out = self.learn(_concat([first, more]), coarse)
         elif self.paint is not None and len(out):
-            keep = self.paint.is_paint(out.direction) & self.paint.on_skin(cell_chroma(out.cells))
+            keep = self.of_paint(out) & self.paint.on_skin(cell_chroma(out.cells))
             out = out.take(keep & ~crowded(out.xy, 2.0 * self.paint.radius))
         info["not_edge"] = len(out)
         return (out, info) if diagnose else out
@@ -500,7 +531,7 @@ class Detector:
 
     def _new_dots(self, more, out):
         """Detections of more of the learned paint and skin farther than a dot from all of out."""
-        keep = self.paint.is_paint(more.direction) & self.paint.on_skin(cell_chroma(more.cells))
+        keep = self.of_paint(more) & self.paint.on_skin(cell_chroma(more.cells))
         return more.take(keep & ~near_any(more.xy, out.xy, 2.0 * self.paint.radius))
 
     def learn(self, det, coarse=None):
@@ -512,15 +543,48 @@ class Detector:
         if coarse is not None and len(det):
             skin = np.median(chroma[:, 0], axis=0)
             on_face = face_region(
-                cell_chroma(coarse), self._cell_ij(det.xy, coarse), skin, self.cv2.connectedComponents
+                cell_chroma(coarse),
+                cell_indices(det.xy, coarse.shape[:2], self.s, (self.x0, self.y0), (self.det_w, self.det_h)),
+                skin,
+                self.cv2.connectedComponents,
             )
         paint, keep, reasons = learn_paint(det.xy, det.direction, det.major, chroma, on_face, det.contrast)
+        self.paint = paint
+        self.cover = self._learn_cover(det.take(keep)) if paint is not None else None
+        if self.cover is not None:
+            skin = keep & ~self.cover.of_paint(det.colour, det.cells[:, 0])
+            reasons.update({int(k): "of the skin's colour, not the paint's" for k in np.flatnonzero(skin)})
+            keep &= ~skin
         for k, why in sorted(reasons.items()):
             x, y = det.xy[k]
-            at = f"({x + 0.5:.0f}, {self.H - (y + 0.5):.0f}) px (y up)"
-            self.notes.append(f"a dot-like spot at {at} is {why}: not a marker")
-        self.paint = paint
+            self.notes.append(
+                f"a dot-like spot at ({x + 0.5:.0f}, {self.H - (y + 0.5):.0f}) px (y up) is {why}: not a marker"
+            )
         return det.take(keep)
+
+    def _learn_cover(self, dots):
+        """The paint coverage of the learned dots (paintmap.learn_cover), looked for in a box of
+        search pixels around them, or None where colour does not count."""
+        if self.st.mode not in ("auto", "color") or len(dots) < 3:
+            return None
+        lo, hi = dots.xy.min(0), dots.xy.max(0)
+        pad = paintmap.COVER_ROOM * float((hi - lo).max()) + 2.0 * self.max_r
+        (x0, y0), (x1, y1) = (lo - pad - (self.x0, self.y0)) / self.s, (hi + pad - (self.x0, self.y0)) / self.s
+        box = (
+            max(int(x0), 0),
+            max(int(y0), 0),
+            min(int(math.ceil(x1)), self.det_w),
+            min(int(math.ceil(y1)), self.det_h),
+        )
+        return paintmap.learn_cover(dots.colour, dots.cells[:, 0], dots.contrast, box, self.threshold)
+
+    def of_paint(self, det):
+        """(K,) bool: detections of the learned paint, by the direction of their colour difference
+        or by their chromaticity between the skin's and the paint's."""
+        ok = self.paint.is_paint(det.direction)
+        if self.cover is not None and len(det):
+            ok |= self.cover.of_paint(det.colour, det.cells[:, 0])
+        return ok
 
     def _classify(self, frame, mask, boxes, coarse, info):
         """The blobs in boxes that are dots: even ellipses of a dot's size, or straight even smears of one."""
@@ -545,6 +609,9 @@ class Detector:
         # Streaks only once the dots' size is known (not on the neutral frame, which is still).
         wlo, whi = (np.inf, 0.0) if self.paint is None else (0.6 * self.paint.radius, 1.4 * self.paint.radius)
         streak = slim & (sh.minor >= wlo) & (sh.minor <= whi) & (sh.major <= _STREAK * hi)
+        if self.paint is not None:  # a blob longer than the dots learned is a dot merged with something
+            whole = (sh.major <= _GROWN * self.paint.radius) | (sh.minor <= whi)  # (or a short smear)
+            dot, ellipse = dot & whole, ellipse & whole
         cells = self._cells(xy, coarse)
         ok = size_ok & (dot | ellipse | streak) & (contrast >= 0.5 * self.threshold)
         if self.paint is not None:
@@ -555,9 +622,24 @@ class Detector:
         if ok.any():
             ok[ok] = ~self._edge_veto(colour[ok], cells[ok])
         score = np.clip(contrast / (1.5 * self.threshold), 0.0, 1.0) * np.clip(sh.fill / 0.8, 0.0, 1.0)
-        score = np.where(round_ >= _ROUND, score, 0.6 * score)
+        # A dot at a grazing angle is as good a dot; a streak's centre is a guess across the exposure.
+        score = np.where(round_ >= _ROUND, score, np.where(ellipse & ~streak, 0.9, 0.6) * score)
         elong = sh.major / np.maximum(sh.minor, 1e-6)
-        return Detections(xy, radius, round_, contrast, elong, score, u, sh.major, cells).take(ok)
+        return Detections(xy, radius, round_, contrast, elong, score, u, sh.major, cells, colour).take(ok)
+
+    def _uneven_on_skin(self, f, w, band, thr, S):
+        """(Q,) bool: the background band (Q, S*S) of patches (pixels f, weights w) uneven beyond thr
+        (Q, 1) about a plane fit over its skin pixels, without the pixels farthest from the fit
+        (a strip of another surface at the band's edge, the neck under the chin)."""
+        if self.paint is not None:
+            k, n = np.nonzero(band)
+            skin = np.zeros_like(band)
+            skin[k, n] = self.paint.skin_cells(cell_chroma(f[k, n])[:, None])[:, 0]
+            band = np.where((skin.sum(-1) * 2 >= band.sum(-1))[:, None], skin, band)
+        resid = w - plane_fit(w, band, S)
+        far = np.abs(resid) > 2.0 * np.sqrt((resid**2 * band).sum(-1) / np.maximum(band.sum(-1), 1))[:, None]
+        resid = w - plane_fit(w, band & ~far, S)
+        return ((np.abs(resid) > thr) & band).sum(-1) * 2 > band.sum(-1)
 
     def _measure(self, frame, mask, boxes):
         """Full-resolution centroids of blobs (intensity-weighted moments), their shapes and search-pixel areas.
@@ -585,8 +667,14 @@ class Detector:
         # Robust (median): a sliver of a neighbouring feature at the patch's edge does not count.
         # The median of |w| over the band is above u * contrast exactly when more than half the
         # band is: a count, no sort.
-        above = (np.abs(wfull) > (_MAX_UNEVEN / 1.4826) * contrast[:, None]) & bgm.reshape(K, -1)
-        uneven = above.sum(-1) * 2 > nb[:, 0]
+        band = bgm.reshape(K, -1)
+        thr = (_MAX_UNEVEN / 1.4826) * contrast[:, None]
+        uneven = ((np.abs(wfull) > thr) & band).sum(-1) * 2 > nb[:, 0]
+        if uneven.any():
+            # Looked at again: a shading gradient across the skin is even, and a dot near the face's
+            # outline has the backdrop beside it (only the skin's part of the band counts).
+            q = np.flatnonzero(uneven)
+            uneven[q] = self._uneven_on_skin(f[q], wfull[q], band[q], thr[q], S)
         bad = ~(sh.m0 > 0) | ~(nb[:, 0] > 0) | ~np.isfinite(xy).all(axis=1)
         contrast = np.where(bad, 0.0, contrast)
         return xy, sh, contrast, area, colour, u, uneven, touch
@@ -598,21 +686,10 @@ def detect_markers(image, **options) -> np.ndarray:
     options: color, min_radius, max_radius, threshold, roi, scale, min_roundness
     (see extract_track). Order: reading order (top to bottom, left to right).
     """
-    img = _as_bgr(image)
+    img = as_bgr(image)
     h, w = img.shape[:2]
     det = Detector(DetectSettings.make(**options), w, h).detect(img)
     return to_track_xy(det.xy[reading_order(det.xy)], h)
-
-
-def _as_bgr(image):
-    a = np.asarray(image)
-    if a.ndim == 2:
-        a = np.repeat(a[:, :, None], 3, axis=2)
-    if a.ndim != 3 or a.shape[2] not in (3, 4):
-        raise OptionError(f"an image is (height, width[, 3]) BGR, got shape {a.shape}")
-    if a.dtype != np.uint8:
-        raise OptionError(f"an image is uint8 (as OpenCV reads it), got {a.dtype}")
-    return np.ascontiguousarray(a[:, :, :3])
 
 
 def to_track_xy(xy, height):

@@ -21,7 +21,7 @@ from .frames import FrameSource
 from .naming import layout_points, name_markers
 from .opencv import load_cv2
 from .paint import cell_chroma
-from .tracking import DOUBTFUL, Follower, TrackingResult
+from .tracking import DOUBTFUL, Follower, TrackingResult, without_lone_samples
 
 FORMAT = "video"
 # A take longer than this many frames drops the neutral frame's spots that no other frame has.
@@ -198,7 +198,7 @@ class MarkerExtraction:
         back = Follower(dets[n], gate=self.options.gate)
         for t in range(n - 1, -1, -1):
             pos[t], conf[t] = back.step(dets[t])
-        return TrackingResult(pos, conf)
+        return TrackingResult(*without_lone_samples(pos, conf, n))
 
     def _seen_again(self, tracked) -> np.ndarray:
         """(N,) bool: the neutral frame's dots found on some other frame too. In a take of a dozen
@@ -226,7 +226,7 @@ class MarkerExtraction:
         for t in range(n):
             det = dets[t]
             if len(det):
-                out[t] = det.take(paint.is_paint(det.direction) & paint.on_skin(cell_chroma(det.cells)))
+                out[t] = det.take(self._detector.of_paint(det) & paint.on_skin(cell_chroma(det.cells)))
         return out
 
     def result(self) -> Track:

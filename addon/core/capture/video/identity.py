@@ -113,6 +113,25 @@ def face_motion(src, cur, seen, spacing):
     return float(s), R, t
 
 
+def face_affine(src, cur, seen, spacing, at):
+    """Where one robust affine of the whole face from src (N, 2) to cur (N, 2), fit over the markers
+    seen (N,) bool, puts the points at (M, 2); None for fewer than 6 markers or a degenerate fit. An
+    affine holds a head turned far from src's frame (its foreshortening) where a similarity does not."""
+    m = seen & np.isfinite(src).all(1) & np.isfinite(cur).all(1)
+    if m.sum() < 6:
+        return None
+    P, Q = src[m][None], cur[m][None]
+    scale = ROBUST_FRACTION * float(np.median(spacing[m]))
+    w = np.ones((1, len(P[0])))
+    for _ in range(4):
+        fit, ok = _affine_batch(P, Q, w, P[0])
+        if not ok[0]:
+            return None
+        w = 1.0 / (1.0 + ((np.linalg.norm(fit - Q[0], axis=1) / scale) ** 2))[None]
+    out = np.stack([_affine_batch(P, Q, w, a[None])[0][0] for a in np.asarray(at, dtype=np.float64)])
+    return out if len(out) else np.zeros((0, 2))
+
+
 def apply_motion(motion, pts):
     s, R, t = motion
     return s * pts @ R.T + t

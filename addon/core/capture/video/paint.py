@@ -62,8 +62,12 @@ class Paint:
         """(K,) bool: some coarse cell around each candidate (cells (K, C, 3) chroma) is the skin's."""
         if len(cells) == 0:
             return np.zeros(0, dtype=bool)
+        return self.skin_cells(cells).any(1)
+
+    def skin_cells(self, cells):
+        """(K, C) bool: which coarse cells (cells (K, C, 3) chroma) are the skin's."""
         d = np.abs(cells[:, :, None, :] - self.skin[None, None]).max(-1)  # (K, C, S)
-        return d.min(axis=(1, 2)) <= _SKIN_TOL
+        return d.min(-1) <= _SKIN_TOL
 
 
 def crowded(xy, dist):

@@ -122,3 +122,15 @@ def _parse_roi(roi):
 def default_max_radius(width, height) -> float:
     """The default largest dot radius: 2% of the frame's shorter side, at least 6 px."""
     return max(6.0, 0.02 * min(width, height))
+
+
+def as_bgr(image):
+    """A BGR uint8 (h, w, 3) array of an image (BGR or BGRA uint8, or grey); OptionError otherwise."""
+    a = np.asarray(image)
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise OptionError(f"an image is (height, width[, 3]) BGR, got shape {a.shape}")
+    if a.dtype != np.uint8:
+        raise OptionError(f"an image is uint8 (as OpenCV reads it), got {a.dtype}")
+    return np.ascontiguousarray(a[:, :, :3])

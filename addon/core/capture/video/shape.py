@@ -111,3 +111,16 @@ def _along_major(w, mxx, myy, mxy, dx, dy):
     prof[:, 1:-1] = 0.5 * prof[:, 1:-1] + 0.25 * (prof[:, :-2] + prof[:, 2:])  # less of the pixel grid's ripple
     dip = 1.0 - prof[:, nb // 2] / np.maximum(prof.max(1), 1e-12)
     return skew, kurt, dip
+
+
+def plane_fit(w, mask, S):
+    """(K, S*S): the plane a + b x + c y fit by least squares to each row of w (K, S*S) over its mask
+    pixels (a patch of S x S), evaluated at every pixel."""
+    yy, xx = np.divmod(np.arange(S * S, dtype=np.float32), S)
+    X = np.stack([np.ones_like(xx), xx - S / 2, yy - S / 2], axis=1)  # (n, 3)
+    m = mask.astype(np.float32)
+    # Matrix products (BLAS), not einsum: this runs for every blob of every frame.
+    A = (m @ (X[:, :, None] * X[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3).astype(np.float64)
+    rhs = ((m * w) @ X).astype(np.float64)
+    coef = np.linalg.solve(A + 1e-6 * np.eye(3), rhs[..., None])[..., 0]
+    return (coef.astype(np.float32) @ X.T).astype(np.float64)

@@ -18,7 +18,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .identity import Layout, apply_motion, assign, confidence, face_motion, local_predictions, match_score, register
+from .depth import LayoutDepth
+from .identity import (
+    Layout,
+    apply_motion,
+    assign,
+    confidence,
+    face_affine,
+    face_motion,
+    local_predictions,
+    match_score,
+    register,
+)
 
 # A frame where fewer markers than this fraction find a dot near their prediction is registered anew.
 REGISTER_BELOW = 0.7
@@ -30,6 +41,10 @@ AMBIGUITY_RATIO = 0.5
 # Samples under this confidence are reported as doubtful (kept, flagged); a marker found again
 # after a gap needs at least this much, and any sample under DROP is a gap.
 DOUBTFUL = 0.5
+# A frame on which this fraction of the markers is seen is a fresh start for registration.
+_KEY_FRACTION = 0.6
+# A lost marker takes a free dot this many tolerances from its prediction, if no other is near.
+_REACH = 1.5
 DROP = 0.25
 
 
@@ -69,11 +84,13 @@ class _Run:
         self.est = layout.ref.copy()
         self.vel = np.zeros((N, 2))
         self.seen = np.ones(N, bool)
+        self.key = self.est  # the markers seen on the last frame most were seen on (NaN: the others)
         # Each marker's anchor: its position and its neighbours' on the frame it was last seen,
         # and whether each neighbour was seen there too.
         self.anchor = layout.ref.copy()
         self.anchor_nb = layout.ref[layout.nbrs]
         self.anchor_seen = np.ones(layout.nbrs.shape, bool)
+        self.depth = LayoutDepth(layout.ref, layout.spacing)
 
     def step(self, det, score):
         """This frame's positions (N, 2; NaN: a gap) and confidence (N,)."""
@@ -84,11 +101,17 @@ class _Run:
         m = assign(P, det, self.g)
         registered = False
         if N >= 3 and (m >= 0).sum() < REGISTER_BELOW * N:
-            motion, sc = register(P, det, self.g, self.layout.spacing)
-            if motion is not None and sc > float(match_score(P, det, self.g)) + 0.5:
-                P = apply_motion(motion, P)
+            best = float(match_score(P, det, self.g)) + 0.5
+            # From the predictions, or from the last frame most markers were seen on (after a blur
+            # the predictions of the markers lost in it are worth little).
+            for start in (P, np.where(np.isfinite(self.key), self.key, P)):
+                motion, sc = register(start, det, self.g, self.layout.spacing)
+                if motion is not None and sc > best:
+                    best, moved = sc, apply_motion(motion, start)
+                    registered = True
+            if registered:
+                P = moved
                 m = assign(P, det, self.g)
-                registered = True
         cur = np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
         off = np.linalg.norm(cur - P, axis=1)
         if (m >= 0).all() and (off < SURE_FRACTION * self.g).all():
@@ -96,9 +119,11 @@ class _Run:
         else:
             m, own = self._check(P, det, m, off)
             cur = np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
-        s = None if score is None else np.where(m >= 0, score[np.maximum(m, 0)], 0.0)
-        conf = confidence(cur, own, own, self.tol, s)
-        drop = (conf < DROP) | (~self.seen & (conf < DOUBTFUL))
+        # A marker found again was looked for farther (_REACH): its dot is judged on that scale.
+        placed = confidence(cur, own, own, np.where(self.seen, 1.0, _REACH) * self.tol)
+        conf = placed if score is None else placed * np.where(m >= 0, score[np.maximum(m, 0)], 0.0)
+        # A marker found again must be where the layout puts it; a faint or slim dot there is only doubtful.
+        drop = (conf < DROP) | (~self.seen & (placed < DOUBTFUL))
         cur[drop] = np.nan
         conf[drop] = 0.0
         return self._advance(cur, own, registered), conf
@@ -141,6 +166,23 @@ class _Run:
                 guess = np.where(found[:, None], own, R)
                 self._reacquire(det, m, R, cur, guess)
                 own = np.where(((m >= 0) & ~found)[:, None], R, own)
+            found = m >= 0
+            if (~found).any() and found.sum() < _KEY_FRACTION * N:
+                # Many lost (after a blur, a fast turn): where the face's affine motion since the
+                # last frame most were seen on puts them.
+                cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+                K = face_affine(self.key, cur, found, lay.spacing, self.key)
+                if K is not None:
+                    self._reacquire(det, m, K, cur, np.where(found[:, None], own, K))
+                    own = np.where(((m >= 0) & ~found)[:, None], K, own)
+            found = m >= 0
+            if (~found).any():
+                # And where the face's camera, with each marker's depth, puts them (a turned head).
+                cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+                D = self.depth.predict(cur, found)
+                if D is not None:
+                    self._reacquire(det, m, D, cur, np.where(found[:, None], own, D))
+                    own = np.where(((m >= 0) & ~found)[:, None], D, own)
         self._unclaim(det, m)
         return m, own
 
@@ -158,9 +200,10 @@ class _Run:
             return
         R = local_predictions(lay.ref, lay.ref[lay.nbrs], cur, kept[lay.nbrs].astype(np.float64), lay, motion)
         R = np.where(np.isfinite(R).all(1, keepdims=True), R, apply_motion(motion, lay.ref))
+        G = self.depth.predict(cur, kept)
         for j in back:
             d = np.linalg.norm(R - det[m[j]], axis=1)
-            if int(np.nanargmin(d)) != j:
+            if int(np.nanargmin(d)) != j or (G is not None and _elsewhere(G, det[m[j]], j)):
                 m[j] = -1
 
     def _reacquire(self, det, m, L, cur, own):
@@ -171,12 +214,19 @@ class _Run:
         free = np.setdiff1d(np.arange(len(det)), m[found])
         if not (lost.size and free.size):
             return
-        m2 = assign(L[lost], det[free], self.tol[lost])
+        m2 = assign(L[lost], det[free], _REACH * self.tol[lost])
+        if not (m2 >= 0).any():
+            return
         others = np.where(found[:, None], cur, own)
+        # The whole neutral layout as the markers found put it: a dot is taken only by the marker
+        # whose place there it is nearest (a neighbour's prediction may have gone astray).
+        G = self.depth.predict(cur, found)
         for i in np.flatnonzero(m2 >= 0):
             j, k = lost[i], free[m2[i]]
             d = np.linalg.norm(others - det[k], axis=1)
             d[j] = np.inf
+            if G is not None and _elsewhere(G, det[k], j):
+                continue
             if np.linalg.norm(det[k] - L[j]) < AMBIGUITY_RATIO * np.nanmin(d):
                 m[j], own[j] = k, L[j]
 
@@ -194,6 +244,9 @@ class _Run:
         pred = own if own is not None else self.est + self.vel
         self.est = np.where(found[:, None], cur, np.where(np.isfinite(pred).all(1, keepdims=True), pred, self.est))
         self.seen = found
+        self.depth.add(cur, found)
+        if found.sum() >= _KEY_FRACTION * len(found):
+            self.key = np.where(found[:, None], cur, np.nan)
         self.anchor[found] = cur[found]
         self.anchor_nb[found] = self.est[self.layout.nbrs[found]]
         self.anchor_seen[found] = found[self.layout.nbrs[found]]
@@ -258,7 +311,38 @@ def track_markers(frames, neutral=0, **options) -> TrackingResult:
     back = Follower(frames[neutral], **options)
     for t in range(neutral - 1, -1, -1):
         pos[t], conf[t] = back.step(frames[t])
-    return TrackingResult(pos, conf)
+    return TrackingResult(*without_lone_samples(pos, conf, neutral))
+
+
+def _elsewhere(G, x, j):
+    """True if the places G (N, 2) put another marker clearly nearer x (2,) than marker j."""
+    d = np.linalg.norm(G - x, axis=1)
+    mine = d[j]
+    d[j] = np.inf
+    return bool(np.nanmin(d) < AMBIGUITY_RATIO * mine)
+
+
+def without_lone_samples(pos, conf, neutral, shortest=3):
+    """(positions, confidence) with the runs of fewer than ``shortest`` samples between two gaps
+    (not on the neutral frame) made gaps: a marker found again for a frame or two is more likely on
+    a neighbour's dot (its own hidden) than back, and so short a run is no motion to animate."""
+    found = np.isfinite(pos[..., 0])
+    F = len(found)
+    if F < 3:
+        return pos, conf
+    # Run starts and ends per marker, from the edges of found (padded with found: the take's ends are no gaps).
+    pad = np.concatenate([np.ones((1,) + found.shape[1:], bool), found, np.ones((1,) + found.shape[1:], bool)])
+    edge = np.diff(pad.astype(np.int8), axis=0)  # +1 a run starts after a gap, -1 a gap starts
+    short = np.zeros_like(found)
+    for j in range(found.shape[1]):
+        starts, ends = np.flatnonzero(edge[:, j] == 1), np.flatnonzero(edge[:, j] == -1)
+        for a in starts:
+            later = ends[ends > a]
+            b = int(later[0]) if later.size else F
+            if b < F and b - a < shortest and not (a <= neutral < b):
+                short[a:b, j] = True
+    pos = np.where(short[..., None], np.nan, pos)
+    return pos, np.where(short, 0.0, conf)
 
 
 def track_detections(frames, neutral=0, **options) -> np.ndarray:
