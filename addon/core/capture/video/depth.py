@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .identity import ROBUST_FRACTION
+
 # Frames kept to learn from (the latest), and how often (in frames added) the depths are refit:
 # every 8 at first, then less often, every 32 at most (a long take costs little more).
 _KEEP = 96
@@ -28,12 +30,10 @@ def _features(ref, z):
 
 
 def fit_cameras(ref, z, cur, w, ridge=1e-3):
-    """Per frame the camera P (T, 4, 2) that best maps [X, Y, z, 1] to cur (T, N, 2) over weights w
-    (T, N); ridge: a number or (4,) per feature, added to the normal equations."""
+    """Per frame the camera P (T, 4, 2) that best maps [X, Y, z, 1] to cur (T, N, 2) over weights w (T, N)."""
     phi = _features(ref, z)
     # Matrix products (BLAS) rather than einsum: this runs on every frame.
-    A = (w @ (phi[:, :, None] * phi[:, None, :]).reshape(len(phi), 16)).reshape(-1, 4, 4)
-    A = A + np.diag(np.broadcast_to(ridge, (4,)).astype(np.float64))
+    A = (w @ (phi[:, :, None] * phi[:, None, :]).reshape(len(phi), 16)).reshape(-1, 4, 4) + ridge * np.eye(4)
     B = phi.T[None] @ (w[..., None] * np.nan_to_num(cur))
     return np.linalg.solve(A, B)
 
@@ -44,6 +44,7 @@ def learn_depth(ref, cur, w, iters=_ITERS):
     z = np.zeros(N)
     P = fit_cameras(ref, z, cur, w)
     r = np.where(w[..., None] > 0, np.nan_to_num(cur) - np.einsum("ni,tik->tnk", _features(ref, z), P), 0.0)
+    flat = _rms(r, w)
     # The residuals of flat fits are depth times each frame's turn: their first singular vector starts it.
     _u, s, vt = np.linalg.svd(r.transpose(0, 2, 1).reshape(-1, N), full_matrices=False)
     z = vt[0] * s[0] / np.sqrt(max(len(r), 1))
@@ -57,15 +58,14 @@ def learn_depth(ref, cur, w, iters=_ITERS):
         z = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0)
         z -= np.median(z)
     # Depths only where they explain the motion: a flat face (or too few turns) keeps none.
-    flat, deep = _residual(ref, np.zeros(N), cur, w), _residual(ref, z, cur, w)
+    P = fit_cameras(ref, z, cur, w)
+    deep = _rms(np.nan_to_num(cur) - np.einsum("ni,tik->tnk", _features(ref, z), P), w)
     return z if deep < _GAIN * flat and flat - deep > _MIN_GAIN_PX else np.zeros(N)
 
 
-def _residual(ref, z, cur, w):
-    """The RMS distance of the samples from their frames' camera fits."""
-    P = fit_cameras(ref, z, cur, w)
-    r = np.linalg.norm(np.nan_to_num(cur) - np.einsum("ni,tik->tnk", _features(ref, z), P), axis=-1)
-    return float(np.sqrt((w * r * r).sum() / max(w.sum(), 1.0)))
+def _rms(r, w):
+    """The weighted RMS length of residuals r (T, N, 2) over weights w (T, N)."""
+    return float(np.sqrt((w * (r * r).sum(-1)).sum() / max(w.sum(), 1.0)))
 
 
 class LayoutDepth:
@@ -76,8 +76,7 @@ class LayoutDepth:
         self.ref = np.asarray(ref, dtype=np.float64)
         self.z = np.zeros(len(self.ref))
         finite = spacing[np.isfinite(spacing)]
-        self.spacing = float(np.median(finite)) if finite.size else 10.0
-        self.scale = 0.15 * self.spacing
+        self.scale = ROBUST_FRACTION * (float(np.median(finite)) if finite.size else 10.0)
         self._frames = []
         self._added = 0
         self._stale = False

@@ -406,9 +406,13 @@ class Detector:
             mask = cv2.min(mask, keep, dst=mask)
         return mask
 
+    def _cell_ij(self, xy, bg):
+        """(K, 9, 2) row and column of the coarse cells of bg around each centre, its own cell first."""
+        return cell_indices(xy, bg.shape[:2], self.s, (self.x0, self.y0), (self.det_w, self.det_h))
+
     def _cells(self, xy, bg):
         """The coarse background cells (K, 9, 3) BGR around each centre, its own cell first."""
-        ij = cell_indices(xy, bg.shape[:2], self.s, (self.x0, self.y0), (self.det_w, self.det_h))
+        ij = self._cell_ij(xy, bg)
         return bg[ij[..., 0], ij[..., 1]].astype(np.float64)
 
     def _edge_veto(self, colour, cells):
@@ -485,7 +489,8 @@ class Detector:
             if self.cover is not None:
                 # Dots the paint's coverage shows and the first look did not (in shade, at grazing
                 # angles, dull): learnt again with them.
-                m2, _c, _p = self.prepare(frame)
+                m2 = m.copy()  # this frame's markerness, with the coverage now known added
+                self._add_cover(m2, self._search_image(frame), coarse, self.cover, self.cover.box)
                 mask2 = self._mask(m2)
                 more = self._new_dots(self._candidates(frame, mask2, find_boxes(self.cv2, mask2), coarse, info), out)
                 if len(more):
@@ -493,7 +498,7 @@ class Detector:
                     self.paint = self.cover = None
                     out = self.learn(_concat([first, more]), coarse)
         elif self.paint is not None and len(out):
-            keep = self.of_paint(out) & self.paint.on_skin(cell_chroma(out.cells))
+            keep = self.of_paint(out)
             out = out.take(keep & ~crowded(out.xy, 2.0 * self.paint.radius))
         info["not_edge"] = len(out)
         return (out, info) if diagnose else out
@@ -531,7 +536,7 @@ class Detector:
 
     def _new_dots(self, more, out):
         """Detections of more of the learned paint and skin farther than a dot from all of out."""
-        keep = self.of_paint(more) & self.paint.on_skin(cell_chroma(more.cells))
+        keep = self.of_paint(more)
         return more.take(keep & ~near_any(more.xy, out.xy, 2.0 * self.paint.radius))
 
     def learn(self, det, coarse=None):
@@ -543,10 +548,7 @@ class Detector:
         if coarse is not None and len(det):
             skin = np.median(chroma[:, 0], axis=0)
             on_face = face_region(
-                cell_chroma(coarse),
-                cell_indices(det.xy, coarse.shape[:2], self.s, (self.x0, self.y0), (self.det_w, self.det_h)),
-                skin,
-                self.cv2.connectedComponents,
+                cell_chroma(coarse), self._cell_ij(det.xy, coarse), skin, self.cv2.connectedComponents
             )
         paint, keep, reasons = learn_paint(det.xy, det.direction, det.major, chroma, on_face, det.contrast)
         self.paint = paint
@@ -579,12 +581,12 @@ class Detector:
         return paintmap.learn_cover(dots.colour, dots.cells[:, 0], dots.contrast, box, self.threshold)
 
     def of_paint(self, det):
-        """(K,) bool: detections of the learned paint, by the direction of their colour difference
-        or by their chromaticity between the skin's and the paint's."""
+        """(K,) bool: detections of the learned paint (by the direction of their colour difference or
+        by their chromaticity between the skin's and the paint's) on the learned skin."""
         ok = self.paint.is_paint(det.direction)
         if self.cover is not None and len(det):
             ok |= self.cover.of_paint(det.colour, det.cells[:, 0])
-        return ok
+        return ok & self.paint.on_skin(cell_chroma(det.cells))
 
     def _classify(self, frame, mask, boxes, coarse, info):
         """The blobs in boxes that are dots: even ellipses of a dot's size, or straight even smears of one."""

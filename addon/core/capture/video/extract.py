@@ -20,7 +20,6 @@ from .detect import Detector, DetectSettings, positive_number, to_track_xy
 from .frames import FrameSource
 from .naming import layout_points, name_markers
 from .opencv import load_cv2
-from .paint import cell_chroma
 from .tracking import DOUBTFUL, Follower, TrackingResult, without_lone_samples
 
 FORMAT = "video"
@@ -226,7 +225,7 @@ class MarkerExtraction:
         for t in range(n):
             det = dets[t]
             if len(det):
-                out[t] = det.take(self._detector.of_paint(det) & paint.on_skin(cell_chroma(det.cells)))
+                out[t] = det.take(self._detector.of_paint(det))
         return out
 
     def result(self) -> Track:

@@ -85,6 +85,12 @@ def _robust_similarity(src, dst, w0, scale, iters=3):
 def _affine_batch(src, dst, w, at):
     """Weighted affine per leading index src (N, k, 2) -> dst, applied to at (N, 2); ok where at
     least 4 points spread in both directions hold it (N,)."""
+    mu, nu, M, ok = _affine_fit(src, dst, w)
+    return np.einsum("na,nab->nb", at - mu, M) + nu, ok
+
+
+def _affine_fit(src, dst, w):
+    """The weighted affines of _affine_batch: (mu (N, 2), nu (N, 2), M (N, 2, 2), ok (N,)); y = (x - mu) M + nu."""
     ws = np.maximum(w.sum(-1), 1e-12)
     mu = (w[..., None] * src).sum(1) / ws[:, None]
     nu = (w[..., None] * dst).sum(1) / ws[:, None]
@@ -96,8 +102,7 @@ def _affine_batch(src, dst, w, at):
     # Points along a line (or too few) hold no affine: the smaller spread a fifth of the larger at least.
     ok = ((w > 0).sum(-1) >= 4) & (det > 0.14 * tr * tr / 4)
     C[~ok] = np.eye(2)
-    M = np.linalg.solve(C, D)  # (N, 2, 2): y = x M
-    return np.einsum("na,nab->nb", at - mu, M) + nu, ok
+    return mu, nu, np.linalg.solve(C, D), ok
 
 
 def face_motion(src, cur, seen, spacing):
@@ -124,12 +129,13 @@ def face_affine(src, cur, seen, spacing, at):
     scale = ROBUST_FRACTION * float(np.median(spacing[m]))
     w = np.ones((1, len(P[0])))
     for _ in range(4):
-        fit, ok = _affine_batch(P, Q, w, P[0])
+        mu, nu, M, ok = _affine_fit(P, Q, w)
         if not ok[0]:
             return None
+        fit = (P[0] - mu[0]) @ M[0] + nu[0]
         w = 1.0 / (1.0 + ((np.linalg.norm(fit - Q[0], axis=1) / scale) ** 2))[None]
-    out = np.stack([_affine_batch(P, Q, w, a[None])[0][0] for a in np.asarray(at, dtype=np.float64)])
-    return out if len(out) else np.zeros((0, 2))
+    mu, nu, M, _ok = _affine_fit(P, Q, w)
+    return (np.asarray(at, dtype=np.float64).reshape(-1, 2) - mu[0]) @ M[0] + nu[0]
 
 
 def apply_motion(motion, pts):

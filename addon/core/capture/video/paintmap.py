@@ -42,7 +42,7 @@ class Cover:
     def on_all(self, colour, cells, skin):
         """(K,) bool: colours (K, 3) paint against each skin cell (cells (K, C, 3) BGR, skin (K, C) bool)
         around them, and some cell is skin (a fringe of the face's outline lies between skin and backdrop)."""
-        a = coverage_of(colour[:, None, :], cells, self.chroma)
+        a, _off = line_position(colour[:, None, :], cells, self.chroma)
         return skin.any(1) & (np.where(skin, a, np.inf).min(1) >= COVER_LEVEL)
 
 
@@ -91,21 +91,13 @@ def coverage(cv2, small, coef, scale):
     return np.clip(a, 0.0, 255.0, out=a).astype(np.uint8)
 
 
-def coverage_of(colour, skin, paint):
-    """Coverage (...,) of colours (..., 3 BGR) against skin colours (..., 3 BGR), float."""
-    c, s = chromaticity(colour), chromaticity(skin)
-    d = np.asarray(paint, dtype=np.float64) - s
-    a = ((c - s) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-4)
-    return np.where(np.asarray(colour, dtype=np.float64).sum(-1) >= _MIN_SUM, a, 0.0)
-
-
 def line_position(colour, skin, paint):
-    """(coverage, distance off the skin-paint line in lengths of it) of colours (K, 3 BGR) against
-    skin colours (K, 3 BGR)."""
+    """(coverage, distance off the skin-paint line in lengths of it) of colours (..., 3 BGR) against
+    skin colours (..., 3 BGR); 0 and inf for colours too dark to tell."""
     c, s = chromaticity(colour), chromaticity(skin)
     d = np.asarray(paint, dtype=np.float64) - s
     n2 = np.maximum((d * d).sum(-1), 1e-4)
     a = ((c - s) * d).sum(-1) / n2
-    off = np.linalg.norm(c - s - a[:, None] * d, axis=-1) / np.sqrt(n2)
+    off = np.linalg.norm(c - s - a[..., None] * d, axis=-1) / np.sqrt(n2)
     dark = np.asarray(colour, dtype=np.float64).sum(-1) < _MIN_SUM
     return np.where(dark, 0.0, a), np.where(dark, np.inf, off)

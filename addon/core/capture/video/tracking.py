@@ -6,7 +6,8 @@ of the face (where the motion of its neighbours puts the marker, identity.local_
 far from it is another dot and becomes a gap. A marker without its own detection is a gap, never a
 carried position; a lost one is found again only where its neighbours put it, on a dot nobody else
 claims and nearer to that prediction than to any other marker's (or, lost for long, where the
-neighbours' motion from the neutral frame puts it, with the same tests). When most markers find nothing
+neighbours' motion from the neutral frame, the face's motion since the last well-seen frame or its
+camera with each dot's depth (depth.LayoutDepth) puts it, with the same tests). When most markers find nothing
 (a jump, the first sharp frame after motion blur), the whole face is registered onto the frame's
 dots first (identity.register), so no block of markers shifts one dot over.
 Each sample gets a confidence 0..1 (identity.confidence).
@@ -41,11 +42,11 @@ AMBIGUITY_RATIO = 0.5
 # Samples under this confidence are reported as doubtful (kept, flagged); a marker found again
 # after a gap needs at least this much, and any sample under DROP is a gap.
 DOUBTFUL = 0.5
+DROP = 0.25
 # A frame on which this fraction of the markers is seen is a fresh start for registration.
 _KEY_FRACTION = 0.6
 # A lost marker takes a free dot this many tolerances from its prediction, if no other is near.
 _REACH = 1.5
-DROP = 0.25
 
 
 @dataclass
@@ -112,13 +113,13 @@ class _Run:
             if registered:
                 P = moved
                 m = assign(P, det, self.g)
-        cur = np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
+        cur = _positions(det, m)
         off = np.linalg.norm(cur - P, axis=1)
         if (m >= 0).all() and (off < SURE_FRACTION * self.g).all():
             own = P
         else:
             m, own = self._check(P, det, m, off)
-            cur = np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
+            cur = _positions(det, m)
         # A marker found again was looked for farther (_REACH): its dot is judged on that scale.
         placed = confidence(cur, own, own, np.where(self.seen, 1.0, _REACH) * self.tol)
         conf = placed if score is None else placed * np.where(m >= 0, score[np.maximum(m, 0)], 0.0)
@@ -138,7 +139,7 @@ class _Run:
         Returns the matches (N,) and every marker's prediction (N, 2)."""
         N = len(P)
         found = m >= 0
-        cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+        cur = _positions(det, m)
         L = self._layout(cur, found)
         r = np.linalg.norm(cur - L, axis=1)
         checked = np.isfinite(r)
@@ -149,42 +150,46 @@ class _Run:
         if bad.any():
             m = np.where(bad, -1, m)
             found = m >= 0
-            cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
+            cur = _positions(det, m)
             L = self._layout(cur, found)
         own = np.where(np.isfinite(L).all(1, keepdims=True), L, P)
         self._reacquire(det, m, L, cur, own)
-        if (m < 0).any():
-            # Markers lost for long have stale anchors: where the face's motion from the neutral
-            # frame puts them (the same tests).
-            found = m >= 0
-            cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
-            lay = self.layout
-            motion = face_motion(lay.ref, cur, found, lay.spacing)
-            if motion is not None:
-                w = found[lay.nbrs].astype(np.float64)
-                R = local_predictions(lay.ref, lay.ref[lay.nbrs], cur, w, lay, motion)
-                guess = np.where(found[:, None], own, R)
-                self._reacquire(det, m, R, cur, guess)
-                own = np.where(((m >= 0) & ~found)[:, None], R, own)
-            found = m >= 0
-            if (~found).any() and found.sum() < _KEY_FRACTION * N:
-                # Many lost (after a blur, a fast turn): where the face's affine motion since the
-                # last frame most were seen on puts them.
-                cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
-                K = face_affine(self.key, cur, found, lay.spacing, self.key)
-                if K is not None:
-                    self._reacquire(det, m, K, cur, np.where(found[:, None], own, K))
-                    own = np.where(((m >= 0) & ~found)[:, None], K, own)
-            found = m >= 0
-            if (~found).any():
-                # And where the face's camera, with each marker's depth, puts them (a turned head).
-                cur = np.where(found[:, None], det[np.maximum(m, 0)], np.nan)
-                D = self.depth.predict(cur, found)
-                if D is not None:
-                    self._reacquire(det, m, D, cur, np.where(found[:, None], own, D))
-                    own = np.where(((m >= 0) & ~found)[:, None], D, own)
+        # Markers lost for long have stale anchors: looked for where the face's motion from the
+        # neutral frame puts them; many lost (after a blur, a fast turn): where its affine motion since
+        # the last frame most were seen on puts them; and where the face's camera, with each marker's
+        # depth, puts them (a turned head). The same tests each time.
+        own = self._look_again(det, m, own, self._from_neutral)
+        if (m >= 0).sum() < _KEY_FRACTION * N:
+            own = self._look_again(det, m, own, self._from_key)
+        own = self._look_again(det, m, own, self.depth.predict, depth=True)
         self._unclaim(det, m)
         return m, own
+
+    def _from_neutral(self, cur, found):
+        """Where the neighbours' motion from the neutral frame puts every marker (N, 2), or None."""
+        lay = self.layout
+        motion = face_motion(lay.ref, cur, found, lay.spacing)
+        if motion is None:
+            return None
+        return local_predictions(lay.ref, lay.ref[lay.nbrs], cur, found[lay.nbrs].astype(np.float64), lay, motion)
+
+    def _from_key(self, cur, found):
+        """Where the face's affine motion since the last frame most markers were seen on puts them, or None."""
+        return face_affine(self.key, cur, found, self.layout.spacing, self.key)
+
+    def _look_again(self, det, m, own, where, depth=False):
+        """Lost markers looked for, in place, where where(cur, found) (N, 2, or None) puts them; returns
+        own with those found there predicted there. depth: where is the depth model (its places are the
+        identity check too)."""
+        found = m >= 0
+        if found.all():
+            return own
+        cur = _positions(det, m)
+        Q = where(cur, found)
+        if Q is None:
+            return own
+        self._reacquire(det, m, Q, cur, np.where(found[:, None], own, Q), Q if depth else None)
+        return np.where(((m >= 0) & ~found)[:, None], Q, own)
 
     def _unclaim(self, det, m):
         """Markers unseen on the last frame let go, in place, of a dot that the neutral layout moved by
@@ -206,9 +211,10 @@ class _Run:
             if int(np.nanargmin(d)) != j or (G is not None and _elsewhere(G, det[m[j]], j)):
                 m[j] = -1
 
-    def _reacquire(self, det, m, L, cur, own):
+    def _reacquire(self, det, m, L, cur, own, G=None):
         """Lost markers (m -1) matched, in place, to a free detection near their prediction L (N, 2),
-        nearer it than to any other marker's (their dots or predictions); own[j] becomes L[j]."""
+        nearer it than to any other marker's (their dots or predictions); own[j] becomes L[j].
+        G: the depth model's places for cur (found: m >= 0), if already known."""
         found = m >= 0
         lost = np.flatnonzero(~found & np.isfinite(L).all(1))
         free = np.setdiff1d(np.arange(len(det)), m[found])
@@ -220,7 +226,7 @@ class _Run:
         others = np.where(found[:, None], cur, own)
         # The whole neutral layout as the markers found put it: a dot is taken only by the marker
         # whose place there it is nearest (a neighbour's prediction may have gone astray).
-        G = self.depth.predict(cur, found)
+        G = self.depth.predict(cur, found) if G is None else G
         for i in np.flatnonzero(m2 >= 0):
             j, k = lost[i], free[m2[i]]
             d = np.linalg.norm(others - det[k], axis=1)
@@ -312,6 +318,11 @@ def track_markers(frames, neutral=0, **options) -> TrackingResult:
     for t in range(neutral - 1, -1, -1):
         pos[t], conf[t] = back.step(frames[t])
     return TrackingResult(*without_lone_samples(pos, conf, neutral))
+
+
+def _positions(det, m):
+    """(N, 2): each marker's matched detection (m: index per marker, -1 none), NaN unmatched."""
+    return np.where((m >= 0)[:, None], det[np.maximum(m, 0)], np.nan)
 
 
 def _elsewhere(G, x, j):
