@@ -198,13 +198,10 @@ class _Run:
         if not back.size:
             return
         kept = (m >= 0) & self.seen
-        lay = self.layout
         cur = np.where(kept[:, None], det[np.maximum(m, 0)], np.nan)
-        motion = face_motion(lay.ref, cur, kept, lay.spacing)
-        if motion is None:
+        R = self._from_neutral(cur, kept)
+        if R is None:
             return
-        R = local_predictions(lay.ref, lay.ref[lay.nbrs], cur, kept[lay.nbrs].astype(np.float64), lay, motion)
-        R = np.where(np.isfinite(R).all(1, keepdims=True), R, apply_motion(motion, lay.ref))
         G = self.depth.predict(cur, kept)
         for j in back:
             d = np.linalg.norm(R - det[m[j]], axis=1)
