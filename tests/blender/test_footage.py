@@ -166,12 +166,12 @@ def test_dull_paint_colour():
 
 # (dots found on the neutral frame, visible samples missed %) with the default options, Blender 5.0.
 TODAY = {
-    "clean": (29, 8.0),
-    "noisy_h264": (27, 15.1),
-    "blur": (30, 10.1),
-    "blink_close": (29, 8.7),
-    "dull_paint": (26, 22.3),
-    "cluttered": (30, 8.4),
+    "clean": (30, 4.7),
+    "noisy_h264": (27, 14.4),
+    "blur": (30, 7.3),
+    "blink_close": (29, 6.0),
+    "dull_paint": (26, 21.4),
+    "cluttered": (30, 4.9),
 }
 
 
@@ -202,11 +202,10 @@ def test_target_every_dot_and_nothing_else(variant):
     assert r["neutral_found"] == r["neutral_visible"] and r["false_markers"] == 0, r
 
 
-# The 2 Mbit/s encode is not the same from one render to the next (rate control): 0 to 2 wrong
-# samples have been seen on it; the other variants are encoded near-lossless and render the same.
-# In 'blink_close' one sample of a jaw dot in shade is a 2 x 2 px chroma block of the encode, 3.3 px
-# off its centre, on the frame after a gap: a blob that small is also a whole sliver of a dot elsewhere.
-_ALLOWED_WRONG = {"noisy_h264": 4, "blink_close": 1}
+# The 2 Mbit/s encode is not the same from one render to the next (rate control): 0 to 1 wrong
+# samples have been seen on it (a chin dot under 1 px wide in the noise, centred 3.3 px off); the
+# other variants are encoded near-lossless and render the same.
+_ALLOWED_WRONG = {"noisy_h264": 4}
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

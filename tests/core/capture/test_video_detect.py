@@ -143,6 +143,7 @@ def test_windows_search_only_there():
     pts = FACE_PTS + rng.uniform(-0.5, 0.5, FACE_PTS.shape)
     img = dots(face(rng=rng), pts, GREEN)
     d = Detector(DetectSettings.make(), img.shape[1], img.shape[0])
+    d.detect(img)  # the neutral frame: the paint learned
     full = d.detect(img)
     wins = [(x - 10, y - 10, x + 10, y + 10) for x, y in pts[:5]]
     part = d.detect(img, windows=wins)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from addon.core.capture import video
-from addon.core.capture.video import depth, identity, tracking
+from addon.core.capture.video import depth, identity, relink, tracking
 
 # (longitude, latitude) degrees of 30 dots on an ellipsoid head (0, 0: the front).
 DOTS = [
@@ -225,3 +225,32 @@ def test_short_runs_between_gaps_are_gaps():
     assert (c[~kept] == 0).all()
     p, _c = tracking.without_lone_samples(pos, conf, neutral=3)
     assert np.isfinite(p[3, 0, 0])
+
+
+def test_relink_closes_gaps_from_the_samples_next_to_them():
+    """A chin dot (far behind the face's plane) lost for 10 frames while the jaw drops it 12 px (its
+    neighbours do not follow): found again on its own dot all through, from the sample before the
+    gap moved by the face's motion; where its dot is hidden, a stray beside it is not taken, and a
+    neighbour lost at the same time keeps its own dot."""
+    truth, _facing = head_take(F=80)
+    chin, nb = 28, 27
+    truth[:, chin, 1] += 12.0 * np.clip((np.arange(80) - 30) / 8.0, 0, 1)  # the jaw opens and stays open
+    lay = identity.Layout.of(truth[0])
+    pos = truth.copy()
+    pos[30:40, chin] = np.nan
+    pos[34:37, nb] = np.nan
+    frames = [(truth[k].copy(), None) for k in range(80)]
+    hidden = [36, 37]
+    for k in hidden:  # the chin's dot hidden, a stray 5 px beside it
+        xy = np.delete(truth[k], chin, axis=0)
+        frames[k] = (np.vstack([xy, truth[k, chin] + [5.0, 0.0]]), None)
+    tol = 0.3 * lay.spacing  # the tracker's reacquisition tolerance
+    out, conf = relink.relink(pos, np.isfinite(pos[..., 0]).astype(float), frames, lay.ref, lay.spacing, tol)
+    back = [k for k in range(30, 40) if k not in hidden]
+    np.testing.assert_allclose(out[back, chin], truth[back, chin], atol=1e-9)
+    assert np.isnan(out[hidden, chin]).all()
+    np.testing.assert_allclose(out[34:37, nb], truth[34:37, nb], atol=1e-9)
+    assert (conf[back, chin] > 0.3).all() and (conf[hidden, chin] == 0).all()
+    # The spatial look the tracker has is 12 px off by then: this is what it could not do.
+    G = depth.camera_places(lay.ref, np.zeros(30), np.where(np.isfinite(pos), pos, np.nan), 2.0)
+    assert np.linalg.norm(G[39, chin] - truth[39, chin]) > 8.0

@@ -63,6 +63,21 @@ def learn_depth(ref, cur, w, iters=_ITERS):
     return z if deep < _GAIN * flat and flat - deep > _MIN_GAIN_PX else np.zeros(N)
 
 
+def camera_places(ref, z, cur, scale, iters=4):
+    """Every marker's place (T, N, 2) on each frame by the camera its found markers (cur (T, N, 2), NaN
+    not found) fit, robustly (Cauchy, ``scale`` px: a wrong sample hardly counts); NaN rows on frames
+    with fewer than 6 found."""
+    ok = np.isfinite(cur).all(-1)
+    w = ok.astype(np.float64)
+    phi = _features(ref, z)
+    for _ in range(iters):
+        fit = np.einsum("ni,tik->tnk", phi, fit_cameras(ref, z, cur, w))
+        r = np.linalg.norm(np.nan_to_num(cur) - fit, axis=-1)
+        w = ok / (1.0 + (r / scale) ** 2)
+    fit[ok.sum(1) < _MIN_FOUND] = np.nan
+    return fit
+
+
 def _rms(r, w):
     """The weighted RMS length of residuals r (T, N, 2) over weights w (T, N)."""
     return float(np.sqrt((w * (r * r).sum(-1)).sum() / max(w.sum(), 1.0)))
@@ -102,11 +117,4 @@ class LayoutDepth:
             C = np.stack(self._frames)
             self.z = learn_depth(self.ref, C, np.isfinite(C[..., 0]).astype(np.float64))
             self._stale = False
-        w = ok.astype(np.float64)
-        phi = _features(self.ref, self.z)
-        for _ in range(4):
-            P = fit_cameras(self.ref, self.z, cur[None], w[None])[0]
-            fit = phi @ P
-            r = np.linalg.norm(np.nan_to_num(cur) - fit, axis=1)
-            w = ok / (1.0 + (r / self.scale) ** 2)
-        return fit
+        return camera_places(self.ref, self.z, np.where(ok[:, None], cur, np.nan)[None], self.scale)[0]

@@ -25,6 +25,7 @@ import numpy as np
 from ...errors import FaceLBSError
 from . import paintmap
 from .blobs import blob_patches, cell_indices, find_boxes
+from .markerness import markerness_image, markerness_of
 from .naming import reading_order
 from .opencv import load_cv2
 from .paint import cell_chroma, crowded, face_region, learn_paint, near_any
@@ -74,6 +75,10 @@ _PIECE = 0.6
 _MAX_DIP = 0.1
 # A dot on the later frames is at most this many learned dots' half lengths long (or a smear).
 _GROWN = 1.6
+# A dot's long axis is not foreshortened: a blob shorter than this many learned radii is a piece.
+_SHRUNK = 0.7
+# How far (in learned dot radii) the half-peak rule of the mask looks for a stronger peak.
+_PEAK_REACH = 1.5
 
 
 @dataclass
@@ -189,8 +194,7 @@ class Detector:
         self.notes = []
         self.threshold = settings.threshold
         self._scratch = threading.local()
-        if settings.mode == "color":
-            self.target = np.array(settings.target, dtype=np.float64)
+        self.target = np.array(settings.target, dtype=np.float64) if settings.mode == "color" else None
 
     # -- markerness at search resolution
 
@@ -246,15 +250,7 @@ class Detector:
         return cv2.medianBlur(c, 5)
 
     def markerness(self, small):
-        """uint8 image: how much each search pixel looks like a dot (0 = skin).
-
-        Brightness: V (the brightest channel) above the skin's. Colour: the largest channel
-        difference from the skin's colour at the pixel's own brightness (shading scales all
-        channels alike, so skin in shadow is still skin; a green, blue or yellow dot is not),
-        less how much darker than the skin the pixel is (pupils, nostrils, brows: dark, and
-        their little colour is noise). 'color' weighs that by the pixel's nearness to the
-        wanted colour.
-        """
+        """uint8 image: how much each search pixel looks like a dot (0 = skin; see markerness.py)."""
         chroma, bv, _coarse = self._background(small)
         return self._markerness(small, chroma, bv)
 
@@ -292,61 +288,7 @@ class Detector:
 
     def _markerness(self, small, chroma, bv):
         """The markerness image (a new array: it outlives the scratch, queued for the main thread)."""
-        cv2 = self.cv2
-        hw = small.shape[:2]
-        buf = self._buf
-        b, g, r = cv2.split(small, [buf("b", hw), buf("g", hw), buf("r", hw)])
-        v = cv2.max(cv2.max(b, g, dst=buf("v", hw)), r, dst=buf("v", hw))
-        mode = self.st.mode
-        if mode == "bright":
-            return cv2.subtract(v, bv)
-        if mode == "dark":
-            return cv2.subtract(bv, v)
-        # How grey each pixel is (255 = grey), before b, g, r are reused: only grey darkness
-        # (pupils, nostrils, brows, hair) is discounted, not a dull paint's.
-        grey = cv2.subtract(v, cv2.min(cv2.min(b, g, dst=buf("mn", hw)), r, dst=buf("mn", hw)), dst=buf("mn", hw))
-        grey = cv2.subtract(255, cv2.divide(grey, v, dst=grey, scale=255.0), dst=grey)
-        v3 = cv2.merge([v, v, v], dst=buf("v3", hw + (3,)))
-        skin = cv2.multiply(chroma, v3, dst=buf("skin", hw + (3,)), scale=1.0 / 255.0)
-        diff = cv2.absdiff(small, skin, dst=buf("diff", hw + (3,)))
-        db, dg, dr = cv2.split(diff, [b, g, r])
-        e = cv2.max(cv2.max(db, dg, dst=db), dr, dst=db)
-        darker = cv2.subtract(bv, v, dst=buf("darker", hw))
-        if mode == "color":
-            # Weighed by nearness to the wanted colour: 1 at its chroma, 0 from 40% of the
-            # brightness away (green paint is not blue paint, however far both are from skin);
-            # darkness discounted as much as the wanted colour is grey (a named colour is paint).
-            tb, tg, tr = (float(x) for x in self.target)
-            want = cv2.multiply(v3, (tb, tg, tr, 0.0), dst=skin)
-            ab, ag, ar = cv2.split(cv2.absdiff(small, want, dst=diff), [dg, dr, buf("a", hw)])
-            a = cv2.divide(cv2.max(cv2.max(ab, ag, dst=ab), ar, dst=ab), v, dst=ab, scale=255.0)
-            near = cv2.subtract(255, cv2.multiply(a, 2.5, dst=a), dst=a)
-            discount = cv2.multiply(darker, 1.0 - (max(self.target) - min(self.target)), dst=darker)
-            return cv2.multiply(cv2.subtract(e, discount, dst=e), near, scale=1.0 / 255.0)
-        bright = cv2.subtract(v, bv, dst=buf("bright", hw))
-        discount = cv2.multiply(darker, grey, dst=darker, scale=1.0 / 255.0)
-        return cv2.max(bright, cv2.subtract(e, discount, dst=e))
-
-    def _markerness_of(self, colour, skin):
-        """markerness() of given colours against given skin colours (float BGR, ..., 3)."""
-        x = np.asarray(colour, dtype=np.float64)
-        bg = np.asarray(skin, dtype=np.float64)
-        v = x.max(-1)
-        bv = bg.max(-1)
-        mode = self.st.mode
-        if mode == "bright":
-            return v - bv
-        if mode == "dark":
-            return bv - v
-        chroma = bg / np.maximum(bv, 1.0)[..., None]
-        e = np.abs(x - chroma * v[..., None]).max(-1)
-        darker = np.maximum(bv - v, 0.0)
-        if mode == "color":
-            a = np.abs(x - self.target * v[..., None]).max(-1) / np.maximum(v, 1.0)
-            discount = darker * (1.0 - (self.target.max() - self.target.min()))
-            return np.maximum(e - discount, 0.0) * np.clip(1.0 - 2.5 * a, 0.0, 1.0)
-        grey = x.min(-1) / np.maximum(v, 1.0)
-        return np.maximum(v - bv, e - darker * grey)
+        return markerness_image(self.cv2, small, chroma, bv, self.st.mode, self.target, self._buf)
 
     def _prepare_windows(self, frame, windows):
         """prepare() only inside the box around all windows (frame pixels x0, y0, x1, y1), or the
@@ -388,23 +330,36 @@ class Detector:
                 out.append((a, b, c, d))
         return out
 
-    def _mask(self, m, windows=None):
+    def _mask(self, m, windows=None, smooth=None):
         """The dot mask (0/1 uint8) of a markerness image: above the threshold and above half the
         strongest markerness within a dot radius (a dot's mask is its core whatever its contrast,
-        and a dot that touches a fainter fringe, an edge's halo or uneven shading, comes off it)."""
+        and a dot that touches a fainter fringe, an edge's halo or uneven shading, comes off it).
+        smooth: the half-peak rule on the 3 x 3 mean (default: once the paint is learned)."""
         cv2 = self.cv2
         thr = int(min(254, math.floor(self.threshold)))
         hw = m.shape[:2]
         _t, above = cv2.threshold(m, thr, 1, cv2.THRESH_BINARY, dst=self._buf("above", hw))
-        half = cv2.dilate(m, self.peak_kernel, dst=self._buf("half", hw), borderType=cv2.BORDER_REPLICATE)
+        # Judged on the markerness averaged over 3 x 3 once the dots are known: a faint dot's 2 x 2
+        # chroma blocks (H.264's 4:2:0) are no peaks of their own to cut it apart.
+        smooth = self.paint is not None if smooth is None else smooth
+        mb = cv2.blur(m, (3, 3), dst=self._buf("mb", hw)) if smooth else m
+        half = cv2.dilate(mb, self._peak_kernel(), dst=self._buf("half", hw), borderType=cv2.BORDER_REPLICATE)
         np.right_shift(half, 1, out=half)
-        mask = cv2.min(above, cv2.compare(m, half, cv2.CMP_GT, dst=half), dst=above)
+        mask = cv2.min(above, cv2.compare(mb, half, cv2.CMP_GT, dst=half), dst=above)
         if windows is not None:
             keep = np.zeros(hw, np.uint8)
             for x0, y0, x1, y1 in self._search_windows(windows):
                 keep[y0:y1, x0:x1] = 1
             mask = cv2.min(mask, keep, dst=mask)
         return mask
+
+    def _peak_kernel(self):
+        """The reach of _mask's half-peak rule: the largest dot's radius, or the learned dots' once known
+        (a strong neighbour a few radii away, the outline's fringe, does not cut a faint dot apart)."""
+        if self.paint is None:
+            return self.peak_kernel
+        kr = min(self.peak_kernel.shape[0] // 2, int(math.ceil(_PEAK_REACH * self.paint.radius / self.s)))
+        return np.ones((2 * kr + 1, 2 * kr + 1), np.uint8)
 
     def _cell_ij(self, xy, bg):
         """(K, 9, 2) row and column of the coarse cells of bg around each centre, its own cell first."""
@@ -422,7 +377,7 @@ class Detector:
         against the backdrop, where the smooth background mixes both sides) matches the
         background of its own side a cell away.
         """
-        veto = self._markerness_of(colour[:, None, :], cells).min(1) < self.threshold
+        veto = markerness_of(colour[:, None, :], cells, self.st.mode, self.target).min(1) < self.threshold
         if self.cover is not None and veto.any():
             # Paint in shade or dull is no brighter nor more colourful than the skin; it is paint
             # against each skin cell around it (a fringe is not: it lies between skin and backdrop).
@@ -491,7 +446,7 @@ class Detector:
                 # angles, dull): learnt again with them.
                 m2 = m.copy()  # this frame's markerness, with the coverage now known added
                 self._add_cover(m2, self._search_image(frame), coarse, self.cover, self.cover.box)
-                mask2 = self._mask(m2)
+                mask2 = self._mask(m2, smooth=False)
                 more = self._new_dots(self._candidates(frame, mask2, find_boxes(self.cv2, mask2), coarse, info), out)
                 if len(more):
                     del self.notes[n:]
@@ -613,6 +568,7 @@ class Detector:
         streak = slim & (sh.minor >= wlo) & (sh.minor <= whi) & (sh.major <= _STREAK * hi)
         if self.paint is not None:  # a blob longer than the dots learned is a dot merged with something
             whole = (sh.major <= _GROWN * self.paint.radius) | (sh.minor <= whi)  # (or a short smear)
+            whole &= sh.major >= _SHRUNK * self.paint.radius  # and shorter: a piece of one, off its centre
             dot, ellipse = dot & whole, ellipse & whole
         cells = self._cells(xy, coarse)
         ok = size_ok & (dot | ellipse | streak) & (contrast >= 0.5 * self.threshold)

@@ -20,7 +20,7 @@ from .detect import Detector, DetectSettings, positive_number, to_track_xy
 from .frames import FrameSource
 from .naming import layout_points, name_markers
 from .opencv import load_cv2
-from .tracking import DOUBTFUL, Follower, TrackingResult, without_lone_samples
+from .tracking import DOUBTFUL, Follower, TrackingResult
 
 FORMAT = "video"
 # A take longer than this many frames drops the neutral frame's spots that no other frame has.
@@ -197,7 +197,7 @@ class MarkerExtraction:
         back = Follower(dets[n], gate=self.options.gate)
         for t in range(n - 1, -1, -1):
             pos[t], conf[t] = back.step(dets[t])
-        return TrackingResult(*without_lone_samples(pos, conf, n))
+        return fol.finish(pos, conf, dets, n)
 
     def _seen_again(self, tracked) -> np.ndarray:
         """(N,) bool: the neutral frame's dots found on some other frame too. In a take of a dozen

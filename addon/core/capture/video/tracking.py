@@ -9,7 +9,8 @@ claims and nearer to that prediction than to any other marker's (or, lost for lo
 neighbours' motion from the neutral frame, the face's motion since the last well-seen frame or its
 camera with each dot's depth (depth.LayoutDepth) puts it, with the same tests). When most markers find nothing
 (a jump, the first sharp frame after motion blur), the whole face is registered onto the frame's
-dots first (identity.register), so no block of markers shifts one dot over.
+dots first (identity.register), so no block of markers shifts one dot over. Once the whole take
+is tracked, gaps are closed from the samples next to them in time (relink.py).
 Each sample gets a confidence 0..1 (identity.confidence).
 """
 
@@ -31,6 +32,7 @@ from .identity import (
     match_score,
     register,
 )
+from .relink import relink
 
 # A frame where fewer markers than this fraction find a dot near their prediction is registered anew.
 REGISTER_BELOW = 0.7
@@ -289,6 +291,15 @@ class Follower:
             return np.zeros((0, 2)), np.zeros(0)
         return self._run.step(*frame_points(frame))
 
+    def finish(self, pos, conf, frames, neutral) -> TrackingResult:
+        """The whole take's result from the runs' positions (F, N, 2) and confidence (F, N) over frames
+        (as track_markers'): gaps closed from the samples next to them in time (relink), then runs of
+        a sample or two between gaps made gaps (without_lone_samples)."""
+        if self._run is not None:
+            lay = self.layout
+            pos, conf = relink(pos, conf, [frame_points(f) for f in frames], lay.ref, lay.spacing, self._run.tol)
+        return TrackingResult(*without_lone_samples(pos, conf, neutral))
+
 
 def track_markers(frames, neutral=0, **options) -> TrackingResult:
     """Follow the markers of frame ``neutral`` through a take of per-frame detections.
@@ -314,7 +325,7 @@ def track_markers(frames, neutral=0, **options) -> TrackingResult:
     back = Follower(frames[neutral], **options)
     for t in range(neutral - 1, -1, -1):
         pos[t], conf[t] = back.step(frames[t])
-    return TrackingResult(*without_lone_samples(pos, conf, neutral))
+    return fwd.finish(pos, conf, frames, neutral)
 
 
 def _positions(det, m):

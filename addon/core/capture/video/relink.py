@@ -1,0 +1,86 @@
+"""Gaps closed once the whole take is tracked: a marker lost for a few frames is looked for from its
+nearest sample in time, moved by the face's own motion between the two frames (the depth model's
+camera, depth.learn_depth, fit to the markers seen on each frame). The tracker, going frame by frame,
+can only predict a lost dot from its neighbours, and a chin or jaw dot with its parallax and the
+jaw's own motion moves unlike them; the motion between two nearby frames is right where the place
+predicted for one frame is not. The same identity tests as the tracker's: a dot nobody else took,
+nearest to this marker's place and clearly nearer it than to any other marker. numpy only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .depth import camera_places, learn_depth
+from .identity import ROBUST_FRACTION, assign
+
+# Frames a gap is bridged over from the nearest sample (dots missing on a frame or two in between).
+REACH_FRAMES = 6
+# The gate grows by this fraction of the tolerance per frame bridged.
+_GROWTH = 0.1
+# A sample is taken only this much nearer its place than any other marker's, and at this confidence.
+_AMBIGUITY = 0.5
+_MIN_CONFIDENCE = 0.25
+# Frames with this fraction of markers found teach the depths.
+_LEARN_FOUND = 0.6
+
+
+def relink(pos, conf, frames, ref, spacing, tol):
+    """(positions (F, N, 2), confidence (F, N)) with gaps closed from the nearest samples in time.
+
+    pos, conf: the tracker's; frames: per frame (xy (K, 2), score (K,) or None) of its detections,
+    in pos's pixels; ref, spacing: the neutral frame's layout; tol (N,): how far a sample may be from
+    its place (the tracker's reacquisition tolerance). A forward sweep then a backward one, each
+    sample found becoming the start of the next frame's look.
+    """
+    pos, conf = np.array(pos, dtype=np.float64), np.array(conf, dtype=np.float64)
+    F, N = pos.shape[:2]
+    found = np.isfinite(pos[..., 0])
+    if F < 2 or N < 6 or found.all():
+        return pos, conf
+    learn = pos[found.mean(1) >= _LEARN_FOUND]
+    z = learn_depth(ref, learn, np.isfinite(learn[..., 0]).astype(np.float64))
+    finite = spacing[np.isfinite(spacing)]
+    scale = ROBUST_FRACTION * (float(np.median(finite)) if finite.size else 10.0)
+    G = camera_places(ref, z, pos, scale)
+    for order in (range(F), range(F - 1, -1, -1)):
+        last = np.full(N, -(10**9))
+        for t in order:
+            seen = np.isfinite(pos[t, :, 0])
+            last[seen] = t
+            lost = np.flatnonzero(~seen & (np.abs(t - last) <= REACH_FRAMES))
+            if lost.size and len(frames[t][0]):
+                _look(pos, conf, t, lost, last, G, frames[t], tol)
+                last[np.isfinite(pos[t, :, 0])] = t
+    return pos, conf
+
+
+def _look(pos, conf, t, lost, last, G, frame, tol):
+    """Lost markers of frame t matched, in place, to its free detections near where their last
+    samples, moved by the camera's motion since, put them."""
+    s = last[lost]
+    Q = pos[s, lost] + G[t, lost] - G[s, lost]
+    ok = np.isfinite(Q).all(1)
+    lost, Q, s = lost[ok], Q[ok], s[ok]
+    xy, score = frame
+    seen = np.isfinite(pos[t, :, 0])
+    if not lost.size:
+        return
+    taken = (np.linalg.norm(xy[:, None] - pos[t][seen][None], axis=-1) < 1e-6).any(1)
+    free = np.flatnonzero(~taken)
+    if not free.size:
+        return
+    gate = tol[lost] * (1.0 + _GROWTH * np.abs(t - s))
+    m = assign(Q, xy[free], gate)
+    others = pos[t].copy()
+    others[lost] = Q
+    for i in np.flatnonzero(m >= 0):
+        j, k = lost[i], free[m[i]]
+        d = np.linalg.norm(others - xy[k], axis=1)
+        d[j] = np.inf
+        r = float(np.linalg.norm(xy[k] - Q[i]))
+        if not r < _AMBIGUITY * np.nanmin(d):
+            continue
+        c = (1.0 - (r / gate[i]) ** 2) * (1.0 if score is None else float(score[k]))
+        if c >= _MIN_CONFIDENCE:
+            pos[t, j], conf[t, j] = xy[k], c
