@@ -252,7 +252,7 @@ class Detector:
     def markerness(self, small):
         """uint8 image: how much each search pixel looks like a dot (0 = skin; see markerness.py)."""
         chroma, bv, _coarse = self._background(small)
-        return self._markerness(small, chroma, bv)
+        return self._markerness(small, chroma, bv, self.cover)
 
     def prepare(self, frame):
         """(markerness, coarse background, the paint coverage used) of a frame: the per-pixel work
@@ -262,7 +262,7 @@ class Detector:
         cover = self.cover  # one look: the main thread may learn the paint meanwhile
         small = self._search_image(frame)
         chroma, bv, coarse = self._background(small)
-        m = self._markerness(small, chroma, bv)
+        m = self._markerness(small, chroma, bv, cover)
         if cover is not None:
             self._add_cover(m, small, coarse, cover, cover.box)
         return m, coarse, cover
@@ -286,9 +286,11 @@ class Detector:
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         return cv2.warpAffine(cmap, M, (x1 - x0, y1 - y0), flags=flags, borderMode=cv2.BORDER_REPLICATE)
 
-    def _markerness(self, small, chroma, bv):
-        """The markerness image (a new array: it outlives the scratch, queued for the main thread)."""
-        return markerness_image(self.cv2, small, chroma, bv, self.st.mode, self.target, self._buf)
+    def _markerness(self, small, chroma, bv, cover=None):
+        """The markerness image (a new array: it outlives the scratch, queued for the main thread).
+        With a coloured paint learned (cover), brightness alone is no dot's: skin lit brighter than
+        the coarse background around it (a cheekbone beside the eye's shadow) is not one."""
+        return markerness_image(self.cv2, small, chroma, bv, self.st.mode, self.target, self._buf, bright=cover is None)
 
     def _prepare_windows(self, frame, windows):
         """prepare() only inside the box around all windows (frame pixels x0, y0, x1, y1), or the
@@ -309,8 +311,8 @@ class Detector:
         box = (x0, y0, x1, y1)
         ch, bv = self._coarse_at(chroma_c, box), self._coarse_at(bv_c, box)
         m = np.zeros((self.det_h, self.det_w), np.uint8)
-        m[y0:y1, x0:x1] = self._markerness(np.ascontiguousarray(small[y0:y1, x0:x1]), ch, bv)
         cover = self.cover
+        m[y0:y1, x0:x1] = self._markerness(np.ascontiguousarray(small[y0:y1, x0:x1]), ch, bv, cover)
         if cover is not None:
             b = cover.box
             self._add_cover(m, small, coarse, cover, (max(x0, b[0]), max(y0, b[1]), min(x1, b[2]), min(y1, b[3])))
@@ -444,8 +446,7 @@ class Detector:
             if self.cover is not None:
                 # Dots the paint's coverage shows and the first look did not (in shade, at grazing
                 # angles, dull): learnt again with them.
-                m2 = m.copy()  # this frame's markerness, with the coverage now known added
-                self._add_cover(m2, self._search_image(frame), coarse, self.cover, self.cover.box)
+                m2 = self.prepare(frame)[0]  # this frame's markerness as the paint now known sees it
                 mask2 = self._mask(m2, smooth=False)
                 more = self._new_dots(self._candidates(frame, mask2, find_boxes(self.cv2, mask2), coarse, info), out)
                 if len(more):

@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 
 
-def markerness_image(cv2, small, chroma, bv, mode, target, buf):
+def markerness_image(cv2, small, chroma, bv, mode, target, buf, bright=True):
     """uint8 image (a new array): the markerness of the pixels of small (h, w, 3 BGR uint8) against the
     skin's chroma (h, w, 3: brightest channel 255) and brightness bv (h, w) at each; buf(name, shape)
-    gives reusable scratch arrays."""
+    gives reusable scratch arrays. bright=False: in 'auto' mode, colour only."""
     hw = small.shape[:2]
     b, g, r = cv2.split(small, [buf("b", hw), buf("g", hw), buf("r", hw)])
     v = cv2.max(cv2.max(b, g, dst=buf("v", hw)), r, dst=buf("v", hw))
@@ -43,9 +43,9 @@ def markerness_image(cv2, small, chroma, bv, mode, target, buf):
         near = cv2.subtract(255, cv2.multiply(a, 2.5, dst=a), dst=a)
         discount = cv2.multiply(darker, 1.0 - (max(target) - min(target)), dst=darker)
         return cv2.multiply(cv2.subtract(e, discount, dst=e), near, scale=1.0 / 255.0)
-    bright = cv2.subtract(v, bv, dst=buf("bright", hw))
     discount = cv2.multiply(darker, grey, dst=darker, scale=1.0 / 255.0)
-    return cv2.max(bright, cv2.subtract(e, discount, dst=e))
+    colour = cv2.subtract(e, discount, dst=e)
+    return cv2.max(cv2.subtract(v, bv, dst=buf("bright", hw)), colour) if bright else colour.copy()
 
 
 def markerness_of(colour, skin, mode, target):

@@ -15,9 +15,9 @@ from .depth import camera_places, learn_depth
 from .identity import ROBUST_FRACTION, assign
 
 # Frames a gap is bridged over from the nearest sample (dots missing on a frame or two in between).
-REACH_FRAMES = 6
+REACH_FRAMES = 10
 # The gate grows by this fraction of the tolerance per frame bridged.
-_GROWTH = 0.1
+_GROWTH = 0.05
 # A sample is taken only this much nearer its place than any other marker's, and at this confidence.
 _AMBIGUITY = 0.5
 _MIN_CONFIDENCE = 0.25
@@ -61,7 +61,7 @@ def _look(pos, conf, t, lost, last, G, frame, tol):
     s = last[lost]
     Q = pos[s, lost] + G[t, lost] - G[s, lost]
     ok = np.isfinite(Q).all(1)
-    lost, Q, s = lost[ok], Q[ok], s[ok]
+    lost, Q = lost[ok], Q[ok]
     xy, score = frame
     seen = np.isfinite(pos[t, :, 0])
     if not lost.size:
@@ -70,7 +70,7 @@ def _look(pos, conf, t, lost, last, G, frame, tol):
     free = np.flatnonzero(~taken)
     if not free.size:
         return
-    gate = tol[lost] * (1.0 + _GROWTH * np.abs(t - s))
+    gate = tol[lost]
     m = assign(Q, xy[free], gate)
     others = pos[t].copy()
     others[lost] = Q
