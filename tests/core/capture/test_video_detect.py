@@ -180,3 +180,27 @@ def test_paint_in_shade_is_found_by_its_colour_once_learned():
     miss, extra = nearest_errors(found, up(pts))
     assert shade.sum() == 3 and miss[shade].max() < 0.3, miss[shade]
     assert len(found) == len(pts) and extra.max() < 0.3, (len(found), extra.max())
+
+
+def test_lit_skin_is_no_dot_once_a_coloured_paint_is_learned():
+    """Skin lit brighter than the coarse background around it (a cheekbone beside the eye's shadow),
+    a dot of the learned green inside it: once the paint is known, the lit skin has no markerness and
+    the dot is found at its centre, not merged with the light into one big blob."""
+    rng = np.random.default_rng(23)
+    pts = FACE_PTS + rng.uniform(-0.5, 0.5, FACE_PTS.shape)
+    img = dots(face(SKINS["medium"], rng=rng), pts, GREEN)
+    d = Detector(DetectSettings.make(), img.shape[1], img.shape[0])
+    assert len(d.detect(img)) == len(pts) and d.cover is not None  # the neutral frame: green learned
+    lit = img.astype(np.float32)
+    yy, xx = np.mgrid[: img.shape[0], : img.shape[1]]
+    x, y = pts[4]
+    patch = (xx - x) ** 2 + (yy - y) ** 2 < 14**2
+    lit[patch] *= 1.25  # (no channel clipped: the same chroma)
+    lit = np.clip(lit, 0, 255).astype(np.uint8)
+    dots(lit, pts[4:5], GREEN)
+    m = d.markerness(d._search_image(lit))
+    ring = patch & ((xx - x) ** 2 + (yy - y) ** 2 > 7**2)
+    assert np.median(m[ring]) < 5, np.median(m[ring])
+    det = d.detect(lit)
+    miss, extra = nearest_errors(det.xy, pts)
+    assert miss.max() < 0.3 and len(det) == len(pts), (miss.max(), len(det))
