@@ -204,9 +204,8 @@ def test_target_every_dot_and_nothing_else(variant):
 
 # The 2 Mbit/s encode is not the same from one render to the next (rate control): 0 to 1 wrong
 # samples have been seen on it (a chin dot under 1 px wide in the noise, centred 3.3 px off); the
-# other variants are encoded near-lossless and render the same. In 'blur' one sample on the last
-# frame of the whip (52 px/frame) is the brightest piece of a streak, 3.1 px from its centre.
-_ALLOWED_WRONG = {"noisy_h264": 4, "blur": 1}
+# other variants are encoded near-lossless and render the same.
+_ALLOWED_WRONG = {"noisy_h264": 4}
 
 
 @pytest.mark.parametrize("variant", VARIANTS)

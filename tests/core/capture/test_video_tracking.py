@@ -254,3 +254,23 @@ def test_relink_closes_gaps_from_the_samples_next_to_them():
     # The spatial look the tracker has is 12 px off by then: this is what it could not do.
     G = depth.camera_places(lay.ref, np.zeros(30), np.where(np.isfinite(pos), pos, np.nan), 2.0)
     assert np.linalg.norm(G[39, chin] - truth[39, chin]) > 8.0
+
+
+def test_relink_drops_a_marker_found_again_mid_whip():
+    """A whip of 30 px a frame (dots of 4 px radius smear over their size even at a short shutter): a
+    marker lost in it and found again on its third frame, on a piece of its streak 3 px off, is a gap;
+    markers followed through it keep their samples, and so does everything without a dot size."""
+    truth, _facing = head_take(F=40, yaw=0.0, nod=0.0)
+    whip = np.clip(np.arange(40) - 10, 0, 6) * 30.0
+    truth = truth + whip[:, None, None] * [1.0, 0.0]
+    lay = identity.Layout.of(truth[0])
+    pos = truth.copy()
+    pos[11:13, 5] = np.nan
+    pos[13, 5] += [3.0, 0.0]
+    frames = [(truth[k].copy(), None) for k in range(40)]
+    conf = np.isfinite(pos[..., 0]).astype(float)
+    out, c = relink.relink(pos, conf, frames, lay.ref, lay.spacing, 0.3 * lay.spacing, dot_radius=4.0)
+    assert np.isnan(out[13, 5]).all() and c[13, 5] == 0
+    np.testing.assert_allclose(out[10:17, 4], truth[10:17, 4])
+    kept, _c = relink.relink(pos, conf, frames, lay.ref, lay.spacing, 0.3 * lay.spacing)
+    np.testing.assert_allclose(kept[13, 5], truth[13, 5] + [3.0, 0.0])

@@ -21,17 +21,20 @@ _GROWTH = 0.05
 # A sample is taken only this much nearer its place than any other marker's, and at this confidence.
 _AMBIGUITY = 0.5
 _MIN_CONFIDENCE = 0.25
+# A whip: the face moving over this many dot diameters a frame.
+WHIP_DIAMETERS = 2.0
 # Frames with this fraction of markers found teach the depths.
 _LEARN_FOUND = 0.6
 
 
-def relink(pos, conf, frames, ref, spacing, tol):
+def relink(pos, conf, frames, ref, spacing, tol, dot_radius=None):
     """(positions (F, N, 2), confidence (F, N)) with gaps closed from the nearest samples in time.
 
     pos, conf: the tracker's; frames: per frame (xy (K, 2), score (K,) or None) of its detections,
     in pos's pixels; ref, spacing: the neutral frame's layout; tol (N,): how far a sample may be from
-    its place (the tracker's reacquisition tolerance). A forward sweep then a backward one, each
-    sample found becoming the start of the next frame's look.
+    its place (the tracker's reacquisition tolerance); dot_radius: the dots' (px), if known, for the
+    frames of a whip (see below). A forward sweep then a backward one, each sample found becoming the
+    start of the next frame's look.
     """
     pos, conf = np.array(pos, dtype=np.float64), np.array(conf, dtype=np.float64)
     F, N = pos.shape[:2]
@@ -43,16 +46,45 @@ def relink(pos, conf, frames, ref, spacing, tol):
     finite = spacing[np.isfinite(spacing)]
     scale = ROBUST_FRACTION * (float(np.median(finite)) if finite.size else 10.0)
     G = camera_places(ref, z, pos, scale)
+    fast = _whip(pos, conf, dot_radius)
     for order in (range(F), range(F - 1, -1, -1)):
         last = np.full(N, -(10**9))
         for t in order:
             seen = np.isfinite(pos[t, :, 0])
             last[seen] = t
             lost = np.flatnonzero(~seen & (np.abs(t - last) <= REACH_FRAMES))
-            if lost.size and len(frames[t][0]):
+            if lost.size and len(frames[t][0]) and not fast[t]:
                 _look(pos, conf, t, lost, last, G, frames[t], tol)
                 last[np.isfinite(pos[t, :, 0])] = t
     return pos, conf
+
+
+def _whip(pos, conf, dot_radius):
+    """(F,) bool: the frames of a whip, where the face moves over WHIP_DIAMETERS dot diameters both into
+    and out of them (or no marker is followed into or out of them): the dots are smeared over more
+    than their size even at a short shutter, and a piece of a streak lies off its centre. There a
+    marker not seen on the frame before or after is made a gap, in place (found again mid-whip, what
+    it found is as likely such a piece), and no gap is closed (the tracker's look, which knows
+    streaks, stands)."""
+    F = len(pos)
+    if dot_radius is None or F < 3:
+        return np.zeros(F, bool)
+    quick = ~(_median_rows(np.linalg.norm(np.diff(pos, axis=0), axis=-1)) <= WHIP_DIAMETERS * 2.0 * dot_radius)
+    fast = np.concatenate([[False], quick[:-1] & quick[1:], [False]])
+    seen = np.isfinite(pos[..., 0])
+    alone = np.zeros_like(seen)
+    alone[1:-1] = seen[1:-1] & ~(seen[:-2] & seen[2:])
+    alone &= fast[:, None]
+    pos[alone], conf[alone] = np.nan, 0.0
+    return fast
+
+
+def _median_rows(a):
+    """Per row the median of a (T, N)'s finite entries, NaN for a row with none."""
+    out = np.full(len(a), np.nan)
+    ok = np.isfinite(a).any(1)
+    out[ok] = np.nanmedian(a[ok], axis=1)
+    return out
 
 
 def _look(pos, conf, t, lost, last, G, frame, tol):

@@ -297,7 +297,10 @@ class Follower:
         a sample or two between gaps made gaps (without_lone_samples)."""
         if self._run is not None:
             lay = self.layout
-            pos, conf = relink(pos, conf, [frame_points(f) for f in frames], lay.ref, lay.spacing, self._run.tol)
+            radius = getattr(frames[neutral], "radius", None)
+            radius = float(np.median(radius)) if radius is not None and len(radius) else None
+            pts = [frame_points(f) for f in frames]
+            pos, conf = relink(pos, conf, pts, lay.ref, lay.spacing, self._run.tol, radius)
         return TrackingResult(*without_lone_samples(pos, conf, neutral))
 
 
