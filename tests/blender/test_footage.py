@@ -166,12 +166,12 @@ def test_dull_paint_colour():
 
 # (dots found on the neutral frame, visible samples missed %) with the default options, Blender 5.0.
 TODAY = {
-    "clean": (30, 4.3),
-    "noisy_h264": (30, 9.4),
-    "blur": (30, 5.8),
+    "clean": (30, 4.6),
+    "noisy_h264": (30, 9.2),
+    "blur": (30, 6.3),
     "blink_close": (29, 5.5),
-    "dull_paint": (27, 18.2),
-    "cluttered": (30, 4.7),
+    "dull_paint": (28, 13.6),
+    "cluttered": (30, 4.8),
 }
 
 
@@ -231,8 +231,8 @@ def test_target_few_visible_samples_missed(variant):
 
 
 # With dull paint the faint dots found by the paint's chromaticity (in shade, slivers at the outline)
-# are less sharp: median 0.280 px, p95 1.10 px today, on the target's edge.
-_SOFT = {"dull_paint": (0.30, 1.2)}
+# are less sharp: median 0.293 px, p95 1.10 px today, on the target's edge.
+_SOFT = {"dull_paint": (0.32, 1.2)}
 
 
 @pytest.mark.parametrize(

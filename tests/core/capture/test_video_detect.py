@@ -204,3 +204,21 @@ def test_lit_skin_is_no_dot_once_a_coloured_paint_is_learned():
     det = d.detect(lit)
     miss, extra = nearest_errors(det.xy, pts)
     assert miss.max() < 0.3 and len(det) == len(pts), (miss.max(), len(det))
+
+
+def test_the_eyes_white_is_no_dot_once_a_coloured_paint_is_learned():
+    """The eye's white differs from the skin as much as a dot does, and a dot beside it merges with
+    it into a blob too big to be one: once a coloured paint is learned, pixels greyer than their
+    skin (no mix of that paint and that skin is) have no markerness; the dots keep theirs."""
+    rng = np.random.default_rng(24)
+    pts = FACE_PTS + rng.uniform(-0.5, 0.5, FACE_PTS.shape)
+    img = dots(face(SKINS["medium"], rng=rng), pts, DULL, 3.8)
+    d = Detector(DetectSettings.make(), img.shape[1], img.shape[0])
+    assert len(d.detect(img)) == len(pts) and d.cover is not None
+    m = d.markerness(d._search_image(img))
+    yy, xx = np.mgrid[: img.shape[0], : img.shape[1]]
+    white = ((xx - 120) / 12.0) ** 2 + ((yy - 95) / 5.0) ** 2 < 1
+    white &= (xx - 120) ** 2 + (yy - 95) ** 2 > 7**2  # the white, not the pupil
+    assert white.sum() > 20 and np.median(m[white]) < 5, np.median(m[white])
+    at = [m[int(round(y)), int(round(x))] for x, y in pts]
+    assert min(at) >= d.threshold, (min(at), d.threshold)

@@ -14,7 +14,8 @@ import numpy as np
 def markerness_image(cv2, small, chroma, bv, mode, target, buf, bright=True):
     """uint8 image (a new array): the markerness of the pixels of small (h, w, 3 BGR uint8) against the
     skin's chroma (h, w, 3: brightest channel 255) and brightness bv (h, w) at each; buf(name, shape)
-    gives reusable scratch arrays. bright=False: in 'auto' mode, colour only."""
+    gives reusable scratch arrays. bright=False ('auto' once a coloured paint is learned): colour
+    only, and none for pixels greyer than their skin."""
     hw = small.shape[:2]
     b, g, r = cv2.split(small, [buf("b", hw), buf("g", hw), buf("r", hw)])
     v = cv2.max(cv2.max(b, g, dst=buf("v", hw)), r, dst=buf("v", hw))
@@ -45,7 +46,14 @@ def markerness_image(cv2, small, chroma, bv, mode, target, buf, bright=True):
         return cv2.multiply(cv2.subtract(e, discount, dst=e), near, scale=1.0 / 255.0)
     discount = cv2.multiply(darker, grey, dst=darker, scale=1.0 / 255.0)
     colour = cv2.subtract(e, discount, dst=e)
-    return cv2.max(cv2.subtract(v, bv, dst=buf("bright", hw)), colour) if bright else colour.copy()
+    if bright:
+        return cv2.max(cv2.subtract(v, bv, dst=buf("bright", hw)), colour)
+    # Greyer than the skin around (the eye's white): no mix of a coloured paint and that skin; a
+    # quarter of the way to grey takes it all.
+    cb, cg, cr = cv2.split(chroma, [buf("cb", hw), buf("cg", hw), buf("cr", hw)])
+    over = cv2.subtract(grey, cv2.min(cv2.min(cb, cg, dst=cb), cr, dst=cb), dst=grey)
+    weight = cv2.subtract(255, cv2.multiply(over, 4.0, dst=over), dst=over)
+    return cv2.multiply(colour, weight, scale=1.0 / 255.0)
 
 
 def markerness_of(colour, skin, mode, target):

@@ -21,6 +21,10 @@ _COVER_OFF = 0.35
 COVER_ROOM = 0.6
 # The least spread of a paint's chromaticity (largest - smallest channel share) for it to count.
 _COVER_HUE = 0.15
+# A paint this bright over its skin (or brighter) is not seen at under _DARKER of that (a dot in shade
+# has its skin in the shade too).
+_LIGHT_PAINT = 0.9
+_DARKER = 0.3
 # The learned dots that must sit at this coverage at least for them to be one paint: this fraction of them.
 _ONE_PAINT = (0.4, 0.65)
 
@@ -33,11 +37,16 @@ class Cover:
     chroma: np.ndarray
     box: tuple
     scale: float
+    lightness: float = 0.0  # the dots' median brightest channel over their skin's
 
     def of_paint(self, colour, skin):
-        """(K,) bool: colours (K, 3 BGR) on the line from their skin (K, 3 BGR) to the paint, far enough."""
+        """(K,) bool: colours (K, 3 BGR) on the line from their skin (K, 3 BGR) to the paint, far enough
+        (and, for a paint as bright as the skin, not far darker than that skin: a pupil, a nostril)."""
         a, off = line_position(colour, skin, self.chroma)
-        return (a >= COVER_LEVEL) & (off <= _COVER_OFF)
+        ok = (a >= COVER_LEVEL) & (off <= _COVER_OFF)
+        if self.lightness >= _LIGHT_PAINT:
+            ok &= _lightness(colour, skin) >= _DARKER * self.lightness
+        return ok
 
     def on_all(self, colour, cells, skin):
         """(K,) bool: colours (K, 3) paint against each skin cell (cells (K, C, 3) BGR, skin (K, C) bool)
@@ -58,7 +67,13 @@ def learn_cover(colour, skin, contrast, box, threshold):
     a, _off = line_position(colour, skin, chroma)
     if (a >= _ONE_PAINT[0]).mean() < _ONE_PAINT[1]:
         return None  # dots of several paints: each is found by the direction of its colour only
-    return Cover(chroma, tuple(int(v) for v in box), float(threshold) / COVER_LEVEL)
+    light = float(np.median(_lightness(colour, skin)))
+    return Cover(chroma, tuple(int(v) for v in box), float(threshold) / COVER_LEVEL, light)
+
+
+def _lightness(colour, skin):
+    """(K,) the brightest channel of colours (K, 3) over their skin's (K, 3)."""
+    return np.asarray(colour, np.float64).max(-1) / np.maximum(np.asarray(skin, np.float64).max(-1), 1.0)
 
 
 def chromaticity(bgr):
