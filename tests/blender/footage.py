@@ -22,8 +22,8 @@ pixels, x right from the left edge, y up from the bottom edge. ``visible``: the 
 hidden (a ray from the camera reaches it first) and its surface faces the camera (the cosine of
 the viewing angle is over FACING_COS, so the dot is not an edge-on sliver).
 
-Renders are cached in <repo>/.cache/footage/<variant>-<hash>/ (hash of this file's source and
-Blender's major.minor). footage() resets Blender's scene (read_factory_settings) when it renders.
+Renders are cached in <repo>/.cache/footage/<variant>-<hash>/ (hash of this file's source; one render
+serves every Blender version). footage() resets Blender's scene (read_factory_settings) when it renders.
 """
 
 from __future__ import annotations
@@ -858,12 +858,9 @@ def encode_h264(frames_dir, mp4, bitrate_kbps=None):
 
 
 def cache_key() -> str:
-    """This file's source and Blender's major.minor (renders differ between versions)."""
-    import bpy
-
-    h = hashlib.sha1(Path(__file__).read_bytes())
-    h.update(f"blender {bpy.app.version[0]}.{bpy.app.version[1]}".encode())
-    return h.hexdigest()[:12]
+    """This file's source. Not Blender's version: the footage is the extractor's input, and one render
+    serves the suite's runs on every version (the second reads the first's, a few minutes less)."""
+    return hashlib.sha1(Path(__file__).read_bytes()).hexdigest()[:12]
 
 
 def cache_dir(variant) -> Path:

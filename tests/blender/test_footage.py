@@ -184,7 +184,7 @@ def test_measure_records_todays_figures(variant):
     assert 0 <= r["neutral_found"] <= r["neutral_visible"]
     assert r["markers"] == r["neutral_found"] + r["false_markers"]
     assert 0 <= r["missed_samples"] <= r["visible_samples"]
-    # Not worse than the figures measured when the fixture landed (margins for Blender 4.5's render).
+    # Not worse than the figures measured when the fixture landed (margins for a new render's encode).
     found, missed = TODAY[variant]
     assert r["neutral_found"] >= found - 2, r
     assert r["missed_pct"] <= missed + 5.0, r
@@ -202,9 +202,9 @@ def test_target_every_dot_and_nothing_else(variant):
     assert r["neutral_found"] == r["neutral_visible"] and r["false_markers"] == 0, r
 
 
-# The 2 Mbit/s encode is not the same from one render to the next (rate control): 0 to 1 wrong
-# samples have been seen on it (a chin dot under 1 px wide in the noise, centred 3.3 px off); the
-# other variants are encoded near-lossless and render the same.
+# The 2 Mbit/s encode is not the same from one render to the next (rate control): 0 to 2 wrong
+# samples have been seen on it (faint dots in the noise, a chin sliver or a brow dot at the outline,
+# centred 3.3-4.6 px off); the other variants are encoded near-lossless and render the same.
 _ALLOWED_WRONG = {"noisy_h264": 4}
 
 

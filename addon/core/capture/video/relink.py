@@ -4,7 +4,8 @@ camera, depth.learn_depth, fit to the markers seen on each frame). The tracker, 
 can only predict a lost dot from its neighbours, and a chin or jaw dot with its parallax and the
 jaw's own motion moves unlike them; the motion between two nearby frames is right where the place
 predicted for one frame is not. The same identity tests as the tracker's: a dot nobody else took,
-nearest to this marker's place and clearly nearer it than to any other marker. numpy only.
+nearest to this marker's place and clearly nearer it than to any other marker. Not on the frames of
+a whip, where a streak's piece lies off its centre. numpy only.
 """
 
 from __future__ import annotations
@@ -16,8 +17,6 @@ from .identity import ROBUST_FRACTION, assign
 
 # Frames a gap is bridged over from the nearest sample (dots missing on a frame or two in between).
 REACH_FRAMES = 10
-# The gate grows by this fraction of the tolerance per frame bridged.
-_GROWTH = 0.05
 # A sample is taken only this much nearer its place than any other marker's, and at this confidence.
 _AMBIGUITY = 0.5
 _MIN_CONFIDENCE = 0.25
