@@ -182,6 +182,7 @@ class Detector:
         self.halvings = int(round(math.log2(cell)))
         kr = int(math.ceil(r_det))
         self.peak_kernel = np.ones((2 * kr + 1, 2 * kr + 1), np.uint8)
+        self._learned_kernel = (None, None)  # (the paint it was made for, the kernel): _peak_kernel
         self.max_area = math.pi * (_RADIUS_SLACK[1] * r_det + 1.0) ** 2
         self.min_area = max(1.0, 0.3 * math.pi * (self.min_r / s) ** 2)
         self.max_side = int(math.ceil(2 * _RADIUS_SLACK[1] * r_det)) + 3
@@ -358,10 +359,13 @@ class Detector:
     def _peak_kernel(self):
         """The reach of _mask's half-peak rule: the largest dot's radius, or the learned dots' once known
         (a strong neighbour a few radii away, the outline's fringe, does not cut a faint dot apart)."""
-        if self.paint is None:
+        paint = self.paint
+        if paint is None:
             return self.peak_kernel
-        kr = min(self.peak_kernel.shape[0] // 2, int(math.ceil(_PEAK_REACH * self.paint.radius / self.s)))
-        return np.ones((2 * kr + 1, 2 * kr + 1), np.uint8)
+        if self._learned_kernel[0] is not paint:  # made once per paint learned, not per frame
+            kr = min(self.peak_kernel.shape[0] // 2, int(math.ceil(_PEAK_REACH * paint.radius / self.s)))
+            self._learned_kernel = (paint, np.ones((2 * kr + 1, 2 * kr + 1), np.uint8))
+        return self._learned_kernel[1]
 
     def _cell_ij(self, xy, bg):
         """(K, 9, 2) row and column of the coarse cells of bg around each centre, its own cell first."""

@@ -18,6 +18,8 @@ BIG = 1e18
 ROBUST_FRACTION = 0.15
 # Most translations to try when registering the face onto a frame's dots (markers x detections).
 MAX_CANDIDATES = 4096
+# A dot found again must be this much nearer its own marker's place than any other's.
+AMBIGUITY_RATIO = 0.5
 
 
 @dataclass
@@ -39,6 +41,13 @@ class Layout:
         np.fill_diagonal(d, np.inf)
         k = min(neighbours, N - 1)
         return cls(ref, d.min(1), np.argsort(d, axis=1, kind="stable")[:, :k])
+
+
+def nearest_other(places, x, j):
+    """The distance from x (2,) to the nearest of places (N, 2) other than marker j's (NaN rows skipped)."""
+    d = np.linalg.norm(places - x, axis=1)
+    d[j] = np.inf
+    return np.nanmin(d)
 
 
 def assign(pred, det, gate):

@@ -86,9 +86,8 @@ def coefficients(coarse, paint):
     """Per coarse background cell (h, w, 3 BGR), the coverage's linear form (h, w, 4) float32: a pixel
     of channels x has coverage (x . c[:3]) / sum(x) - c[3]."""
     skin = chromaticity(coarse)
-    d = np.asarray(paint, dtype=np.float64) - skin
-    n2 = np.maximum((d * d).sum(-1, keepdims=True), 1e-4)
-    w = d / n2
+    d, n2 = _towards(skin, paint)
+    w = d / n2[..., None]
     b = (skin * w).sum(-1, keepdims=True)
     return np.concatenate([w, b], axis=-1).astype(np.float32)
 
@@ -106,12 +105,18 @@ def coverage(cv2, small, coef, scale):
     return np.clip(a, 0.0, 255.0, out=a).astype(np.uint8)
 
 
+def _towards(skin, paint):
+    """The skin-paint line from skin chromaticities (..., 3) to the paint's (3,): (direction (..., 3),
+    its squared length (...,), kept off zero)."""
+    d = np.asarray(paint, dtype=np.float64) - skin
+    return d, np.maximum((d * d).sum(-1), 1e-4)
+
+
 def line_position(colour, skin, paint):
     """(coverage, distance off the skin-paint line in lengths of it) of colours (..., 3 BGR) against
     skin colours (..., 3 BGR); 0 and inf for colours too dark to tell."""
     c, s = chromaticity(colour), chromaticity(skin)
-    d = np.asarray(paint, dtype=np.float64) - s
-    n2 = np.maximum((d * d).sum(-1), 1e-4)
+    d, n2 = _towards(s, paint)
     a = ((c - s) * d).sum(-1) / n2
     off = np.linalg.norm(c - s - a[..., None] * d, axis=-1) / np.sqrt(n2)
     dark = np.asarray(colour, dtype=np.float64).sum(-1) < _MIN_SUM

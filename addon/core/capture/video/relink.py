@@ -13,12 +13,11 @@ from __future__ import annotations
 import numpy as np
 
 from .depth import camera_places, learn_depth
-from .identity import ROBUST_FRACTION, assign
+from .identity import AMBIGUITY_RATIO, ROBUST_FRACTION, assign, nearest_other
 
 # Frames a gap is bridged over from the nearest sample (dots missing on a frame or two in between).
 REACH_FRAMES = 10
-# A sample is taken only this much nearer its place than any other marker's, and at this confidence.
-_AMBIGUITY = 0.5
+# A sample is taken only at this confidence (and clearly nearer its place than any other marker's).
 _MIN_CONFIDENCE = 0.25
 # A whip: the face moving over this many dot diameters a frame.
 WHIP_DIAMETERS = 2.0
@@ -45,7 +44,14 @@ def relink(pos, conf, frames, ref, spacing, tol, dot_radius=None):
     finite = spacing[np.isfinite(spacing)]
     scale = ROBUST_FRACTION * (float(np.median(finite)) if finite.size else 10.0)
     G = camera_places(ref, z, pos, scale)
-    fast = _whip(pos, conf, dot_radius)
+    fast = _whip_frames(pos, dot_radius)
+    # There a marker not seen on the frame before or after is a gap: found again mid-whip, what it
+    # found is as likely a piece of its streak.
+    seen = np.isfinite(pos[..., 0])
+    alone = np.zeros_like(seen)
+    alone[1:-1] = seen[1:-1] & ~(seen[:-2] & seen[2:])
+    alone &= fast[:, None]
+    pos[alone], conf[alone] = np.nan, 0.0
     for order in (range(F), range(F - 1, -1, -1)):
         last = np.full(N, -(10**9))
         for t in order:
@@ -58,24 +64,16 @@ def relink(pos, conf, frames, ref, spacing, tol, dot_radius=None):
     return pos, conf
 
 
-def _whip(pos, conf, dot_radius):
+def _whip_frames(pos, dot_radius):
     """(F,) bool: the frames of a whip, where the face moves over WHIP_DIAMETERS dot diameters both into
     and out of them (or no marker is followed into or out of them): the dots are smeared over more
-    than their size even at a short shutter, and a piece of a streak lies off its centre. There a
-    marker not seen on the frame before or after is made a gap, in place (found again mid-whip, what
-    it found is as likely such a piece), and no gap is closed (the tracker's look, which knows
-    streaks, stands)."""
+    than their size even at a short shutter, and a piece of a streak lies off its centre, so no gap
+    is closed there (the tracker's look, which knows streaks, stands). None without a dot size."""
     F = len(pos)
     if dot_radius is None or F < 3:
         return np.zeros(F, bool)
     quick = ~(_median_rows(np.linalg.norm(np.diff(pos, axis=0), axis=-1)) <= WHIP_DIAMETERS * 2.0 * dot_radius)
-    fast = np.concatenate([[False], quick[:-1] & quick[1:], [False]])
-    seen = np.isfinite(pos[..., 0])
-    alone = np.zeros_like(seen)
-    alone[1:-1] = seen[1:-1] & ~(seen[:-2] & seen[2:])
-    alone &= fast[:, None]
-    pos[alone], conf[alone] = np.nan, 0.0
-    return fast
+    return np.concatenate([[False], quick[:-1] & quick[1:], [False]])
 
 
 def _median_rows(a):
@@ -107,10 +105,8 @@ def _look(pos, conf, t, lost, last, G, frame, tol):
     others[lost] = Q
     for i in np.flatnonzero(m >= 0):
         j, k = lost[i], free[m[i]]
-        d = np.linalg.norm(others - xy[k], axis=1)
-        d[j] = np.inf
         r = float(np.linalg.norm(xy[k] - Q[i]))
-        if not r < _AMBIGUITY * np.nanmin(d):
+        if not r < AMBIGUITY_RATIO * nearest_other(others, xy[k], j):
             continue
         c = (1.0 - (r / gate[i]) ** 2) * (1.0 if score is None else float(score[k]))
         if c >= _MIN_CONFIDENCE:

@@ -22,6 +22,7 @@ import numpy as np
 
 from .depth import LayoutDepth
 from .identity import (
+    AMBIGUITY_RATIO,
     Layout,
     apply_motion,
     assign,
@@ -30,6 +31,7 @@ from .identity import (
     face_motion,
     local_predictions,
     match_score,
+    nearest_other,
     register,
 )
 from .relink import relink
@@ -39,8 +41,6 @@ REGISTER_BELOW = 0.7
 # A match within this fraction of its gate of the prediction, on a frame where every marker has one,
 # needs no layout check (most frames).
 SURE_FRACTION = 0.25
-# A dot found again must be this much nearer its own marker's prediction than any other's.
-AMBIGUITY_RATIO = 0.5
 # Samples under this confidence are reported as doubtful (kept, flagged); a marker found again
 # after a gap needs at least this much, and any sample under DROP is a gap.
 DOUBTFUL = 0.5
@@ -228,11 +228,9 @@ class _Run:
         G = self.depth.predict(cur, found) if G is None else G
         for i in np.flatnonzero(m2 >= 0):
             j, k = lost[i], free[m2[i]]
-            d = np.linalg.norm(others - det[k], axis=1)
-            d[j] = np.inf
             if G is not None and _elsewhere(G, det[k], j):
                 continue
-            if np.linalg.norm(det[k] - L[j]) < AMBIGUITY_RATIO * np.nanmin(d):
+            if np.linalg.norm(det[k] - L[j]) < AMBIGUITY_RATIO * nearest_other(others, det[k], j):
                 m[j], own[j] = k, L[j]
 
     def _advance(self, cur, own, registered):
@@ -338,10 +336,7 @@ def _positions(det, m):
 
 def _elsewhere(G, x, j):
     """True if the places G (N, 2) put another marker clearly nearer x (2,) than marker j."""
-    d = np.linalg.norm(G - x, axis=1)
-    mine = d[j]
-    d[j] = np.inf
-    return bool(np.nanmin(d) < AMBIGUITY_RATIO * mine)
+    return bool(nearest_other(G, x, j) < AMBIGUITY_RATIO * np.linalg.norm(G[j] - x))
 
 
 def without_lone_samples(pos, conf, neutral, shortest=3):
