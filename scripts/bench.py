@@ -1,6 +1,6 @@
 """FaceLBS benchmark (not a test): the bulk paths against their targets and the naive way.
 
-    .venv/bin/python scripts/bench.py [--vertices 100000] [--frames 10000] [--repeat 3]
+    .venv/bin/python scripts/bench.py [--vertices 100000] [--frames 10000] [--repeat 3] [--only bake]
 
 A ~100k-vertex face-like grid, the 33 sample markers and a 10,000-frame sample
 take (written as CSV to a temp folder and imported, untimed). Each benchmark
@@ -418,6 +418,8 @@ BENCHMARKS = [
     bench_clusters_smooth,
 ]
 
+SETUP = (bench_import, bench_clusters_paper)
+
 
 # ---------------------------------------------------------------- report
 
@@ -449,6 +451,7 @@ def main(argv=None) -> int:
     ap.add_argument("--vertices", type=int, default=100_000)
     ap.add_argument("--frames", type=int, default=10_000)
     ap.add_argument("--repeat", type=int, default=3, help="runs of each fast path; the best counts")
+    ap.add_argument("--only", action="append", metavar="NAME", help="(repeatable) run only bench_NAME, e.g. bake")
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
 
@@ -469,7 +472,10 @@ def main(argv=None) -> int:
             f"{take.n_frames:,} frames ({track_path.stat().st_size / 1e6:.0f} MB CSV)"
         )
         ctx = Context(ob=ob, track_path=track_path, n_frames=take.n_frames, repeat=args.repeat, tmp=tmp)
-        for bench in BENCHMARKS:
+        wanted = lambda b: not args.only or b.__name__.removeprefix("bench_") in args.only  # noqa: E731
+        # The face's track and groups come from these two: they run for any later row.
+        chosen = [b for b in BENCHMARKS if wanted(b) or (b in SETUP and any(map(wanted, BENCHMARKS)))]
+        for bench in chosen:
             t0 = time.perf_counter()
             new = bench(ctx)
             rows += new

@@ -3,8 +3,8 @@
 Blender has no foreach_set/foreach_get for vertex-group weights, and a Python
 loop over vertices is far too slow on real meshes. Writing goes through a float
 point attribute converted by Blender's own ``geometry.attribute_convert``;
-reading lets Blender's shape-key mixer multiply unit offsets by the groups'
-weights on a throw-away copy of the mesh. Both are exact in float32.
+reading through float attributes that Geometry Nodes store from the groups on a
+throw-away copy of the mesh. Both are exact in float32.
 """
 
 from __future__ import annotations
@@ -70,46 +70,68 @@ def write_groups(ob, weights: dict) -> None:
         me.attributes.active = me.attributes[prev_active]
 
 
+# Groups read per evaluation of the reader: more per pass costs more per group (measured at 100k vertices).
+_READ_CHUNK = 8
+
+
+def _reader_tree(n):
+    """A Geometry Nodes tree that stores n named float attributes (fl0..) from n Named Attribute nodes,
+    whose names the caller sets; returns (tree, the Named Attribute nodes)."""
+    nt = bpy.data.node_groups.new(_TMP_PREFIX + "reader", "GeometryNodeTree")
+    nt.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+    nt.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+    last = nt.nodes.new("NodeGroupInput").outputs[0]
+    sources = []
+    for i in range(n):
+        src = nt.nodes.new("GeometryNodeInputNamedAttribute")
+        src.data_type = "FLOAT"
+        store = nt.nodes.new("GeometryNodeStoreNamedAttribute")
+        store.data_type, store.domain = "FLOAT", "POINT"
+        store.inputs["Name"].default_value = f"fl{i}"
+        nt.links.new(last, store.inputs["Geometry"])
+        nt.links.new(src.outputs["Attribute"], store.inputs["Value"])
+        last = store.outputs[0]
+        sources.append(src)
+    nt.links.new(last, nt.nodes.new("NodeGroupOutput").inputs[0])
+    return nt, sources
+
+
 def read_groups(ob, names) -> np.ndarray:
-    """(n_verts, len(names)) float32 weights; a missing group reads as zeros."""
+    """(n_verts, len(names)) float32 weights, exact; a missing group reads as zeros.
+
+    Geometry Nodes turn the groups into float attributes on a copy of the mesh without its shape keys
+    (new_from_object shares the arrays, so the copy is free), evaluated in a scratch scene of its own:
+    neither the face's keys nor the rest of the user's scene are evaluated for it. Reading one group
+    of a baked 100k-vertex face costs milliseconds; a copy with the keys cost a tenth of a second.
+    """
     names = list(names)
-    me = ob.data
-    nv = len(me.vertices)
+    nv = len(ob.data.vertices)
     out = np.zeros((nv, len(names)), dtype=np.float32)
     present = [(i, n) for i, n in enumerate(names) if n in ob.vertex_groups]
     if not present or nv == 0:
         return out
-    m2 = me.copy()
-    tmp = bpy.data.objects.new(_TMP_PREFIX + "reader", m2)
+    k = min(_READ_CHUNK, len(present))
+    nt, sources = _reader_tree(k)
+    scene = bpy.data.scenes.new(_TMP_PREFIX + "reader")
+    me = bpy.data.meshes.new_from_object(ob, preserve_all_data_layers=True)
+    tmp = bpy.data.objects.new(_TMP_PREFIX + "reader", me)
     try:
-        if m2.shape_keys is not None:
-            # shape_key_clear would leave the copied Key behind without an owner
-            # (saving the .blend then fails with "invalid 'from' pointer").
-            bpy.data.batch_remove([m2.shape_keys])
-        # With every vertex at the origin the mix is exactly sum_a w_a * e_a.
-        m2.vertices.foreach_set("co", np.zeros(3 * nv, dtype=np.float32))
-        tmp.shape_key_add(name="basis", from_mix=False)
-        keys = []
-        for a in range(3):
-            k = tmp.shape_key_add(name=f"axis{a}", from_mix=False)
-            unit = np.zeros((nv, 3), dtype=np.float32)
-            unit[:, a] = 1.0
-            k.points.foreach_set("co", unit.ravel())
-            k.value = 1.0
-            keys.append(k)
-        buf = np.empty(3 * nv, dtype=np.float32)
-        for s in range(0, len(present), 3):
-            chunk = present[s : s + 3]
-            for a, k in enumerate(keys):
-                k.vertex_group = chunk[a][1] if a < len(chunk) else ""
-                k.mute = a >= len(chunk)
-            mix = tmp.shape_key_add(name="mix", from_mix=True)
-            mix.points.foreach_get("co", buf)
-            tmp.shape_key_remove(mix)
-            b = buf.reshape(nv, 3)
-            for a, (i, _n) in enumerate(chunk):
-                out[:, i] = b[:, a]
+        tmp.modifiers.new("read", "NODES").node_group = nt
+        scene.collection.objects.link(tmp)
+        buf = np.empty(nv, dtype=np.float32)
+        for s in range(0, len(present), k):
+            part = present[s : s + k]
+            for a, src in enumerate(sources):
+                src.inputs["Name"].default_value = part[a][1] if a < len(part) else ""
+            with bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0]):
+                depsgraph = bpy.context.evaluated_depsgraph_get()
+            attrs = tmp.evaluated_get(depsgraph).data.attributes
+            for a, (i, _n) in enumerate(part):
+                attrs[f"fl{a}"].data.foreach_get("value", buf)
+                out[:, i] = buf
     finally:
         bpy.data.objects.remove(tmp)
-        bpy.data.meshes.remove(m2)
+        bpy.data.meshes.remove(me)
+        bpy.data.node_groups.remove(nt)
+        bpy.data.scenes.remove(scene)
     return out
