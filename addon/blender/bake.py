@@ -29,9 +29,11 @@ from .faceobjects import (
 )
 from .progress import Progress
 from .takes import (
+    active_take,
     assign_take,
     ensure_take,
     fcurve_abs_max,
+    find_take,
     keys_used,
     push_user_action,
     scale_fcurve,
@@ -219,6 +221,11 @@ def _shared_scale(name, sc, scales, others) -> tuple:
     return sc, n
 
 
+def _key_column(basis, a, w, sc) -> np.ndarray:
+    """Axis a of a key's points as the bake writes them (float32): the basis moved by w * sc."""
+    return basis[:, a] + w * np.float32(sc)
+
+
 def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> int:
     """The shape keys (data and value curves) of ``wanted``; the number of other takes' curves rescaled."""
     ref = key.reference_key
@@ -237,7 +244,7 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
         if kb is None:
             kb = ob.shape_key_add(name=name, from_mix=False)
         # Only axis a differs from the basis: offset that column, write, restore it.
-        co[:, a] += W[:, col[g]] * np.float32(sc)
+        co[:, a] = _key_column(basis, a, W[:, col[g]], sc)
         kb.points.foreach_set("co", co.ravel())
         co[:, a] = basis[:, a]
         kb.relative_key = ref
@@ -268,14 +275,29 @@ def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene
     return msg
 
 
-def bake(ob, *, scene=None, context=None) -> Result:
-    """Shape keys FaceLBS.<marker>.<axis> and their value curves from the current groups and marker curves."""
+def bake(ob, *, scene=None, context=None, groups=None, markers=None) -> Result:
+    """Shape keys FaceLBS.<marker>.<axis> and their value curves from the current groups and marker curves.
+
+    groups / markers: the vertex groups whose weights and the markers whose curves changed since the
+    take was baked. Only their keys are looked at, and of those only the ones whose data or value
+    curve now differ from what a bake writes are rewritten (info["keys"]; info["partial"] True). A
+    take not baked as it stands (not the one playing, a key or curve missing, a key that would now be
+    made or dropped) gets the whole bake instead. Both None: the whole bake.
+    """
     check_face(ob)
     s = check_track(ob)
     scene = scene if scene is not None else bpy.context.scene
+    if groups and not markers:
+        part = _rebake_weights(ob, s, set(groups))
+        if part is not None:
+            return Result(*part)
     names, frames, dF, held, gains, plan, warnings = _bake_inputs(ob, s)
     keys, scale = bake_keys(dF, plan)
     wanted = {key_name(names[j], a): (j, a, g) for j, a, g in keys}
+    if groups is not None or markers is not None:
+        part = _rebake(ob, s, names, wanted, dF, scale, frames, set(groups or ()), set(markers or ()))
+        if part is not None:
+            return Result(part[0], warnings, {**part[1], "dF": dF, "frames": frames, "held": held, "gains": gains})
     key = _face_key(ob)
     take = s.take or "take"
     pushed = push_user_action(ob, key)
@@ -297,5 +319,126 @@ def bake(ob, *, scene=None, context=None) -> Result:
     s.take_index = list(s.takes).index(item)
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
     info = {"keys": list(wanted), "frames": frames, "dF": dF, "scales": scale, "held": held, "gains": gains,
-            "action": act, "key_scales": {k: scales[k] for k in wanted}}  # fmt: skip
+            "action": act, "key_scales": {k: scales[k] for k in wanted}, "partial": False}  # fmt: skip
     return Result(msg, warnings, info)
+
+
+def _take_bag(ob, s):
+    """(Key, the channelbag of the take that plays now) if it is the track's take, else None."""
+    key = ob.data.shape_keys
+    take = s.take or "take"
+    i = find_take(ob, take)
+    if key is None or i < 0 or active_take(ob) != take or SCALES_PROP not in key:
+        return None
+    bag = take_channelbag(s.takes[i].action)
+    return None if bag is None else (key, bag)
+
+
+def _has_keys(key, bag, names) -> bool:
+    scales = key[SCALES_PROP]
+    return all(n in key.key_blocks and n in scales and bag.fcurves.find(key_path(n), index=0) for n in names)
+
+
+def _baked_as_planned(ob, s, wanted):
+    """(Key, the take's channelbag) if the take plays and has exactly wanted's keys, curves and scales, else None."""
+    found = _take_bag(ob, s)
+    if found is None:
+        return None
+    key, bag = found
+    have = {fc.data_path for fc in bag.fcurves if fc.data_path.startswith(f'key_blocks["{KEY_PREFIX}')}
+    if have != {key_path(n) for n in wanted} or not _has_keys(key, bag, wanted):
+        return None
+    return key, bag
+
+
+def _write_points(ob, key, redo, scale_of) -> list:
+    """Rewrite the points of the keys redo {name: (j, a, group)} whose data differ from the bake's now
+    (scale_of: name -> the key's scale); the names written."""
+    gnames = sorted({g for (_j, _a, g) in redo.values()})
+    W = vgroups.read_groups(ob, gnames) if gnames else None
+    basis = rest_positions(ob).astype(np.float32)
+    buf = np.empty(basis.size, dtype=np.float32)
+    written = []
+    for name, (_j, a, g) in redo.items():
+        want = basis.copy()
+        want[:, a] = _key_column(basis, a, W[:, gnames.index(g)], scale_of[name])
+        kb = key.key_blocks[name]
+        kb.points.foreach_get("co", buf)
+        if not np.array_equal(buf, want.ravel()):
+            kb.points.foreach_set("co", want.ravel())
+            written.append(name)
+    return written
+
+
+def _partial_message(written, n_keys) -> str:
+    msg = f"Re-baked {len(written)} of {n_keys} shape keys" + (f": {', '.join(written[:6])}" if written else "")
+    return msg + (f" and {len(written) - 6} more" if len(written) > 6 else "")
+
+
+def _rebake_weights(ob, s, groups):
+    """The partial bake of changed groups alone (no marker curve read): (message, warnings, info), or
+    None when a key they feed is missing (made by the whole bake, or an axis without motion)."""
+    found = _take_bag(ob, s)
+    if found is None or any(g not in ob.vertex_groups for g in groups):
+        return None  # a group gone takes its keys with it: the whole bake
+    key, bag = found
+    names = marker_names(ob)
+    plan, _warnings = _bake_plan(ob, names)
+    look = {key_name(names[j], a): (j, a, g) for j, a, g in plan if g in groups}
+    if not _has_keys(key, bag, look):
+        return None
+    scales = key[SCALES_PROP]
+    written = _write_points(ob, key, look, {n: float(scales[n]) for n in look})
+    if written:
+        ob.data.update()
+    info = {"keys": written, "looked_at": list(look), "partial": True}
+    return _partial_message(written, len(bag.fcurves)), [], info
+
+
+def _curve_is(fc, frames, values) -> bool:
+    """True if the curve's keys are exactly (frames, values) as write_fcurve would store them."""
+    kp = fc.keyframe_points
+    if len(kp) != len(frames):
+        return False
+    co = np.empty(2 * len(kp), dtype=np.float32)
+    kp.foreach_get("co", co)
+    return np.array_equal(co[0::2], frames.astype(np.float32)) and np.array_equal(co[1::2], values.astype(np.float32))
+
+
+def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
+    """The partial bake (see bake): (message, info), or None when the take needs the whole bake."""
+    found = _baked_as_planned(ob, s, wanted)
+    if found is None:
+        return None
+    key, bag = found
+    take = s.take or "take"
+    others = [b for b in (take_channelbag(t.action) for t in s.takes if t.name != take) if b is not None]
+    scales = dict(key[SCALES_PROP].to_dict())
+    look = {n: v for n, v in wanted.items() if v[2] in groups or names[v[0]] in markers}
+    new_scale, n_rescaled = {}, 0
+    for name, (j, a, _g) in look.items():
+        if names[j] in markers:
+            new_scale[name], n = _shared_scale(name, float(scale[j, a]), scales, others)
+            n_rescaled += n
+        else:
+            new_scale[name] = scales[name]
+    # The points change with a changed group or scale; reading the groups is the costly part.
+    redo = {n: v for n, v in look.items() if v[2] in groups or new_scale[n] != scales[n]}
+    written = set(_write_points(ob, key, redo, new_scale))
+    act_name = s.takes[find_take(ob, take)].action.name
+    for name, (j, a, _g) in look.items():
+        values = dF[:, j, a] / new_scale[name]
+        if not _curve_is(bag.fcurves.find(key_path(name), index=0), frames, values):
+            anim.write_fcurve(key, key_path(name), 0, frames, values, group=FCURVE_GROUP, default_action_name=act_name)
+            written.add(name)
+        scales[name] = new_scale[name]
+    key[SCALES_PROP] = scales
+    if written:
+        ob.data.update()
+    written = [n for n in look if n in written]
+    msg = _partial_message(written, len(wanted))
+    if n_rescaled:
+        msg += f"; {n_rescaled} curves of other takes re-normalised to the shared key scales (same result)"
+    info = {"keys": written, "looked_at": list(look), "scales": scale, "key_scales": {k: scales[k] for k in wanted},
+            "partial": True}  # fmt: skip
+    return msg, info
