@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import bpy
 
-from . import clip, mapping_ui, operators, panel, props, video_ops
+from . import clip, live, mapping_ui, operators, panel, props, video_ops
 
 # Registered in this order, unregistered in reverse: property groups before
 # the pointer that uses them, operators before the file handler and the panel
@@ -29,9 +29,11 @@ def register() -> None:
     menu = bpy.types.TOPBAR_MT_file_import
     menu.remove(operators.menu_func_import)  # never listed twice
     menu.append(operators.menu_func_import)
+    live.register()
 
 
 def unregister() -> None:
+    live.unregister()
     bpy.types.TOPBAR_MT_file_import.remove(operators.menu_func_import)
     mapping_ui.unregister_properties()
     if hasattr(bpy.types.Object, "facelbs"):

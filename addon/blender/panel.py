@@ -139,7 +139,11 @@ class FACELBS_PT_main(bpy.types.Panel):
 
         box = _step(layout, 4, "Bake")
         box.enabled = s.has_track
-        box.operator("facelbs.bake", icon="SHAPEKEY_DATA")
+        row = box.row(align=True)
+        row.operator("facelbs.bake", icon="SHAPEKEY_DATA")
+        row.prop(s, "live", text="Live", toggle=True, icon="REC" if s.live else "RADIOBUT_OFF")
+        if s.live and s.live_status:
+            box.label(text=s.live_status, icon="INFO")
         if s.n_keys:
             box.label(text=f"{s.n_keys} keys, frames {s.bake_frame_start:g}-{s.bake_frame_end:g}")
         else:

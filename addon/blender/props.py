@@ -16,6 +16,7 @@ from bpy.props import (
     StringProperty,
 )
 
+from . import live
 from .clusters import set_snapping
 from .options_ui import add_properties, import_properties
 
@@ -223,6 +224,14 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
     made_basis: BoolProperty(
         name="Made Basis", default=False, description="The add-on created the mesh's Basis shape key"
     )
+    live: BoolProperty(
+        name="Live",
+        default=False,
+        description="Re-bake what changed after each weight-paint stroke on the active group (and its mirror) "
+        "and each edit of a marker curve. A background render opening the file re-bakes nothing",
+        update=lambda self, _context: live.toggled(self.id_data),
+    )
+    live_status: StringProperty(name="Live Status", options={"HIDDEN"})
 
     # Takes (step 5): one action per baked take; the active one is the Key's active action.
     takes: CollectionProperty(type=FACELBS_PG_take, name="Takes")
