@@ -282,6 +282,101 @@ def bench_bake(ctx):
     ]
 
 
+REBAKE_SIZES = (10_000, 30_000)  # beside the bench's own face
+REBAKE_GOAL = {10_000: None, 30_000: 0.010, 100_000: 0.040}  # seconds, one painted group
+
+
+def _time_rebake(ob, repeat) -> float:
+    """Best time of pipeline.bake(ob, groups=[one group]) right after a stroke-like change to that group."""
+    g = ob.vertex_groups[f"FP.{pipeline.marker_names(ob)[5]}.X"]
+    members = list(range(0, len(ob.data.vertices), 97))[:50]
+    k = [0]
+
+    def paint_and_rebake():
+        k[0] += 1
+        g.add(members, 0.2 + 0.01 * (k[0] % 50), "REPLACE")
+        t0 = time.perf_counter()
+        res = pipeline.bake(ob, groups=[g.name])
+        assert res.info["partial"] and res.info["keys"] == [f"FaceLBS.{g.name[3:]}"], res.message
+        return time.perf_counter() - t0
+
+    return min(paint_and_rebake() for _ in range(max(3, repeat)))
+
+
+def _live_row(ob, repeat) -> Row:
+    """A weight change and the view-layer update after it, live on against live off."""
+    from addon.blender import live
+
+    g = ob.vertex_groups[f"FP.{pipeline.marker_names(ob)[7]}.Z"]
+    ob.vertex_groups.active_index = g.index
+    members = list(range(0, len(ob.data.vertices), 89))[:50]
+    k = [0]
+
+    def stroke():
+        k[0] += 1
+        g.add(members, 0.3 + 0.01 * (k[0] % 50), "REPLACE")
+        bpy.context.view_layer.update()
+
+    stroke()
+    t_off = best_of(max(3, repeat), stroke)
+    ob.facelbs.live = True
+    n = len(live.history)
+    t_on = best_of(max(3, repeat), stroke)
+    ob.facelbs.live = False
+    assert len(live.history) - n >= 3, "live did not re-bake"
+    return Row(
+        f"live: a weight change, then the view-layer update ({len(ob.data.vertices):,} vertices)",
+        t_on,
+        notes=[f"live's share: {t_on - t_off:.3f} s beside Blender's own update of the face ({t_off:.3f} s)"],
+    )
+
+
+def bench_rebake(ctx):
+    """One painted group re-baked (pipeline.bake(groups=...)) at 10k / 30k / 100k vertices, and the bake
+    operator's own cost beside the function's."""
+    rows = []
+    for n in REBAKE_SIZES:
+        ob, verts = face_grid(n)
+        neutral = sample.place_markers(verts, front_axis="-Y", up_axis="Z")
+        take = sample.sample_performance(neutral, rate=24.0, seconds=1000 / 24.0, seed=0)
+        path = Path(sample.write_csv(take, ctx.tmp / f"rebake_{n}.csv"))
+        pipeline.import_track(ob, path, align="NONE")
+        pipeline.build_clusters(ob, falloff="PAPER_AXIS")
+        pipeline.bake(ob)
+        rows.append((len(verts), _time_rebake(ob, ctx.repeat)))
+        pipeline.clear(ob)
+        remove_object(ob)
+    ob = ctx.ob
+    if not ob.facelbs.n_keys:
+        pipeline.bake(ob)  # (bench_bake, when it ran, baked it already)
+    rows.append((len(ob.data.vertices), _time_rebake(ob, ctx.repeat)))
+    out = [
+        Row(
+            f"re-bake one painted group ({n:,} vertices, 99 keys)",
+            t,
+            REBAKE_GOAL.get(round(n, -4)),
+            notes=[] if i else ["re-bake: read the one group, compare and rewrite its key; no curve is touched"],
+        )
+        for i, (n, t) in enumerate(rows)
+    ]
+    out.append(_live_row(ob, ctx.repeat))
+    bpy.context.view_layer.objects.active = ob
+    with bpy.context.temp_override(object=ob, active_object=ob):
+        t_op = best_of(ctx.repeat, lambda: bpy.ops.facelbs.bake())
+    t_fn = best_of(ctx.repeat, lambda: pipeline.bake(ob))
+    out.append(
+        Row(
+            f"bake operator ({len(ob.data.vertices):,} vertices, {ctx.n_frames:,} frames)",
+            t_op,
+            notes=[
+                f"the operator's own cost: {t_op - t_fn:.3f} s over pipeline.bake's {t_fn:.3f} s "
+                "(bpy.ops evaluates the view layer before and after)"
+            ],  # fmt: skip
+        )
+    )
+    return out
+
+
 def bench_c3d_load(ctx):
     """A 100-marker x 100,000-frame float C3D (160 MB) loads in <= 1 s."""
     from addon.core.capture.readers import c3d
@@ -415,6 +510,7 @@ BENCHMARKS = [
     bench_clusters_linear,
     bench_clusters_paper,
     bench_bake,
+    bench_rebake,
     bench_clusters_smooth,
 ]
 
