@@ -1,0 +1,152 @@
+"""Fewer keyframes on the take's curves, with a bounded error.
+
+A curve is keyed on samples and played back linearly between its keys. ``reduce_keys`` chooses the
+samples to keep so that the curve through them stays within a tolerance of every sample, which is
+then its largest error anywhere (two polylines whose corners are samples differ most at a sample).
+The choice is a greedy sweep down the frames, all curves of a take at once (a cone of the slopes
+still possible from the last key, as in the sliding-window simplification of polylines). Rests
+near 0 can be made exactly 0, so that Blender skips a shape key while it rests.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import FaceLBSError
+
+# A rest shorter than this many samples is a curve crossing 0, not a rest: not worth a key at each end.
+MIN_REST = 4
+
+
+@dataclass
+class Reduced:
+    """kept (F, C) bool: the samples to key. values (F, C): what to key there (the samples, exactly 0 in
+    rests; NaN where not kept). error (C,): the largest |curve - sample| over each curve's samples.
+    n_samples: the samples there were (not NaN)."""
+
+    kept: np.ndarray
+    values: np.ndarray
+    error: np.ndarray
+    n_samples: int
+
+    @property
+    def fraction(self) -> float:
+        """Kept samples over the samples there were."""
+        return float(self.kept.sum() / self.n_samples) if self.n_samples else 1.0
+
+
+def _interpolated(x, work, kept):
+    """(F, C) the polyline through the kept samples of each column, at every sample (NaN outside)."""
+    F, C = work.shape
+    idx = np.arange(F)[:, None]
+    prev = np.maximum.accumulate(np.where(kept, idx, -1), axis=0)
+    nxt = np.minimum.accumulate(np.where(kept, idx, F)[::-1], axis=0)[::-1]
+    inside = (prev >= 0) & (nxt < F)
+    p, n = np.clip(prev, 0, F - 1), np.clip(nxt, 0, F - 1)
+    cols = np.arange(C)[None, :]
+    x0, x1 = x[p], x[n]
+    span = np.where(n > p, x1 - x0, 1.0)
+    t = np.where(n > p, (x[:, None] - x0) / span, 0.0)
+    y0 = work[p, cols]
+    out = y0 + (work[n, cols] - y0) * t
+    return np.where(inside, out, np.nan)
+
+
+def _rests(near, min_rest):
+    """(in a rest, a rest's end) (F, C) bool: runs of at least min_rest True samples down each column."""
+    F, C = near.shape
+    pad = np.zeros((1, C), bool)
+    d = np.diff(np.concatenate([pad, near, pad]).astype(np.int8), axis=0)
+    starts, ends = np.nonzero(d.T == 1), np.nonzero(d.T == -1)  # (column, row), in column order
+    length = ends[1] - starts[1]
+    long = length >= min_rest
+    rest = np.zeros((C, F + 1), np.int32)
+    np.add.at(rest, (starts[0][long], starts[1][long]), 1)
+    np.add.at(rest, (ends[0][long], ends[1][long]), -1)
+    inside = np.cumsum(rest, axis=1)[:, :F].T > 0
+    edge = np.zeros((F, C), bool)
+    edge[starts[1][long], starts[0][long]] = True
+    edge[ends[1][long] - 1, ends[0][long]] = True
+    return inside, edge
+
+
+def _sweep(x, work, allow, present, forced):
+    """The keys, in one pass down the frames for all curves at once: a curve's stretch from its last key
+    goes on while some line from that key through the new sample passes within the allowance of every
+    sample since (the slopes still possible narrow to a cone); the sample before the first one that
+    leaves the cone becomes the next key. Forced samples are keys whatever the cone."""
+    F, C = work.shape
+    kept = np.zeros((F, C), bool)
+    kx, ky = np.zeros(C), np.zeros(C)
+    lo, hi = np.full(C, -np.inf), np.full(C, np.inf)
+    px, py = np.zeros(C), np.zeros(C)
+    prow = np.full(C, -1)
+    started = np.zeros(C, bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for j in range(F):
+            p = present[j]
+            xj, yj = x[j], work[j]
+            slope = (yj - ky) / (xj - kx)
+            # The new sample leaves the cone: the previous one becomes the key it starts from.
+            move = p & started & ~((slope >= lo) & (slope <= hi))
+            if move.any():
+                kept[prow[move], move] = True
+                kx[move], ky[move] = px[move], py[move]
+                lo[move], hi[move] = -np.inf, np.inf
+            key = p & (forced[j] | ~started)
+            if key.any():
+                kept[j, key] = True
+                kx[key], ky[key] = xj, yj[key]
+                lo[key], hi[key] = -np.inf, np.inf
+                started |= key
+            narrow = p & ~key
+            if narrow.any():
+                dx = xj - kx
+                a = allow[j]
+                lo = np.where(narrow, np.maximum(lo, (yj - a - ky) / dx), lo)
+                hi = np.where(narrow, np.minimum(hi, (yj + a - ky) / dx), hi)
+            px, py = np.where(p, xj, px), np.where(p, yj, py)
+            prow = np.where(p, j, prow)
+    return kept
+
+
+def reduce_keys(x, y, tol, *, rest=False, min_rest=MIN_REST) -> Reduced:
+    """The samples to key of curves y (F, C) sampled at frames x (F,) (NaN: no sample there).
+
+    tol: scalar or (C,), the largest |error| allowed at any sample. rest: runs of at least min_rest
+    samples within tol of 0 become exactly 0 there (their two ends kept, so the key is 0 all along).
+    The first and last sample of each curve, and the samples next to a missing one, are always kept.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if y.ndim != 2 or x.shape != (y.shape[0],):
+        raise FaceLBSError(f"reduce_keys needs frames (F,) and values (F, C), got {x.shape} and {y.shape}")
+    F, C = y.shape
+    tol = np.broadcast_to(np.asarray(tol, dtype=np.float64), (C,))
+    if np.any(~np.isfinite(tol)) or np.any(tol < 0):
+        raise FaceLBSError("the key reduction tolerance must be a number >= 0")
+    if F > 1 and not np.all(np.diff(x) > 0):
+        raise FaceLBSError("reduce_keys needs strictly increasing frames")
+    present = np.isfinite(y)
+    work = np.where(present, y, 0.0)
+    allow = np.broadcast_to(tol, (F, C)).copy()
+    kept = np.zeros((F, C), bool)
+    if rest:
+        inside, edge = _rests(present & (np.abs(work) <= tol), min_rest)
+        # Zeroing uses up part of the tolerance there; the polyline may use the rest.
+        allow = np.where(inside, tol - np.abs(work), allow)
+        work = np.where(inside, 0.0, work)
+        kept |= edge
+    cum = np.cumsum(present, axis=0)
+    first = present & (cum == 1)
+    last = present & (cum == cum[-1:])
+    gap_edge = np.zeros_like(present)
+    gap_edge[1:] |= present[1:] & ~present[:-1]
+    gap_edge[:-1] |= present[:-1] & ~present[1:]
+    kept = (kept | first | last | gap_edge) & present
+    kept |= _sweep(x, work, allow, present, kept)
+    err = np.where(present, np.abs(y - _interpolated(x, work, kept)), 0.0)
+    values = np.where(kept, work, np.nan)
+    return Reduced(kept, values, err.max(axis=0) if F else np.zeros(C), int(present.sum()))
