@@ -11,6 +11,7 @@ from ..core.deform import weights
 from ..core.errors import FaceLBSError
 from ..core.retarget.neutral import neutral_range
 from ..core.take.plan import bake_keys, bake_offsets
+from ..core.take.reduce import key_tolerance, reduce_keys, reduction_note
 from . import anim, vgroups
 from .faceobjects import (
     AXES,
@@ -18,6 +19,7 @@ from .faceobjects import (
     KEY_PREFIX,
     SCALES_PROP,
     Result,
+    bbox_diagonal,
     check_face,
     check_track,
     cover_frames,
@@ -226,8 +228,28 @@ def _key_column(basis, a, w, sc) -> np.ndarray:
     return basis[:, a] + w * np.float32(sc)
 
 
-def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> int:
-    """The shape keys (data and value curves) of ``wanted``; the number of other takes' curves rescaled."""
+def key_curves(ob, wanted, dF, frames, scale_of):
+    """name -> (frames, values) of each wanted key's value curve as the bake keys it: dF / scale,
+    reduced (ob.facelbs.reduce_keys) so that no key moves a vertex by more than the tolerance off
+    it along its axis, rests exactly 0; and the reduction (None when off)."""
+    names = list(wanted)
+    if not names:
+        return {}, None
+    vals = np.stack([dF[:, j, a] / scale_of[n] for n, (j, a, _g) in wanted.items()], axis=1)
+    s = ob.facelbs
+    tol = key_tolerance(s.reduce_keys, s.key_tolerance, bbox_diagonal(rest_positions(ob)))
+    if tol is None:
+        return {n: (frames, vals[:, i]) for i, n in enumerate(names)}, None
+    # A value error e moves a vertex of weight w by w * e * scale along the key's axis.
+    red = reduce_keys(frames, vals, tol / np.array([scale_of[n] for n in names]), rest=True)
+    out = {n: (frames[red.kept[:, i]], red.values[red.kept[:, i], i]) for i, n in enumerate(names)}
+    red.error *= np.array([scale_of[n] for n in names])  # in the face's units from here on
+    return out, red
+
+
+def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> tuple:
+    """The shape keys (data and value curves) of ``wanted``; (the number of other takes' curves
+    rescaled, the curves' key reduction or None)."""
     ref = key.reference_key
     gnames = sorted({g for (_j, _a, g) in wanted.values()})
     col = {g: i for i, g in enumerate(gnames)}
@@ -236,10 +258,12 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
     co = basis.copy()
     prog.step()
     n_rescaled = 0
-    for name, (j, a, g) in wanted.items():
-        sc, n = _shared_scale(name, float(scale[j, a]), scales, others)
+    for name, (j, a, _g) in wanted.items():
+        scales[name], n = _shared_scale(name, float(scale[j, a]), scales, others)
         n_rescaled += n
-        scales[name] = sc
+    curves, red = key_curves(ob, wanted, dF, frames, scales)
+    for name, (_j, a, g) in wanted.items():
+        sc = scales[name]
         kb = key.key_blocks.get(name)
         if kb is None:
             kb = ob.shape_key_add(name=name, from_mix=False)
@@ -252,10 +276,10 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
         kb.slider_min = -1.0
         kb.slider_max = 1.0
         kb.mute = False
-        anim.write_fcurve(key, key_path(name), 0, frames, dF[:, j, a] / sc, group=FCURVE_GROUP,
+        anim.write_fcurve(key, key_path(name), 0, *curves[name], group=FCURVE_GROUP,
                           default_action_name=act.name)  # fmt: skip
         prog.step()
-    return n_rescaled
+    return n_rescaled, red
 
 
 def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene) -> str:
@@ -275,7 +299,7 @@ def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene
     return msg
 
 
-def bake(ob, *, scene=None, context=None, groups=None, markers=None) -> Result:
+def bake(ob, *, scene=None, context=None, groups=None, markers=None, reduce_keys=None, key_tolerance=None) -> Result:
     """Shape keys FaceLBS.<marker>.<axis> and their value curves from the current groups and marker curves.
 
     groups / markers: the vertex groups whose weights and the markers whose curves changed since the
@@ -283,9 +307,18 @@ def bake(ob, *, scene=None, context=None, groups=None, markers=None) -> Result:
     curve now differ from what a bake writes are rewritten (info["keys"]; info["partial"] True). A
     take not baked as it stands (not the one playing, a key or curve missing, a key that would now be
     made or dropped) gets the whole bake instead. Both None: the whole bake.
+
+    reduce_keys, key_tolerance (per cent of the face's size): fewer keys on the value curves (see
+    README, "What the bake makes"); None: as the import set them (ob.facelbs), kept there if given.
     """
     check_face(ob)
     s = check_track(ob)
+    if reduce_keys is not None:
+        s.reduce_keys = bool(reduce_keys)
+    if key_tolerance is not None:
+        if not (isinstance(key_tolerance, (int, float)) and key_tolerance >= 0):
+            raise FaceLBSError(f"key_tolerance must be a number >= 0 (% of the face size), got {key_tolerance!r}")
+        s.key_tolerance = float(key_tolerance)
     scene = scene if scene is not None else bpy.context.scene
     if groups and not markers:
         part = _rebake_weights(ob, s, set(groups))
@@ -308,7 +341,7 @@ def bake(ob, *, scene=None, context=None, groups=None, markers=None) -> Result:
     scales = dict(key[SCALES_PROP].to_dict()) if SCALES_PROP in key else {}
     with Progress(len(wanted) + 2, context) as prog:
         _drop_stale(ob, key, wanted, others, scales)
-        n_rescaled = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
+        n_rescaled, red = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
         key[SCALES_PROP] = scales
         prog.step()
     ob.data.update()
@@ -318,8 +351,12 @@ def bake(ob, *, scene=None, context=None, groups=None, markers=None) -> Result:
     item.n_markers = len(names)
     s.take_index = list(s.takes).index(item)
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
+    reduced = reduction_note("shape-key", red, bbox_diagonal(rest_positions(ob)))
+    if reduced:
+        msg += f"; {reduced}"
     info = {"keys": list(wanted), "frames": frames, "dF": dF, "scales": scale, "held": held, "gains": gains,
-            "action": act, "key_scales": {k: scales[k] for k in wanted}, "partial": False}  # fmt: skip
+            "action": act, "key_scales": {k: scales[k] for k in wanted}, "partial": False,
+            "reduced": red}  # fmt: skip
     return Result(msg, warnings, info)
 
 
@@ -426,10 +463,11 @@ def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
     redo = {n: v for n, v in look.items() if v[2] in groups or new_scale[n] != scales[n]}
     written = set(_write_points(ob, key, redo, new_scale))
     act_name = s.takes[find_take(ob, take)].action.name
-    for name, (j, a, _g) in look.items():
-        values = dF[:, j, a] / new_scale[name]
-        if not _curve_is(bag.fcurves.find(key_path(name), index=0), frames, values):
-            anim.write_fcurve(key, key_path(name), 0, frames, values, group=FCURVE_GROUP, default_action_name=act_name)
+    curves, _red = key_curves(ob, look, dF, frames, new_scale)
+    for name in look:
+        at, values = curves[name]
+        if not _curve_is(bag.fcurves.find(key_path(name), index=0), at, values):
+            anim.write_fcurve(key, key_path(name), 0, at, values, group=FCURVE_GROUP, default_action_name=act_name)
             written.add(name)
         scales[name] = new_scale[name]
     key[SCALES_PROP] = scales

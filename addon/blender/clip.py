@@ -377,6 +377,11 @@ class FACELBS_OT_import_clip(FaceOperator, bpy.types.Operator):
         layout.prop(self, "selected_only")
         layout.prop(self, "align")
         layout.prop(self, "neutral_frame")
+        row = layout.row(align=True)
+        row.prop(self, "reduce_keys")
+        sub = row.row(align=True)
+        sub.active = self.reduce_keys
+        sub.prop(self, "key_tolerance")
 
     def run(self, context, ob):
         if not self.clip:
@@ -392,6 +397,8 @@ class FACELBS_OT_import_clip(FaceOperator, bpy.types.Operator):
             tr,
             align=self.align,
             neutral_frame=self.neutral_frame,
+            reduce_keys=self.reduce_keys,
+            key_tolerance=self.key_tolerance,
             scene=context.scene,
             context=context,
             take_name=take,
@@ -402,7 +409,7 @@ class FACELBS_OT_import_clip(FaceOperator, bpy.types.Operator):
 options_ui.add_properties(
     FACELBS_OT_import_clip,
     options_ui.import_properties(
-        ("align", "neutral_frame"),
+        ("align", "neutral_frame", "reduce_keys", "key_tolerance"),
         neutral_frame={"description": "Index (from 0) of the track sample where the face is at rest"},
     ),
 )

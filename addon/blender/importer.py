@@ -18,6 +18,7 @@ from ..core.errors import FaceLBSError
 from ..core.retarget.neutral import neutral_range
 from ..core.take.options import FILL_METHODS, FILTER_METHODS, OPTION_NAMES, UNITS, ImportOptions
 from ..core.take.plan import check_track, face_local, named, plan_take, sample_frames, scene_rate_for
+from ..core.take.reduce import key_tolerance, reduce_keys, reduction_note
 from . import anim
 from .faceobjects import (
     FEATURE_SIZE,
@@ -148,20 +149,34 @@ def _timing(scene, track, set_scene_rate, frame_start, offset) -> tuple:
     return frames, step, rate_note
 
 
-def _write_empties(ob, plan, frames, scene, diag, head_motion, context) -> int:
-    """Marker empties keyed on the plan's positions, feature-point empties, the head motion; the number of
-    feature points."""
+def _marker_keys(plan, frames, tol):
+    """(F, M, A) bool samples to key and (F, M, A) their values: every sample with data, or those
+    reduce_keys keeps within tol (None: no reduction) along each axis; and the reduction (or None)."""
+    axes = list(plan.axes)
+    vals = np.where(plan.gaps[:, :, None], np.nan, plan.positions[:, :, axes])
+    if tol is None:
+        return np.isfinite(vals), vals, None
+    F, M, A = vals.shape
+    red = reduce_keys(frames, vals.reshape(F, M * A), tol)
+    return red.kept.reshape(F, M, A), red.values.reshape(F, M, A), red
+
+
+def _write_empties(ob, plan, frames, scene, diag, head_motion, context, tol=None) -> tuple:
+    """Marker empties keyed on the plan's positions (reduced to within tol if given), feature-point
+    empties, the head motion; (the number of feature points, the key reduction or None)."""
     remove_empties(list(marker_empties(ob).values()) + list(feature_points(ob).values()))
     remove_head_motion(ob)
     coll = face_collection(ob, scene)
     names = plan.names
+    keep, values, red = _marker_keys(plan, frames, tol)
     with Progress(len(names) + 1, context) as prog:
         for j, m in enumerate(names):
             e = new_empty(ob, coll, f"{ob.name}.MK.{m}", ROLE_MARKER, m, "PLAIN_AXES", MARKER_SIZE * diag)
             ok = ~plan.gaps[:, j]
             if ok.any():
-                for a in plan.axes:
-                    anim.write_fcurve(e, "location", a, frames[ok], plan.positions[ok, j, a],
+                for i, a in enumerate(plan.axes):
+                    k = keep[:, j, i]
+                    anim.write_fcurve(e, "location", a, frames[k], values[k, j, i],
                                       group=MARKER_FCURVE_GROUP, default_action_name=e.name)  # fmt: skip
                 e.animation_data.action[ROLE] = ROLE_MARKER_ACTION
                 e.location = plan.neutral[j]
@@ -174,7 +189,7 @@ def _write_empties(ob, plan, frames, scene, diag, head_motion, context) -> int:
         if rt is not None and rt.head is not None and head_motion == "EMPTY":
             key_head_motion(ob, coll, frames, rt.head, diag)
         prog.step()
-    return int(len(seen))
+    return int(len(seen)), red
 
 
 def _store_markers(s, plan, gap_report):
@@ -217,6 +232,7 @@ def _store_take(ob, track, plan, opts, frames, step, *, original, rate_mode, set
     s.neutral_frame, end = plan.neutral_range
     s.neutral_frame_end = end if opts.neutral_frame_end >= 0 else -1
     s.gain = float(opts.gain)
+    s.reduce_keys, s.key_tolerance = bool(opts.reduce_keys), float(opts.key_tolerance)
     store_retarget(s, plan.retarget, track.units)
     s.key_frame_start = float(frames[0])
     s.key_frame_end = float(frames[-1])
@@ -286,7 +302,9 @@ def import_track_data(
     # Everything above only looked; from here on the scene and the face change.
     frames, step, rate_note = _timing(scene, track, set_scene_rate, frame_start, float(opts.frame_offset))
     warnings = plan.warnings + _scene_warnings(ob, plan, opts, frames, scene)
-    n_fp = _write_empties(ob, plan, frames, scene, bbox_diagonal(rest), opts.head_motion, context)
+    diag = bbox_diagonal(rest)
+    tol = key_tolerance(opts.reduce_keys, opts.key_tolerance, diag)
+    n_fp, red = _write_empties(ob, plan, frames, scene, diag, opts.head_motion, context, tol)
     s = ob.facelbs
     kept = _store_markers(s, plan, gap_report)
     _store_take(ob, track, plan, opts, frames, step, original=original, rate_mode=rate_mode,
@@ -295,11 +313,12 @@ def import_track_data(
         warnings.append(f"per-marker gains kept from the previous import: {named(kept)}")
     d, text = _summary(s, track, gap_report, warnings)
     msg = f"Imported {s.take}: {text}; keys on scene frames {frames[0]:g}-{frames[-1]:g}"
-    for part in (s.stabilize_summary, s.align_summary, rate_note, cover_frames(scene, frames[-1])):
+    reduced = reduction_note("marker", red, diag)
+    for part in (s.stabilize_summary, s.align_summary, rate_note, reduced, cover_frames(scene, frames[-1])):
         if part:
             msg += f"; {part}"
     info = {"track": track, "frames": frames, "n_feature_points": n_fp, "summary": d, "gaps": plan.gaps,
-            "retarget": plan.retarget}  # fmt: skip
+            "retarget": plan.retarget, "reduced": red}  # fmt: skip
     return Result(msg, warnings, info)
 
 

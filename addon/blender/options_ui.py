@@ -49,9 +49,14 @@ def add_properties(cls, props: dict) -> type:
     return cls
 
 
+def _value(v):
+    # A FloatProperty holds float32: 0.05 comes back as 0.0500000007; its 7 digits are the value.
+    return float(f"{v:.7g}") if isinstance(v, float) else v
+
+
 def options_of(op) -> ImportOptions:
     """The ImportOptions an operator's (or property group's) import properties hold."""
-    return ImportOptions(**{f.name: getattr(op, f.name) for f, _opt in option_fields() if hasattr(op, f.name)})
+    return ImportOptions(**{f.name: _value(getattr(op, f.name)) for f, _opt in option_fields() if hasattr(op, f.name)})
 
 
 def _active(op, opt) -> bool:

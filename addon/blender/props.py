@@ -247,7 +247,7 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
 add_properties(
     FACELBS_PG_settings,
     import_properties(
-        ("align", "neutral_frame", "neutral_frame_end", "gain"),
+        ("align", "neutral_frame", "neutral_frame_end", "gain", "reduce_keys", "key_tolerance"),
         gain={"description": "All marker motion is multiplied by this at bake time"},
     ),
 )

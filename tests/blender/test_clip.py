@@ -442,7 +442,7 @@ def test_operator_imports_clip_tracks_onto_the_face(scene, clip, footage, clip_o
     clip.frame_start = 21
     expected = tracked_clip(clip, footage["uv"])
     ob = activate(make_face(scene))
-    assert clip_op(clip=clip.name, align="NONE", neutral_frame=0) == {"FINISHED"}
+    assert clip_op(clip=clip.name, align="NONE", neutral_frame=0, reduce_keys=False) == {"FINISHED"}
     s = ob.facelbs
     assert [m.name for m in s.markers] == list(NAMES)
     assert s.has_track and s.dims == 2 and s.units == "px" and s.n_frames == N_FRAMES

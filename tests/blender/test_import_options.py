@@ -44,7 +44,7 @@ def smooth_track(rest, n_markers=3, n_frames=101, rate=100.0, seed=0, amplitude=
 def run_import(path, **options):
     options.setdefault("align", "NONE")
     options.setdefault("stabilize", False)  # synthetic markers have no rigid head to stabilize
-    return bpy.ops.facelbs.import_track(filepath=str(path), **options)
+    return bpy.ops.facelbs.import_track(filepath=str(path), **options, reduce_keys=False)
 
 
 def keys(ob, marker, axis):
@@ -112,7 +112,7 @@ def test_set_scene_sets_the_scene_rate_and_keys_one_to_one(scene, tmp_path, rate
     ob = make_face(scene)
     names, pos = smooth_track(mesh_coords(ob), n_frames=40, rate=rate)
     csv = write_wide_csv(tmp_path / "take.csv", names, pos, rate=rate)
-    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, rate_mode="SET_SCENE")
+    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, rate_mode="SET_SCENE", reduce_keys=False)
     assert (scene.render.fps, scene.render.fps_base) == (fps, pytest.approx(base, rel=1e-7))
     assert pipeline.scene_fps(scene) == pytest.approx(rate, rel=1e-6)
     assert "scene frame rate set from 30" in res.message
@@ -158,7 +158,9 @@ def test_frame_range_offset_and_neutral_frame_index_the_processed_take(scene, tm
     np.testing.assert_allclose(evaluated_coords(ob, 28), reference(ob, rest, names, pos[12] - pos[7]), atol=1e-5)
 
     # An open end (0) runs to the take's end; a negative offset starts before the scene.
-    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, frame_range=(120, None), frame_offset=-5)
+    res = pipeline.import_track(
+        ob, csv, align="NONE", stabilize=False, frame_range=(120, None), frame_offset=-5, reduce_keys=False
+    )
     assert s.n_frames == 10 and s.key_frame_start == -4.0
     assert any("before the scene's start frame" in w for w in res.warnings)
 
@@ -178,7 +180,7 @@ def test_frame_range_and_neutral_frame_errors_are_clear(scene, tmp_path):
         run_import(csv, frame_range_start=100, frame_range_end=109, neutral_frame=10)
     assert "Traceback" not in str(err.value)
     with pytest.raises(FaceLBSError, match="rate mode 'FAST'"):
-        pipeline.import_track(ob, csv, rate_mode="FAST")
+        pipeline.import_track(ob, csv, rate_mode="FAST", reduce_keys=False)
     assert not ob.facelbs.has_track and not ob.children
 
 
@@ -393,7 +395,7 @@ def test_neutral_frame_inside_a_gap_is_flagged_and_still_rests(scene, tmp_path):
     holey = pos.copy()
     holey[:15, 0] = np.nan  # marker 0 is seen from sample 15 on only
     csv = write_wide_csv(tmp_path / "late.csv", names, holey)
-    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, neutral_frame=3)
+    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, neutral_frame=3, reduce_keys=False)
     assert any("missing at the neutral frame 3" in w and "M00" in w for w in res.warnings)
     # Its feature point sits where its curve is at the neutral frame (held from its first key).
     from addon.core.deform import weights
@@ -416,7 +418,7 @@ def test_gap_mask_with_fractional_key_steps(scene, tmp_path):
     pos[40:70, 1] = np.nan  # 30 samples, longer than max_gap
     pos[95:, 2] = np.nan  # trailing
     csv = write_wide_csv(tmp_path / "fast.csv", names, pos, rate=100.0)
-    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, rate_mode="TIME")
+    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, rate_mode="TIME", reduce_keys=False)
     want = np.isnan(pos[..., 0])
     np.testing.assert_array_equal(res.info["gaps"], want)
     np.testing.assert_array_equal(pipeline.gap_mask(ob), want)
@@ -453,7 +455,7 @@ def test_summary_is_reported_and_stored(scene, tmp_path, capfd):
     ):
         assert part in s.summary, part
     assert any("unfilled gaps" in w and "M01 (38%)" in w for w in warnings)
-    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False)
+    res = pipeline.import_track(ob, csv, align="NONE", stabilize=False, reduce_keys=False)
     assert res.message.startswith(f"Imported holes: {s.summary}; keys on scene frames 1-40")
     assert len(res.warnings) == s.n_warnings
 
@@ -541,10 +543,12 @@ def test_import_dialog_lays_out_every_option_in_sections():
     op.layout = _Layout(log)
     operators.FACELBS_OT_import_track.draw(op, bpy.context)
     panels = [e[1] for e in log if e[0] == "panel"]
-    assert len(panels) == 5
-    assert [t for t in _texts(log)] == ["Alignment", "Retargeting", "Gaps & Jitter", "Timing", "Markers"]
+    assert len(panels) == 6
+    assert [t for t in _texts(log)] == ["Alignment", "Retargeting", "Gaps & Jitter", "Timing", "Markers", "Keyframes"]
     drawn = {e[1] for e in log if e[0] == "prop"}
     expected = {
+        "reduce_keys",
+        "key_tolerance",
         "align",
         "neutral_frame",
         "neutral_frame_end",
@@ -707,7 +711,9 @@ def test_import_track_data_from_memory(scene):
         source="/clips/shot.mov",
         format="movieclip",
     )
-    res = pipeline.import_track_data(ob, tr, align="NONE", take_name="shot", frame_start=21, frame_offset=2)
+    res = pipeline.import_track_data(
+        ob, tr, align="NONE", take_name="shot", frame_start=21, frame_offset=2, reduce_keys=False
+    )
     s = ob.facelbs
     assert (s.take, s.units, s.dims, s.n_frames, s.rate_mode) == ("shot", "px", 2, 3, "TIME")
     f, v = keys(ob, "Brow", 0)
@@ -718,8 +724,8 @@ def test_import_track_data_from_memory(scene):
     assert "Imported shot: 2 markers, 3 frames" in res.message
     assert np.isnan(tr.positions[1, 0, 0])  # the caller's track is untouched
     with pytest.raises(FaceLBSError, match="neutral frame 3 is outside"):
-        pipeline.import_track_data(ob, tr, neutral_frame=3)
-    pipeline.import_track_data(ob, tr, align="NONE", set_scene_rate=True)
+        pipeline.import_track_data(ob, tr, neutral_frame=3, reduce_keys=False)
+    pipeline.import_track_data(ob, tr, align="NONE", set_scene_rate=True, reduce_keys=False)
     assert scene.render.fps == 25
     np.testing.assert_allclose(keys(ob, "Chin", 2)[0], [1, 2, 3])
 
@@ -795,7 +801,7 @@ def test_operator_dialog_and_cli_come_from_import_options(scene):
     for f, opt in option_fields():
         p = rna[f.name]
         assert p.name == opt.label and p.description == opt.description, f.name
-        assert p.default == f.default, f.name
+        assert p.default == pytest.approx(f.default, rel=1e-7) if f.type == "float" else p.default == f.default, f.name
         if opt.items:
             assert [i.identifier for i in p.enum_items] == [i[0] for i in opt.items], f.name
     # The operator's values make exactly the options, and a changed value comes through.

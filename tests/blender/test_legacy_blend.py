@@ -81,7 +81,7 @@ def test_legacy_file_opens_with_its_takes_and_user_data(legacy):
 def test_legacy_file_rebakes_to_the_same_keys(legacy):
     ob, ref = legacy
     take = str(ref["active"])
-    res = pipeline.bake(ob)
+    res = pipeline.bake(ob, reduce_keys=False)  # keyed as 0.1.0 keyed it: one key per sample
     assert len(res.info["keys"]) > 0
     _check_keys(ob, ref)
     for t in ref["takes"]:

@@ -44,7 +44,9 @@ def stripped(name):
 def import_3d(tmp_path, ob, names, pos, name="take3d"):
     csv = write_wide_csv(tmp_path / f"{name}.csv", names, pos, rate=30.0)
     activate(ob)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False, reduce_keys=False) == {
+        "FINISHED"
+    }
     return csv
 
 

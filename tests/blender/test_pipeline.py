@@ -52,6 +52,8 @@ def import_take(
     activate(ob)
     # Random synthetic markers have no rigid head to stabilize: they are used as they are.
     options.setdefault("stabilize", False)
+    # One key per sample, so the checks against the numpy reference can be exact.
+    options.setdefault("reduce_keys", False)
     assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", neutral_frame=neutral, **options) == {
         "FINISHED"
     }
@@ -448,11 +450,11 @@ def test_missing_file_is_a_clear_error(scene, tmp_path):
     ob = make_face(scene)
     missing = tmp_path / "no_such_take.csv"
     with pytest.raises(RuntimeError) as err:
-        bpy.ops.facelbs.import_track(filepath=str(missing))
+        bpy.ops.facelbs.import_track(filepath=str(missing), reduce_keys=False)
     assert "no_such_take.csv" in str(err.value)
     assert "Traceback" not in str(err.value)
     with pytest.raises(FaceLBSError, match="no_such_take.csv"):
-        pipeline.import_track(ob, missing)
+        pipeline.import_track(ob, missing, reduce_keys=False)
     assert not ob.facelbs.has_track and not ob.children
 
 
@@ -461,7 +463,7 @@ def test_bad_csv_is_a_clear_error(scene, tmp_path):
     bad = tmp_path / "broken_take.csv"
     bad.write_text("Frame,Time,A_X,A_Y,A_Z\n0,0.0,0.1,0.2,0.3\n1,0.0333,0.1,oops,0.3\n")
     with pytest.raises(RuntimeError) as err:
-        bpy.ops.facelbs.import_track(filepath=str(bad))
+        bpy.ops.facelbs.import_track(filepath=str(bad), reduce_keys=False)
     msg = str(err.value)
     assert "broken_take.csv" in msg and "Traceback" not in msg
     assert not ob.facelbs.has_track and not ob.children
@@ -489,7 +491,7 @@ def test_bad_arguments_are_clear_errors(scene, tmp_path):
     assert "Traceback" not in str(err.value)
     assert not [g for g in ob.vertex_groups if g.name.startswith("FP.")]
     with pytest.raises(RuntimeError, match="neutral frame 40"):
-        bpy.ops.facelbs.import_track(filepath=str(csv), neutral_frame=40)
+        bpy.ops.facelbs.import_track(filepath=str(csv), neutral_frame=40, reduce_keys=False)
     assert len(pipeline.marker_empties(ob)) == len(names)  # the previous import is intact
     vgroups.write_groups(ob, {"Empty": np.zeros(len(rest))})
     with pytest.raises(FaceLBSError, match="'Empty'"):
@@ -535,7 +537,7 @@ def test_import_makes_native_marker_and_feature_point_empties(scene, tmp_path):
     assert (s.n_frames, s.rate, s.dims, s.neutral_frame, s.rate_from_file) == (12, 30.0, 3, 0, True)
     assert (s.key_frame_start, s.key_frame_end, s.frame_step) == (1.0, 12.0, 1.0)
 
-    res = pipeline.import_track(ob, csv)
+    res = pipeline.import_track(ob, csv, reduce_keys=False)
     for part in ("5 markers", "12 frames", "30 Hz", "units", "0.0% gaps"):
         assert part in res.message
     # Re-import replaced the empties and their actions: nothing doubled.
@@ -550,7 +552,7 @@ def test_2d_track_maps_to_the_front_plane(scene, tmp_path):
     names = ["Brow", "Chin"]
     pos2 = np.array([[[0.1, 0.2], [-0.1, -0.3]], [[0.12, 0.25], [-0.1, -0.35]], [[0.15, 0.2], [-0.05, -0.3]]])
     csv = write_wide_csv(tmp_path / "flat.csv", names, pos2)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE") == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", reduce_keys=False) == {"FINISHED"}
     assert ob.facelbs.dims == 2
     mk = pipeline.marker_empties(ob)
     for j, m in enumerate(names):
@@ -789,5 +791,5 @@ def test_marker_names_blender_cannot_hold_are_refused(scene, tmp_path):
     long_name = "Marker" + "x" * 60
     csv = write_wide_csv(tmp_path / "long_names.csv", ["Jaw", long_name], np.zeros((3, 2, 3)))
     with pytest.raises(RuntimeError, match="too long") as err:
-        bpy.ops.facelbs.import_track(filepath=str(csv))
+        bpy.ops.facelbs.import_track(filepath=str(csv), reduce_keys=False)
     assert long_name[:20] in str(err.value) and not ob.children

@@ -60,7 +60,7 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
     assert nose_tip[2] > np.percentile(rest[:, 2], 30) and abs(nose_tip[0]) < 0.05 * np.ptp(rest[:, 0])
     assert np.ptp(rest[:, 2]) > np.ptp(rest[:, 1])  # taller than deep
 
-    res = pipeline.import_track(ob, shared_data / TAKE, align="AUTO", units="CM", up_axis="Y")
+    res = pipeline.import_track(ob, shared_data / TAKE, align="AUTO", units="CM", up_axis="Y", reduce_keys=False)
     st = ob.facelbs
     names = [m.name for m in st.markers]
     assert len(names) == 41 and st.units == "cm" and st.n_frames == 1499
@@ -128,7 +128,9 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
 
 def test_animface_head_motion_is_taken_out_and_can_be_replayed(scene, shared_data, face):
     ob = face
-    res = pipeline.import_track(ob, shared_data / TAKE, align="AUTO", units="CM", up_axis="Y", head_motion="EMPTY")
+    res = pipeline.import_track(
+        ob, shared_data / TAKE, align="AUTO", units="CM", up_axis="Y", head_motion="EMPTY", reduce_keys=False
+    )
     st = ob.facelbs
     stab = res.info["retarget"].stab
     # The actor's head turned: stabilization removed rotations of a few degrees.

@@ -107,3 +107,20 @@ def test_another_take_playing_gets_the_whole_bake(baked, tmp_path):
     pipeline.set_take(ob, first)
     ob.facelbs.take = "take2"  # the track now names take2, the Key plays the first one
     assert pipeline.bake(ob, groups=[f"FP.{names[0]}.X"]).info["partial"] is False
+
+
+def test_reduced_curves_rebake_as_the_whole_bake_keys_them(scene, tmp_path):
+    ob = make_face(scene)
+    rest, names, pos, _ = import_take(scene, tmp_path, ob, n_frames=90, reduce_keys=True, key_tolerance=0.5)
+    assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
+    red = pipeline.bake(ob).info["reduced"]
+    assert red is not None and red.fraction < 1.0
+    e = pipeline.marker_empties(ob)[names[2]]
+    at, val = anim.read_fcurve(e, "location", 0)
+    anim.write_fcurve(e, "location", 0, at, val + 0.3 * np.sin(at / 7.0))
+    res = pipeline.bake(ob, markers=[names[2]])
+    assert res.info["partial"] and res.info["keys"] == [f"FaceLBS.{names[2]}.X"]
+    partial = own_keys(ob)
+    assert pipeline.bake(ob).info["partial"] is False
+    assert not changed(own_keys(ob), partial)  # the whole bake keys exactly what the partial one did
+    assert pipeline.bake(ob, markers=names).info["keys"] == []

@@ -159,7 +159,7 @@ def import_2d(tmp_path, ob, names, pixels, *, depth="SURFACE", y_down=False, nam
     pg.y_down = y_down
     csv = write_wide_csv(tmp_path / f"{name}.csv", names, pixels, rate=30.0)
     activate(ob)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="AUTO", **options) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="AUTO", **options, reduce_keys=False) == {"FINISHED"}
     return pipeline.sample_markers(ob)
 
 
@@ -240,7 +240,9 @@ def test_zero_depth_reproduces_the_3d_takes_xz_motion(scene, tmp_path, y_down):
     size = float(np.ptp(pos, axis=(0, 1)).max())
     # The 3D result: the same take imported as 3D, coordinates already face-local.
     csv3 = write_wide_csv(tmp_path / "take3d.csv", NAMES, pos, rate=30.0)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv3), align="NONE", stabilize=False) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv3), align="NONE", stabilize=False, reduce_keys=False) == {
+        "FINISHED"
+    }
     ref = pipeline.sample_markers(ob)
     assert rel(ref, pos, size) < 1e-6
     # Its feature points are the nearest vertices of the neutral markers: here those very points.
@@ -418,7 +420,7 @@ def test_movie_clip_goes_through_the_2d_lift(scene, tmp_path):
     clipmod.write_clip_tracks(c, Track(names=NAMES, positions=px, rate=30.0, first_frame=1, units="px", up_axis="Y"))
     ob.facelbs_mapping.depth_2d = "SURFACE"
     activate(ob)
-    assert bpy.ops.facelbs.import_clip(clip=c.name, align="AUTO") == {"FINISHED"}
+    assert bpy.ops.facelbs.import_clip(clip=c.name, align="AUTO", reduce_keys=False) == {"FINISHED"}
     got = pipeline.sample_markers(ob)
     size = float(np.ptp(pos, axis=(0, 1)).max())
     # Movie-clip markers are float32 fractions of the frame: ~1e-7 of a pixel scale.
@@ -487,7 +489,7 @@ def test_align_none_keeps_the_plain_front_plane(scene, tmp_path):
     _neutral, pos, _bvh = generic_take(ob)
     px = to_pixels(pos)
     csv = write_wide_csv(tmp_path / "plain.csv", NAMES, px, rate=30.0)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE") == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", reduce_keys=False) == {"FINISHED"}
     got = pipeline.sample_markers(ob)
     np.testing.assert_allclose(got[..., 0], px[..., 0], rtol=1e-6)
     np.testing.assert_allclose(got[..., 2], px[..., 1], rtol=1e-6)
@@ -588,5 +590,5 @@ def test_bad_input_is_refused(scene, tmp_path):
     csv = write_wide_csv(tmp_path / "clash.csv", NAMES, px, rate=30.0)
     activate(ob)
     with pytest.raises(RuntimeError, match="clash.csv.*both map to feature point 'M00'"):
-        bpy.ops.facelbs.import_track(filepath=str(csv), align="AUTO")
+        bpy.ops.facelbs.import_track(filepath=str(csv), align="AUTO", reduce_keys=False)
     assert not ob.facelbs.has_track and not pipeline.marker_empties(ob)

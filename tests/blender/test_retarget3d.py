@@ -108,7 +108,7 @@ def setup(scene, tmp_path, k=0, s=1.0, seed=0, head=True, still=0):
 
 
 def run_import(csv, **options):
-    return bpy.ops.facelbs.import_track(filepath=str(csv), **options)
+    return bpy.ops.facelbs.import_track(filepath=str(csv), **options, reduce_keys=False)
 
 
 # ---------------------------------------------------------------- alignment + stabilization
@@ -317,7 +317,9 @@ def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(
 def test_neutral_range_and_user_stable_markers(scene, tmp_path):
     c = setup(scene, tmp_path, k=2, s=1.0, seed=5, still=6)
     picked = "ForeHead_L, ForeHead_M, ForeHead_R, Nose_Bridge"
-    res = pipeline.import_track(c.ob, c.csv, align="AUTO", neutral_frame=0, neutral_frame_end=5, stable_markers=picked)
+    res = pipeline.import_track(
+        c.ob, c.csv, align="AUTO", neutral_frame=0, neutral_frame_end=5, stable_markers=picked, reduce_keys=False
+    )
     st = c.ob.facelbs
     assert (st.neutral_frame, st.neutral_frame_end) == (0, 5)
     assert st.stable_markers == picked
@@ -343,9 +345,9 @@ def test_neutral_range_and_user_stable_markers(scene, tmp_path):
     with pytest.raises(RuntimeError, match="neutral range 8-4 ends before it starts"):
         run_import(c.csv, neutral_frame=8, neutral_frame_end=4)
     with pytest.raises(FaceLBSError, match="neutral range end 40 is outside the take"):
-        pipeline.import_track(c.ob, c.csv, neutral_frame_end=40)
+        pipeline.import_track(c.ob, c.csv, neutral_frame_end=40, reduce_keys=False)
     with pytest.raises(FaceLBSError, match="cannot stabilize on the stable markers given: .*at least 3"):
-        pipeline.import_track(c.ob, c.csv, stable_markers="ForeHead_L, ForeHead_M")
+        pipeline.import_track(c.ob, c.csv, stable_markers="ForeHead_L, ForeHead_M", reduce_keys=False)
 
 
 def test_axis_overrides(scene, tmp_path):
@@ -360,18 +362,18 @@ def test_axis_overrides(scene, tmp_path):
     # An orientation that turns the face upside down is what the user asked for: it is used (and fits badly).
     up, fwd = name.split("_UP_")
     flipped = f"{up[1:] if up.startswith('-') else '-' + up}_UP_{fwd}"
-    res = pipeline.import_track(c.ob, c.csv, orientation=flipped)
+    res = pipeline.import_track(c.ob, c.csv, orientation=flipped, reduce_keys=False)
     assert st.align_orientation == flipped
     assert any("fit" in w or "name" in w for w in res.warnings)
     # The capture's stated up axis is only a preference: a wrong one does not break a clean fit.
     assert run_import(c.csv, up_axis="Y") == {"FINISHED"}
     assert st.align_orientation == name
     with pytest.raises(FaceLBSError, match="orientation 'UP_Y' is not like"):
-        pipeline.import_track(c.ob, c.csv, orientation="UP_Y")
+        pipeline.import_track(c.ob, c.csv, orientation="UP_Y", reduce_keys=False)
     with pytest.raises(FaceLBSError, match="gain must be a number >= 0"):
-        pipeline.import_track(c.ob, c.csv, gain=-1.0)
+        pipeline.import_track(c.ob, c.csv, gain=-1.0, reduce_keys=False)
     with pytest.raises(FaceLBSError, match="unknown head motion"):
-        pipeline.import_track(c.ob, c.csv, head_motion="PARENT")
+        pipeline.import_track(c.ob, c.csv, head_motion="PARENT", reduce_keys=False)
 
 
 def test_mesh_imported_y_up_is_found(scene, tmp_path):
@@ -397,7 +399,7 @@ def test_local_proportions_scale_each_markers_motion(scene, tmp_path):
     wide = c.rest * np.array([1.3, 1.0, 1.0])
     c.ob.data.vertices.foreach_set("co", wide.astype(np.float32).ravel())
     c.ob.data.update()
-    res = pipeline.import_track(c.ob, c.csv, local_scale=True)
+    res = pipeline.import_track(c.ob, c.csv, local_scale=True, reduce_keys=False)
     st = c.ob.facelbs
     rt = res.info["retarget"]
     assert st.local_scale
@@ -409,7 +411,7 @@ def test_local_proportions_scale_each_markers_motion(scene, tmp_path):
     pos = empties_positions(c.ob)
     expect = want[None, :, None] * (c.E @ (rt.sim.s * rt.sim.R @ c.sim.R.T / c.sim.s).T)
     assert np.abs((pos - pos[0]) - expect).max() < 1e-5 * c.size
-    plain = pipeline.import_track(c.ob, c.csv, local_scale=False).info["retarget"]
+    plain = pipeline.import_track(c.ob, c.csv, local_scale=False, reduce_keys=False).info["retarget"]
     assert plain.ratios is None and not st.local_scale
 
 

@@ -34,7 +34,9 @@ def _two_sheets(scene):
 def _import(ob, tmp_path, names, pos, rate=30.0):
     csv = write_wide_csv(tmp_path / "take.csv", names, pos, rate=rate)
     # stabilize=False: these synthetic markers have no rigid head set
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False, reduce_keys=False) == {
+        "FINISHED"
+    }
 
 
 @pytest.mark.parametrize("method", ["EUCLIDEAN", "GEODESIC"])

@@ -46,7 +46,9 @@ def _takes(rest):
 def _import(tmp_path, ob, names, pos, stem, **options):
     csv = write_wide_csv(tmp_path / f"{stem}.csv", names, pos)
     activate(ob)
-    assert bpy.ops.facelbs.import_track(filepath=str(csv), align="NONE", stabilize=False, **options) == {"FINISHED"}
+    assert bpy.ops.facelbs.import_track(
+        filepath=str(csv), align="NONE", stabilize=False, **options, reduce_keys=False
+    ) == {"FINISHED"}
     return csv
 
 
@@ -191,7 +193,7 @@ def test_takes_without_user_animation_and_errors(scene, tmp_path):
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     csv_b = write_wide_csv(tmp_path / "second.csv", names, pos_b)
-    pipeline.import_track(ob, csv_b, align="NONE", stabilize=False, take_name="B")
+    pipeline.import_track(ob, csv_b, align="NONE", stabilize=False, take_name="B", reduce_keys=False)
     pipeline.bake(ob)
     key = ob.data.shape_keys
     adt = key.animation_data

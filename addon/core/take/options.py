@@ -112,6 +112,7 @@ SECTIONS = (
     ("gaps", "Gaps & Jitter"),
     ("timing", "Timing"),
     ("markers", "Markers"),
+    ("keys", "Keyframes"),
 )
 
 
@@ -360,6 +361,27 @@ class ImportOptions:
         section="markers",
         items=UNITS_ITEMS,
         description="Units of the coordinates (a label; the values are not scaled)",
+    )
+
+    # Keyframes
+    reduce_keys: bool = _opt(
+        True,
+        label="Reduce Keys",
+        section="keys",
+        description="Key the marker curves (and the bake's shape-key curves) only where a line between keys "
+        "would stray more than the tolerance from the samples; rests near 0 become exactly 0",
+    )
+    key_tolerance: float = _opt(
+        0.05,
+        nonnegative=True,
+        what="key tolerance",
+        label="Tolerance %",
+        section="keys",
+        min=0.0,
+        soft_max=1.0,
+        active_if="reduce_keys",
+        description="The largest change reducing the keys may make, along any axis, in per cent of the "
+        "face's size (the diagonal of its bounding box)",
     )
 
     def __post_init__(self):

@@ -115,7 +115,8 @@ def _sweep(x, work, allow, present, forced):
 def reduce_keys(x, y, tol, *, rest=False, min_rest=MIN_REST) -> Reduced:
     """The samples to key of curves y (F, C) sampled at frames x (F,) (NaN: no sample there).
 
-    tol: scalar or (C,), the largest |error| allowed at any sample. rest: runs of at least min_rest
+    tol: scalar or (C,), the largest |error| allowed at any sample, also once the keys are rounded to
+    float32 (Blender's keyframes). rest: runs of at least min_rest
     samples within tol of 0 become exactly 0 there (their two ends kept, so the key is 0 all along).
     The first and last sample of each curve, and the samples next to a missing one, are always kept.
     """
@@ -131,6 +132,9 @@ def reduce_keys(x, y, tol, *, rest=False, min_rest=MIN_REST) -> Reduced:
         raise FaceLBSError("reduce_keys needs strictly increasing frames")
     present = np.isfinite(y)
     work = np.where(present, y, 0.0)
+    # Keys are stored in float32: what rounding to it may add comes off the tolerance, so it holds there.
+    big = np.abs(work).max(axis=0) if F else np.zeros(C)
+    tol = np.maximum(tol - 4 * np.finfo(np.float32).eps * big, 0.0)
     allow = np.broadcast_to(tol, (F, C)).copy()
     kept = np.zeros((F, C), bool)
     if rest:
@@ -150,3 +154,20 @@ def reduce_keys(x, y, tol, *, rest=False, min_rest=MIN_REST) -> Reduced:
     err = np.where(present, np.abs(y - _interpolated(x, work, kept)), 0.0)
     values = np.where(kept, work, np.nan)
     return Reduced(kept, values, err.max(axis=0) if F else np.zeros(C), int(present.sum()))
+
+
+def key_tolerance(reduce, percent, size) -> float | None:
+    """The tolerance in the face's units for a tolerance in per cent of its size; None: no reduction."""
+    if not reduce:
+        return None
+    return float(percent) / 100.0 * float(size)
+
+
+def reduction_note(what, red, size) -> str:
+    """'marker keys: 9.6 % of 184,377 samples kept, within 0.05 % of the face size' ('' for none)."""
+    if red is None or red.n_samples == 0:
+        return ""
+    worst = float(red.error.max()) if red.error.size else 0.0
+    pct = f"{100 * worst / size:.3g} %" if size > 0 else f"{worst:.3g}"
+    kept = f"{100 * red.fraction:.1f} % of {red.n_samples:,} samples kept"
+    return f"{what} keys: {kept}, largest change {pct} of the face size"

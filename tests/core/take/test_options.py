@@ -25,7 +25,7 @@ def test_every_option_has_words_a_section_and_a_valid_default():
             assert f.default in [i[0] for i in opt.items], f.name
         if opt.active_if:
             assert opt.active_if in O.OPTION_NAMES, f.name
-    assert len(O.OPTION_NAMES) == 26
+    assert len(O.OPTION_NAMES) == 28
 
 
 @pytest.mark.parametrize(
