@@ -149,7 +149,19 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--mask-group", default="", metavar="GROUP", help="only this vertex group's vertices are clustered")
     ap.add_argument("--take-name", metavar="NAME", help="name of the take (and its action FaceLBS.NAME)")
     add_import_options(ap)
+    ap.add_argument(
+        "--no-reduce",
+        dest="reduce_keys",
+        action="store_false",
+        default=None,
+        help="one key per sample on the marker and shape-key curves (the same as --no-reduce-keys)",
+    )
     ap.add_argument("--out", metavar="RESULT.blend", help="save the baked scene here")
+    ap.add_argument(
+        "--compress",
+        action="store_true",
+        help="save --out compressed (Blender's own compression: any Blender opens it, a few times smaller)",
+    )
     ap.add_argument(
         "--render",
         metavar="OUT",
@@ -816,7 +828,7 @@ def main(argv=None) -> int:
         if args.out:
             os.makedirs(os.path.dirname(args.out), exist_ok=True)
             try:
-                bpy.ops.wm.save_as_mainfile(filepath=args.out, check_existing=False)
+                bpy.ops.wm.save_as_mainfile(filepath=args.out, check_existing=False, compress=args.compress)
             except RuntimeError as err:
                 raise UsageError(f"--out: {args.out}: cannot save: {_one_line(err)}") from None
             log("save", f"{args.out} (frames {scene.frame_start}-{scene.frame_end}; plays without the add-on)")

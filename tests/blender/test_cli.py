@@ -435,3 +435,28 @@ def test_arguments_come_after_a_double_dash(cli):
     assert facelbs.parse_frames("10-20") == (10, 20) and facelbs.parse_frames("7") == (7, 7)
     with pytest.raises(facelbs.UsageError):
         facelbs.parse_frames("a-b")
+
+
+def _curve_keys(path) -> int:
+    """Keyframes on the FaceLBS shape-key curves of a saved .blend (opened in this process)."""
+    from bpy_extras import anim_utils
+
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    act = bpy.data.actions["FaceLBS.cli_take"]
+    bag = anim_utils.action_get_channelbag_for_slot(act, act.slots[0])
+    return sum(len(fc.keyframe_points) for fc in bag.fcurves if fc.data_path.startswith('key_blocks["FaceLBS.'))
+
+
+def test_cli_no_reduce_keys_every_sample_and_compress_saves_compressed(inputs):
+    d = inputs["dir"]
+    common = ("--mesh", inputs["obj"], "--track", inputs["csv"], "--align", "NONE", "--take-name", "cli_take")
+    every, packed = d / "every.blend", d / "packed.blend"
+    for extra in (("--no-reduce", "--out", every), ("--compress", "--key-tolerance", "0.5", "--out", packed)):
+        proc = run_cli(*common, *extra)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "shape-key keys:" in proc.stdout and "samples kept" in proc.stdout
+    assert every.read_bytes()[:7] == b"BLENDER"
+    assert packed.read_bytes()[:4] == b"\x28\xb5\x2f\xfd"  # zstd: Blender's compressed .blend
+    n_every, n_packed = _curve_keys(every), _curve_keys(packed)
+    assert n_every % 24 == 0 and n_packed < n_every  # 24 samples per key without reduction
+    bpy.ops.wm.read_factory_settings(use_empty=True)
