@@ -503,6 +503,8 @@ def bench_clusters_smooth(ctx):
     ]
 
 
+from bench_takes import bench_playback, bench_reduce_animface, bench_take_size  # noqa: E402
+
 BENCHMARKS = [
     bench_c3d_load,
     bench_video,
@@ -512,6 +514,9 @@ BENCHMARKS = [
     bench_bake,
     bench_rebake,
     bench_clusters_smooth,
+    bench_reduce_animface,
+    bench_take_size,
+    bench_playback,
 ]
 
 SETUP = (bench_import, bench_clusters_paper)

@@ -144,6 +144,11 @@ class FACELBS_PT_main(bpy.types.Panel):
         row.prop(s, "live", text="Live", toggle=True, icon="REC" if s.live else "RADIOBUT_OFF")
         if s.live and s.live_status:
             box.label(text=s.live_status, icon="INFO")
+        row = box.row(align=True)
+        row.prop(s, "reduce_keys")
+        sub = row.row(align=True)
+        sub.active = s.reduce_keys
+        sub.prop(s, "key_tolerance", text="Tolerance %")
         if s.n_keys:
             box.label(text=f"{s.n_keys} keys, frames {s.bake_frame_start:g}-{s.bake_frame_end:g}")
         else:

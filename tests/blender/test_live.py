@@ -134,6 +134,16 @@ def test_renamed_face_stays_live_and_a_deleted_one_stops(live_face):
     settle()
     assert [h[1] for h in live.history[n:]] == [[f"FaceLBS.{names[0]}.Y"]]
     assert [f.name for f in live.armed_faces()] == ["Renamed"]
+    # Out of the scene: nothing happens to it; back in, it is live again.
+    scene = bpy.context.scene
+    scene.collection.objects.unlink(ob)
+    g.add([6], 0.9, "REPLACE")
+    settle()
+    assert len(live.history) == n + 1
+    scene.collection.objects.link(ob)
+    g.add([6], 0.8, "REPLACE")
+    settle()
+    assert [h[1] for h in live.history[n:]] == [[f"FaceLBS.{names[0]}.Y"]] * 2
     bpy.data.objects.remove(ob)
     settle()
     assert live.armed_faces() == []

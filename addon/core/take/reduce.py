@@ -18,6 +18,8 @@ from ..errors import FaceLBSError
 
 # A rest shorter than this many samples is a curve crossing 0, not a rest: not worth a key at each end.
 MIN_REST = 4
+# Frames per stretch swept side by side (see _chunked_sweep).
+_CHUNK = 256
 
 
 @dataclass
@@ -37,21 +39,25 @@ class Reduced:
         return float(self.kept.sum() / self.n_samples) if self.n_samples else 1.0
 
 
-def _interpolated(x, work, kept):
-    """(F, C) the polyline through the kept samples of each column, at every sample (NaN outside)."""
-    F, C = work.shape
-    idx = np.arange(F)[:, None]
-    prev = np.maximum.accumulate(np.where(kept, idx, -1), axis=0)
-    nxt = np.minimum.accumulate(np.where(kept, idx, F)[::-1], axis=0)[::-1]
-    inside = (prev >= 0) & (nxt < F)
-    p, n = np.clip(prev, 0, F - 1), np.clip(nxt, 0, F - 1)
-    cols = np.arange(C)[None, :]
-    x0, x1 = x[p], x[n]
-    span = np.where(n > p, x1 - x0, 1.0)
-    t = np.where(n > p, (x[:, None] - x0) / span, 0.0)
-    y0 = work[p, cols]
-    out = y0 + (work[n, cols] - y0) * t
-    return np.where(inside, out, np.nan)
+def _largest_error(x, y, work, kept) -> np.ndarray:
+    """(C,) the largest |polyline through the kept samples of work - y| over each column's samples."""
+    out = np.zeros(y.shape[1])
+    for c in range(y.shape[1]):
+        k, ok = kept[:, c], np.isfinite(y[:, c])
+        if k.any():
+            out[c] = np.abs(np.interp(x[ok], x[k], work[k, c]) - y[ok, c]).max()
+    return out
+
+
+def _ends(present) -> np.ndarray:
+    """(F, C) bool: each column's first and last present sample."""
+    F, C = present.shape
+    out = np.zeros_like(present)
+    has = present.any(axis=0)
+    cols = np.flatnonzero(has)
+    out[present.argmax(axis=0)[has], cols] = True
+    out[F - 1 - present[::-1].argmax(axis=0)[has], cols] = True
+    return out
 
 
 def _rests(near, min_rest):
@@ -73,10 +79,11 @@ def _rests(near, min_rest):
 
 
 def _sweep(x, work, allow, present, forced):
-    """The keys, in one pass down the frames for all curves at once: a curve's stretch from its last key
-    goes on while some line from that key through the new sample passes within the allowance of every
-    sample since (the slopes still possible narrow to a cone); the sample before the first one that
-    leaves the cone becomes the next key. Forced samples are keys whatever the cone."""
+    """The keys, in one pass down the rows for all columns at once (x: (F, C), each column's frames): a
+    curve's stretch from its last key goes on while some line from that key through the new sample
+    passes within the allowance of every sample since (the slopes still possible narrow to a cone);
+    the sample before the first one that leaves the cone becomes the next key. Forced samples and each
+    column's first are keys whatever the cone."""
     F, C = work.shape
     kept = np.zeros((F, C), bool)
     kx, ky = np.zeros(C), np.zeros(C)
@@ -98,7 +105,7 @@ def _sweep(x, work, allow, present, forced):
             key = p & (forced[j] | ~started)
             if key.any():
                 kept[j, key] = True
-                kx[key], ky[key] = xj, yj[key]
+                kx[key], ky[key] = xj[key], yj[key]
                 lo[key], hi[key] = -np.inf, np.inf
                 started |= key
             narrow = p & ~key
@@ -110,6 +117,29 @@ def _sweep(x, work, allow, present, forced):
             px, py = np.where(p, xj, px), np.where(p, yj, py)
             prow = np.where(p, j, prow)
     return kept
+
+
+def _chunked_sweep(x, work, allow, present, forced, rows=_CHUNK):
+    """_sweep on stretches of ``rows`` frames side by side, the frame between two stretches a key of
+    both (a handful of keys more per curve), so the sweep's Python loop runs over rows, not F, frames."""
+    F, C = work.shape
+    if F <= 2 * rows:
+        return _sweep(np.repeat(x[:, None], C, axis=1), work, allow, present, forced)
+    K = -(-(F - 1) // rows)
+    at = np.arange(K)[:, None] * rows + np.arange(rows + 1)[None, :]  # (K, rows + 1), overlapping by one
+    inside = at < F
+    at = np.minimum(at, F - 1)
+
+    def side_by_side(a):  # (F, C) -> (rows + 1, K * C), stretch k's curve c in column k * C + c
+        return a[at].transpose(1, 0, 2).reshape(rows + 1, K * C)
+
+    P = side_by_side(present) & np.repeat(inside.T, C, axis=1)
+    X = np.repeat(x[at].T, C, axis=1)
+    kept = _sweep(X, side_by_side(work), side_by_side(allow), P, side_by_side(forced) | _ends(P))
+    out = np.zeros((F, C), bool)
+    k3 = kept.reshape(rows + 1, K, C).transpose(1, 0, 2)  # (K, rows + 1, C)
+    out[at[inside]] = k3[inside]  # the shared frames agree: a key of both stretches or of neither
+    return out
 
 
 def reduce_keys(x, y, tol, *, rest=False, min_rest=MIN_REST) -> Reduced:
@@ -143,17 +173,13 @@ def reduce_keys(x, y, tol, *, rest=False, min_rest=MIN_REST) -> Reduced:
         allow = np.where(inside, tol - np.abs(work), allow)
         work = np.where(inside, 0.0, work)
         kept |= edge
-    cum = np.cumsum(present, axis=0)
-    first = present & (cum == 1)
-    last = present & (cum == cum[-1:])
     gap_edge = np.zeros_like(present)
     gap_edge[1:] |= present[1:] & ~present[:-1]
     gap_edge[:-1] |= present[:-1] & ~present[1:]
-    kept = (kept | first | last | gap_edge) & present
-    kept |= _sweep(x, work, allow, present, kept)
-    err = np.where(present, np.abs(y - _interpolated(x, work, kept)), 0.0)
+    kept = (kept | _ends(present) | gap_edge) & present
+    kept |= _chunked_sweep(x, work, allow, present, kept)
     values = np.where(kept, work, np.nan)
-    return Reduced(kept, values, err.max(axis=0) if F else np.zeros(C), int(present.sum()))
+    return Reduced(kept, values, _largest_error(x, y, work, kept), int(present.sum()))
 
 
 def key_tolerance(reduce, percent, size) -> float | None:

@@ -43,7 +43,8 @@ def test_error_is_bounded_at_every_sample(seed):
 def test_a_line_keeps_its_ends_and_a_smooth_curve_few_keys():
     x = np.arange(600.0)
     line = reduce_keys(x, (0.3 * x - 2)[:, None], 1e-3)
-    assert line.kept[:, 0].sum() == 2 and line.error[0] < 1e-9
+    # Its ends, and the frames where the sweep's stretches of 256 frames meet.
+    assert line.kept[:, 0].sum() == 2 + (600 - 1) // 256 and line.error[0] < 1e-9
     # A slow 60 Hz sway held to half a per cent of its size: about one sample in fifteen (the chord of
     # a sine errs by A w^2 h^2 / 8: h = 0.32 s here).
     smooth = np.sin(2 * np.pi * 0.1 * x / 60.0)[:, None]
