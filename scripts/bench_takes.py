@@ -148,13 +148,17 @@ def bench_take_size(ctx):
     return rows
 
 
-def _playback_ms(scene, frames) -> float:
-    """ms per frame of frame_set over the given frames (each one a full evaluation of what animates)."""
-    scene.frame_set(int(frames[0]))
-    t0 = time.perf_counter()
-    for f in frames:
-        scene.frame_set(int(f))
-    return 1e3 * (time.perf_counter() - t0) / len(frames)
+def _playback_ms(scene, frames, passes=3) -> float:
+    """ms per frame of frame_set over the given frames (each one a full evaluation of what animates),
+    the best of a few passes (a busy machine only ever slows it down)."""
+    best = float("inf")
+    for _ in range(passes):
+        scene.frame_set(int(frames[-1]))
+        t0 = time.perf_counter()
+        for f in frames:
+            scene.frame_set(int(f))
+        best = min(best, 1e3 * (time.perf_counter() - t0) / len(frames))
+    return best
 
 
 def _armature_route(ob, names, dF, frames):
