@@ -9,12 +9,12 @@
 
 from __future__ import annotations
 
-import sys
 import time
 from pathlib import Path
 
 import bpy
 import numpy as np
+from bench_common import Row, face_grid, remove_object, say
 
 from addon.blender import anim, pipeline, vgroups
 from addon.blender.faceobjects import bbox_diagonal
@@ -27,22 +27,11 @@ PLAYBACK_FRAMES = 48  # frames evaluated per playback figure, spread over the ta
 ROOT_BONE = "FaceLBS.root"
 
 
-def _bench():
-    """The runner (bench.py, usually __main__): its Row, face_grid and helpers."""
-    main = sys.modules.get("__main__")
-    if main is not None and hasattr(main, "Row") and hasattr(main, "face_grid"):
-        return main
-    import bench
-
-    return bench
-
-
 def bench_reduce_animface(ctx):
     """Samples kept by reduce_keys (default tolerance) on the real AnimFace takes, markers and shape keys."""
-    b = _bench()
     mesh = SHARED / "meshes" / "mediapipe_canonical_face_model.obj"
     if not mesh.exists():
-        b.say("reduce_animface: ../shared/data not found, skipped")
+        say("reduce_animface: ../shared/data not found, skipped")
         return []
     rows = []
     scene = bpy.context.scene
@@ -64,7 +53,7 @@ def bench_reduce_animface(ctx):
             t_bake = time.perf_counter() - t0
             for what, red, t in (("marker", mk, t_import), ("shape-key", keys, t_bake)):
                 rows.append(
-                    b.Row(
+                    Row(
                         f"reduce_keys AnimFace {take}: {what} keys {100 * red.fraction:.1f} % kept (goal <= 10 %)",
                         t,
                         notes=[]
@@ -79,13 +68,13 @@ def bench_reduce_animface(ctx):
             pipeline.clear(ob)
     finally:
         scene.render.fps = fps
-        b.remove_object(ob)
+        remove_object(ob)
     return rows
 
 
 def _take_face(n):
     """A bench face of about n vertices (the take comes with _import_and_bake)."""
-    return _bench().face_grid(n)[0]
+    return face_grid(n)[0]
 
 
 def _import_and_bake(ob, track_path, reduce):
@@ -123,7 +112,6 @@ def _sizes(ctx, ob, track_path) -> tuple:
 def bench_take_size(ctx):
     """The saved .blend of the 10,000-frame take at 30k vertices: one key per sample, reduced, and compressed;
     the bench's take (marker noise 0.05 % of the face size, as large as the tolerance) and a quieter one."""
-    b = _bench()
     ob = _take_face(30_000)
     n_v = len(ob.data.vertices)
     rows = []
@@ -137,10 +125,10 @@ def bench_take_size(ctx):
             for label, goal in (("every", ""), ("reduced", "; goal >= 3x"), ("packed", ", --compress; goal >= 10x")):
                 kept = f", keys {100 * sizes['kept']:.0f} % kept" if label == "reduced" else ""
                 size = f"{label} {sizes[label]:.1f} MB ({every / sizes[label]:.1f}x smaller{goal}{kept})"
-                rows.append(b.Row(f"save a {take}: {size}", times[label]))
+                rows.append(Row(f"save a {take}: {size}", times[label]))
     finally:
         pipeline.clear(ob)
-        b.remove_object(ob)
+        remove_object(ob)
     rows[0].notes.append(
         "take size: the face with its empties written uncompressed (every: one key per sample, reduced: "
         "reduce_keys at 0.05 %) and compressed (--compress); the 100 key blocks alone are 36 MB at 30k vertices"
@@ -191,7 +179,7 @@ def _armature_route(ob, names, dF, frames):
     return face, rig
 
 
-def _playback_rows(b, ob, label, frames_all):
+def _playback_rows(ob, label, frames_all):
     """Playback of one face: its baked keys reduced and not (SMOOTH clusters), and the Armature route."""
     scene = bpy.context.scene
     frames = frames_all[np.linspace(0, len(frames_all) - 1, PLAYBACK_FRAMES).astype(int)]
@@ -207,12 +195,12 @@ def _playback_rows(b, ob, label, frames_all):
         t_arm = _playback_ms(scene, frames)
     finally:
         scene.collection.objects.link(ob)
-        b.remove_object(face)
+        remove_object(face)
         arm = rig.data
         bpy.data.objects.remove(rig)
         bpy.data.armatures.remove(arm)
     return [
-        b.Row(
+        Row(
             f"playback {label}: keys {t_every:.1f} ms/frame, reduced {t_reduced:.1f}, Armature {t_arm:.1f} "
             f"(keys / Armature {t_reduced / t_arm:.1f}x)",
             t_reduced / 1e3,
@@ -222,20 +210,19 @@ def _playback_rows(b, ob, label, frames_all):
 
 def bench_playback(ctx):
     """ms/frame playing the baked face at 10k / 30k / 100k vertices, reduced and not, beside an Armature route."""
-    b = _bench()
     rows = []
     for n in (10_000, 30_000):
         ob = _take_face(n)
         try:
             _import_and_bake(ob, ctx.track_path, True)
-            rows += _playback_rows(b, ob, f"{len(ob.data.vertices):,} vertices", pipeline.bake_frames(ob))
+            rows += _playback_rows(ob, f"{len(ob.data.vertices):,} vertices", pipeline.bake_frames(ob))
         finally:
             pipeline.clear(ob)
-            b.remove_object(ob)
+            remove_object(ob)
     ob = ctx.ob
     if not ob.facelbs.n_keys:
         pipeline.bake(ob)
-    rows += _playback_rows(b, ob, f"{len(ob.data.vertices):,} vertices", pipeline.bake_frames(ob))
+    rows += _playback_rows(ob, f"{len(ob.data.vertices):,} vertices", pipeline.bake_frames(ob))
     rows[0].notes.append(
         "playback: frame_set over 48 frames spread over the take (Blender mixes the keys whose value is not 0); "
         "Armature: one translation bone per marker on a key-less copy, SMOOTH weights, a still root bone"
