@@ -159,17 +159,13 @@ def _bake_plan(ob, names):
     return plan, warnings
 
 
-def _bake_inputs(ob, s):
-    """(names, frames, dF, held, gains, groups to key [(j, a, group)], warnings) of the face's take now."""
+def bake_inputs(ob, s):
+    """(names, frames, dF, held, gains, groups to key [(j, a, group)], warnings) of the face's take now
+    (the groups' list is empty before clusters are built)."""
     names = marker_names(ob)
     rng = neutral_sample_range(ob)
     gains = marker_gains(ob)
     plan, warnings = _bake_plan(ob, names)
-    if not plan:
-        raise FaceLBSError(
-            f"no FP.* vertex groups for the markers of {s.take!r} on {ob.name!r}: "
-            "build clusters first (FaceLBS panel, step 3)"
-        )
     empties = marker_empties(ob)
     warnings += [f"marker {m!r} has no marker empty: it contributes nothing" for m in names if m not in empties]
     frames = bake_frames(ob)
@@ -299,7 +295,9 @@ def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene
     return msg
 
 
-def bake(ob, *, scene=None, context=None, groups=None, markers=None, reduce_keys=None, key_tolerance=None) -> Result:
+def bake(
+    ob, *, scene=None, context=None, groups=None, markers=None, reduce_keys=None, key_tolerance=None, offsets=None
+) -> Result:
     """Shape keys FaceLBS.<marker>.<axis> and their value curves from the current groups and marker curves.
 
     groups / markers: the vertex groups whose weights and the markers whose curves changed since the
@@ -310,6 +308,8 @@ def bake(ob, *, scene=None, context=None, groups=None, markers=None, reduce_keys
 
     reduce_keys, key_tolerance (per cent of the face's size): fewer keys on the value curves (see
     README, "What the bake makes"); None: as the import set them (ob.facelbs), kept there if given.
+    offsets (F, M, 3): bake these instead of the markers' motion (a whole bake), e.g. what the face's
+    own shape keys leave over (shapes.solve_shapes, residual='LBS').
     """
     check_face(ob)
     s = check_track(ob)
@@ -320,11 +320,22 @@ def bake(ob, *, scene=None, context=None, groups=None, markers=None, reduce_keys
             raise FaceLBSError(f"key_tolerance must be a number >= 0 (% of the face size), got {key_tolerance!r}")
         s.key_tolerance = float(key_tolerance)
     scene = scene if scene is not None else bpy.context.scene
-    if groups and not markers:
+    if groups and not markers and offsets is None:
         part = _rebake_weights(ob, s, set(groups))
         if part is not None:
             return Result(*part)
-    names, frames, dF, held, gains, plan, warnings = _bake_inputs(ob, s)
+    names, frames, dF, held, gains, plan, warnings = bake_inputs(ob, s)
+    if not plan:
+        raise FaceLBSError(
+            f"no FP.* vertex groups for the markers of {s.take!r} on {ob.name!r}: "
+            "build clusters first (FaceLBS panel, step 3)"
+        )
+    if offsets is not None and np.shape(offsets) != dF.shape:
+        raise FaceLBSError(f"offsets must be {dF.shape} (frames, markers, 3) for {s.take!r}, got {np.shape(offsets)}")
+    if offsets is not None:
+        # What another solve leaves over (solve_shapes' residual): the same frames and markers, held gaps at rest.
+        dF = np.where(held[:, :, None], 0.0, np.nan_to_num(np.asarray(offsets, dtype=np.float64)))
+        groups = markers = None
     keys, scale = bake_keys(dF, plan)
     wanted = {key_name(names[j], a): (j, a, g) for j, a, g in keys}
     if groups is not None or markers is not None:

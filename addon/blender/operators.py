@@ -1,9 +1,10 @@
 """Operators: thin wrappers over pipeline.py on the active mesh object."""
 
 import bpy
-from bpy.props import EnumProperty, StringProperty
+from bpy.props import EnumProperty, FloatProperty, StringProperty
 
 from ..core.capture import readers
+from ..core.deform.shapes import SMOOTHING, SPARSITY
 from ..core.errors import FaceLBSError
 from . import options_ui, pipeline
 from .props import FALLOFF_ITEMS, METHOD_ITEMS
@@ -157,6 +158,38 @@ class FACELBS_OT_bake(FaceOperator, bpy.types.Operator):
         return pipeline.bake(ob, scene=context.scene, context=context)
 
 
+class FACELBS_OT_solve_shapes(FaceOperator, bpy.types.Operator):
+    """Key the face's own shape keys (ARKit, FACS, sculpted expressions) to follow the take, optionally with
+    the rest baked on top by LBS"""
+
+    bl_idname = "facelbs.solve_shapes"
+    bl_label = "Solve Shape Keys"
+
+    keys: StringProperty(
+        name="Keys", description="Comma-separated shape keys to solve for (empty: every key the markers can see)"
+    )
+    residual: EnumProperty(
+        name="Residual",
+        items=(
+            ("NONE", "None", "The shape keys alone"),
+            ("LBS", "LBS", "What the shape keys cannot explain is baked on top with the clusters (FaceLBS keys)"),
+        ),
+        default="NONE",
+    )
+    smoothing: FloatProperty(
+        name="Smoothing", default=SMOOTHING, min=0.0, soft_max=10.0, description="Penalty on the weights' change"
+    )
+    sparsity: FloatProperty(
+        name="Sparsity", default=SPARSITY, min=0.0, soft_max=0.1, description="Penalty on the weights' sum (fewer keys)"
+    )
+
+    def run(self, context, ob):
+        return pipeline.solve_shapes(
+            ob, keys=self.keys, residual=self.residual, smoothing=self.smoothing, sparsity=self.sparsity,
+            scene=context.scene, context=context,
+        )  # fmt: skip
+
+
 class FACELBS_OT_clear(FaceOperator, bpy.types.Operator):
     """Remove everything FaceLBS made on the active face (your own keys, groups and animation stay)"""
 
@@ -197,6 +230,7 @@ CLASSES = (
     FACELBS_OT_snap_feature_points,
     FACELBS_OT_build_clusters,
     FACELBS_OT_bake,
+    FACELBS_OT_solve_shapes,
     FACELBS_OT_set_take,
     FACELBS_OT_remove_take,
     FACELBS_OT_clear,

@@ -6,6 +6,8 @@ through here. Each step is a room of its own; this module is their one documente
 - snap_feature_points / build_clusters: vertex groups FP.<marker>[.X/.Y/.Z] (clusters)
 - bake: shape keys FaceLBS.<marker>.<axis> + their value curves in the take's own action
   FaceLBS.<take> on the Key (bake, takes)
+- solve_shapes: the take onto the face's own shape keys (weights keyed in the take's action), the
+  rest optionally baked on top by LBS (shapes)
 - set_take / remove_take: switch the Key between baked takes / drop one (takes)
 - clear: removes exactly what the above made (clear)
 
@@ -45,6 +47,7 @@ from .faceobjects import (
     scene_fps,
 )
 from .importer import import_track, import_track_data
+from .shapes import candidate_keys, solve_shapes
 from .takes import active_take, find_take, remove_take, set_take
 
 __all__ = [
@@ -63,6 +66,7 @@ __all__ = [
     "bake",
     "bake_frames",
     "build_clusters",
+    "candidate_keys",
     "clear",
     "feature_points",
     "find_take",
@@ -86,4 +90,5 @@ __all__ = [
     "set_snapping",
     "set_take",
     "snap_feature_points",
+    "solve_shapes",
 ]

@@ -1,0 +1,132 @@
+"""The capture onto the face's own shape keys: their deltas at the feature points and the take's marker
+motion go to the core's solve (core.deform.shapes); the weights are keyed on those keys' values in the
+take's own action FaceLBS.<take>, and with residual='LBS' what the shapes leave over is baked on top
+by the paper's method (bake with offsets). The user's keys are never changed, only animated in the take."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..core.deform.shapes import SMOOTHING, SPARSITY
+from ..core.deform.shapes import solve_shapes as solve_core
+from ..core.errors import FaceLBSError
+from . import anim
+from .bake import bake, bake_inputs
+from .faceobjects import (
+    FC_PREFIX,
+    KEY_PREFIX,
+    Result,
+    bbox_diagonal,
+    check_face,
+    check_track,
+    feature_points,
+    key_path,
+    rest_positions,
+)
+from .takes import assign_take, ensure_take, push_user_action
+
+RESIDUALS = ("NONE", "LBS")
+SHAPES_GROUP = "FaceLBS shapes"  # the channel group of the solved keys' curves
+
+
+def candidate_keys(ob) -> list:
+    """The face's own shape keys a solve can drive: every key but the reference and FaceLBS's."""
+    key = ob.data.shape_keys
+    if key is None:
+        return []
+    ref = key.reference_key
+    return [kb.name for kb in key.key_blocks if kb != ref and not kb.name.startswith(KEY_PREFIX)]
+
+
+def key_deltas(ob, names, vertices) -> np.ndarray:
+    """(K, M, 3) each named key's offset from the reference key at the given vertices (face-local)."""
+    key = ob.data.shape_keys
+    basis = rest_positions(ob)
+    n = len(basis)
+    buf = np.empty(3 * n, dtype=np.float32)
+    out = np.empty((len(names), len(vertices), 3))
+    for k, name in enumerate(names):
+        key.key_blocks[name].points.foreach_get("co", buf)
+        out[k] = buf.reshape(n, 3)[vertices] - basis[vertices]
+    return out
+
+
+def _parse_keys(keys, have):
+    if keys is None or (isinstance(keys, str) and not keys.strip()):
+        return None
+    names = [k.strip() for k in keys.split(",")] if isinstance(keys, str) else list(keys)
+    missing = [k for k in names if k not in have]
+    if missing:
+        raise FaceLBSError(f"the face has no shape key {missing[0]!r} to solve for (its keys: {', '.join(have)})")
+    return names
+
+
+def _feature_vertices(ob, names):
+    """(M,) the vertex nearest each marker's feature point; FaceLBSError if a marker has none."""
+    fps = feature_points(ob)
+    missing = [m for m in names if m not in fps]
+    if missing:
+        raise FaceLBSError(f"marker {missing[0]!r} has no feature point: import the track again")
+    rest = rest_positions(ob)
+    at = np.array([tuple(fps[m].location) for m in names])
+    return np.array([int(np.argmin(np.linalg.norm(rest - p, axis=1))) for p in at])
+
+
+def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsity=SPARSITY, scene=None,
+                 context=None) -> Result:  # fmt: skip
+    """Key the face's own shape keys (all eligible ones, or ``keys``: 'a, b' or a list) to follow the take.
+
+    residual='LBS': what they cannot explain is baked on top with the face's clusters (FaceLBS keys),
+    so the feature points follow the markers exactly; 'NONE': the shapes alone (the take's FaceLBS
+    curves, if any, are taken out of it). Report: the fit error at the feature points per frame
+    (median, max, % of the face size), the keys used and left out.
+    """
+    t0 = time.perf_counter()
+    check_face(ob)
+    s = check_track(ob)
+    if residual not in RESIDUALS:
+        raise FaceLBSError(f"unknown residual {residual!r}; expected one of {', '.join(RESIDUALS)}")
+    have = candidate_keys(ob)
+    if not have:
+        raise FaceLBSError(f"{ob.name!r} has no shape keys of its own to solve for (only a Basis or FaceLBS's)")
+    wanted = _parse_keys(keys, have)
+    names, frames, dF, _held, _gains, _plan, _group_warnings = bake_inputs(ob, s)
+    warnings = []
+    verts = _feature_vertices(ob, names)
+    size = bbox_diagonal(rest_positions(ob))
+    sol = solve_core(dF, key_deltas(ob, have, verts), have, size, smoothing=smoothing, sparsity=sparsity,
+                     keys=wanted)  # fmt: skip
+    key = ob.data.shape_keys
+    take = s.take or "take"
+    pushed = push_user_action(ob, key)
+    act = ensure_take(ob, key, take).action
+    assign_take(key, act)
+    for k, name in enumerate(have):
+        path = key_path(name)
+        if sol.used[k]:
+            anim.write_fcurve(key, path, 0, frames, sol.weights[:, k], group=SHAPES_GROUP,
+                              default_action_name=act.name)  # fmt: skip
+        else:
+            anim.remove_fcurves(key, lambda fc, p=path: fc.data_path == p)
+    if residual == "LBS":
+        lbs = bake(ob, scene=scene, context=context, offsets=sol.residual)
+        warnings = warnings + lbs.warnings
+    else:
+        anim.remove_fcurves(key, lambda fc: fc.data_path.startswith(FC_PREFIX))
+    err = 100 * sol.error / size
+    used = [n for n, u in zip(have, sol.used) if u]
+    msg = (
+        f"Solved {len(frames)} frames onto {len(used)} shape keys in {time.perf_counter() - t0:.2f} s; fit at the "
+        f"feature points {np.median(err):.3f} % median, {err.max():.3f} % max of the face size"
+    )
+    msg += "; the rest baked by LBS on top" if residual == "LBS" else "; shapes only"
+    if sol.left_out:
+        msg += f"; left out: {', '.join(sol.left_out)}"
+    if pushed:
+        msg += f"; {pushed}"
+    warnings = warnings + [f"{a} and {b} move the markers alike: their weights share the motion" for a, b in sol.alike]
+    warnings += sol.notes
+    info = {"solve": sol, "keys": used, "frames": frames, "vertices": verts, "error_pct": err}
+    return Result(msg, warnings, info)
