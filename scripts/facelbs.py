@@ -156,6 +156,21 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="one key per sample on the marker and shape-key curves (the same as --no-reduce-keys)",
     )
+    ap.add_argument(
+        "--solve-shapes",
+        nargs="?",
+        const="",
+        default=None,
+        metavar="KEYS",
+        help="instead of the LBS bake, key the face's own shape keys (all the markers can see, or 'a, b, c')",
+    )
+    ap.add_argument(
+        "--residual",
+        default="NONE",
+        type=str.upper,
+        choices=("NONE", "LBS"),
+        help="with --solve-shapes: LBS bakes what the shape keys cannot explain on top (default NONE)",
+    )
     ap.add_argument("--out", metavar="RESULT.blend", help="save the baked scene here")
     ap.add_argument(
         "--compress",
@@ -735,9 +750,10 @@ def _one_line(text) -> str:
 
 def run_pipeline(
     api, ob, track_path, *, options=None, neutral=None, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="",
-    scene=None, log=None, **import_kwargs,
+    scene=None, log=None, solve=None, residual="NONE", **import_kwargs,
 ):  # fmt: skip
-    """import_track -> build_clusters -> bake on ``ob``.
+    """import_track -> build_clusters -> bake on ``ob`` (or solve_shapes with ``solve``: '' for every key
+    the markers see, or 'a, b'; ``residual`` 'NONE' or 'LBS').
 
     options: an ImportOptions, and/or its options as keywords; neutral: a sample index or an (A, B)
     range (neutral_frame, neutral_frame_end). None means the pipeline's default.
@@ -776,8 +792,12 @@ def run_pipeline(
         log("warning", _one_line(w))
 
     t = time.perf_counter()
-    res = step("bake", pl.bake, ob, scene=scene)
-    log("bake", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
+    if solve is not None:
+        res = step("solve shapes", pl.solve_shapes, ob, keys=solve, residual=residual, scene=scene)
+        log("solve", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
+    else:
+        res = step("bake", pl.bake, ob, scene=scene)
+        log("bake", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
     for w in res.warnings:
         log("warning", _one_line(w))
     return res
@@ -811,7 +831,8 @@ def main(argv=None) -> int:
             vl.objects.active = ob
             ob.select_set(True)
         run_pipeline(api, ob, args.track, options=args.options, method=args.method, falloff=args.falloff,
-                     mask_group=args.mask_group, scene=scene, log=log)  # fmt: skip
+                     mask_group=args.mask_group, scene=scene, log=log, solve=args.solve_shapes,
+                     residual=args.residual)  # fmt: skip
 
         s = ob.facelbs
         if args.frame_range is not None:

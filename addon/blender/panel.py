@@ -144,6 +144,10 @@ class FACELBS_PT_main(bpy.types.Panel):
         row.prop(s, "live", text="Live", toggle=True, icon="REC" if s.live else "RADIOBUT_OFF")
         if s.live and s.live_status:
             box.label(text=s.live_status, icon="INFO")
+        own = pipeline.candidate_keys(ob)
+        if own:
+            row = box.row(align=True)
+            row.operator("facelbs.solve_shapes", text=f"Solve onto {len(own)} Shape Keys", icon="SHAPEKEY_DATA")
         row = box.row(align=True)
         row.prop(s, "reduce_keys")
         sub = row.row(align=True)

@@ -101,8 +101,13 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     key = ob.data.shape_keys
     take = s.take or "take"
     pushed = push_user_action(ob, key)
-    act = ensure_take(ob, key, take).action
+    item = ensure_take(ob, key, take)
+    act = item.action
     assign_take(key, act)
+    s.bake_frame_start = item.frame_start = float(frames[0])
+    s.bake_frame_end = item.frame_end = float(frames[-1])
+    item.n_markers = len(names)
+    s.take_index = list(s.takes).index(item)
     for k, name in enumerate(have):
         path = key_path(name)
         if sol.used[k]:

@@ -121,3 +121,28 @@ def test_bad_requests_are_clear_errors(ict):
         pipeline.solve_shapes(ob, residual="ALL")
     res = pipeline.solve_shapes(ob, keys="jawLeft, mouthSmile_L")
     assert res.info["keys"] == ["jawLeft", "mouthSmile_L"]
+
+
+def test_cli_solves_onto_the_shape_keys_of_a_blend(ict, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    ob = ict[0]
+    name = ob.name
+    src, out = tmp_path / "rig.blend", tmp_path / "solved.blend"
+    pipeline.clear(ob)  # the rig as a user has it: its 47 keys, no FaceLBS data
+    bpy.ops.wm.save_as_mainfile(filepath=str(src), copy=True)
+    csv = tmp_path / "shapes.csv"
+    cli = Path(__file__).resolve().parents[2] / "scripts" / "facelbs.py"
+    proc = subprocess.run(
+        [sys.executable, str(cli), "--blend", src, "--mesh", ob.name, "--track", csv, "--align", "NONE",
+         "--no-stabilize", "--solve-shapes", "--residual", "LBS", "--out", out],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
+    assert "[facelbs] solve: Solved 90 frames onto 35 shape keys" in proc.stdout
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    key = bpy.data.objects[name].data.shape_keys
+    paths = {fc.data_path for fc in anim.fcurves(key)}
+    assert 'key_blocks["jawLeft"].value' in paths and any(p.startswith('key_blocks["FaceLBS.') for p in paths)
