@@ -421,7 +421,7 @@ def bench_clusters_smooth(ctx):
     ]
 
 
-from bench_takes import bench_playback, bench_reduce_animface, bench_take_size  # noqa: E402
+from bench_takes import bench_playback, bench_reduce_animface, bench_solve_shapes, bench_take_size  # noqa: E402
 
 BENCHMARKS = [
     bench_c3d_load,
@@ -435,6 +435,7 @@ BENCHMARKS = [
     bench_reduce_animface,
     bench_take_size,
     bench_playback,
+    bench_solve_shapes,
 ]
 
 SETUP = (bench_import, bench_clusters_paper)

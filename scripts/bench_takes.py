@@ -228,3 +228,59 @@ def bench_playback(ctx):
         "Armature: one translation bone per marker on a key-less copy, SMOOTH weights, a still root bone"
     )
     return rows
+
+
+def bench_solve_shapes(ctx):
+    """solve_shapes on ICT-FaceKit's head with its 47 keys: 10,000 frames x 33 markers, solve and keying."""
+    ict = SHARED / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
+    if not ict.exists():
+        say("solve_shapes: ../shared/data not found, skipped")
+        return []
+    from addon.core.deform.shapes import solve_shapes as solve_core
+
+    z = np.load(SHARED / "meshes" / "ictfacekit_expressions47.npz")
+    bpy.ops.wm.obj_import(filepath=str(ict))
+    ob = bpy.context.selected_objects[0]
+    try:
+        rest = pipeline.rest_positions(ob)
+        ob.shape_key_add(name="Basis", from_mix=False)
+        for name, d in zip(z["names"], z["deltas"]):
+            kb = ob.shape_key_add(name=str(name), from_mix=False)
+            kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
+            kb.value = 0.0
+        at = sample.place_markers(rest[:9409], front_axis="Z", up_axis="Y")
+        idx = np.array([np.argmin(np.linalg.norm(rest[:9409] - p, axis=1)) for p in at])
+        rng = np.random.default_rng(0)
+        F, K = ctx.n_frames, len(z["names"])
+        t = np.arange(F)
+        W = np.zeros((F, K))
+        for c in np.arange(0.0, F, 12.0):
+            W[:, rng.integers(K)] += rng.uniform(0.3, 1) * np.exp(-0.5 * ((t - c) / rng.uniform(12, 30)) ** 2)
+        W = np.clip(W, 0, 1)
+        pos = rest[idx][None] + np.einsum("fk,kmc->fmc", W, z["deltas"][:, idx].astype(np.float64))
+        from addon.core.track import Track
+
+        path = ctx.tmp / "solve_take.csv"
+        sample.write_csv(Track(names=list(sample.FACE_MARKERS_33), positions=pos, rate=24.0), path)
+        pipeline.import_track(ob, path, align="NONE", stabilize=False, reduce_keys=False)
+        size = bbox_diagonal(rest)
+        B = z["deltas"][:, idx].astype(np.float64)
+        t0 = time.perf_counter()
+        solve_core(pos - pos[0], B, [str(n) for n in z["names"]], size)
+        t_core = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        res = pipeline.solve_shapes(ob)
+        t_all = time.perf_counter() - t0
+    finally:
+        remove_object(ob)
+    return [
+        Row(
+            f"solve_shapes ({F:,} frames x {K} keys x {len(idx)} markers)",
+            t_all,
+            1.0,
+            notes=[
+                f"solve_shapes: the core solve alone {t_core:.3f} s ({res.info['solve'].rounds} ADMM rounds); "
+                "the rest reads the keys and curves and keys the weights"
+            ],  # fmt: skip
+        )
+    ]

@@ -29,7 +29,8 @@ SMOOTHING = 0.1
 SPARSITY = 0.0005
 _RHO = 0.1  # the ADMM penalty, in units of the mean eigenvalue of B^T B
 _ROUNDS = 1000
-_TOL = 1e-5  # stop when the weights change by less than this (max over frames and keys) in a round
+_RELAX = 1.6
+_TOL = 1e-4  # stop when the weights change by less than this (max over frames and keys) in a round
 
 
 @dataclass
@@ -120,16 +121,22 @@ def _admm(d, A, smoothing, sparsity):
     # (AtA + rho) W_t + s (L W)_t = rhs: diagonal in (DCT over time) x (eigenvectors of AtA).
     denom = (lam[None, :] + rho) + s * _dct_eigen(F)[:, None]
     Atd = (d @ A) @ Q  # in the eigenbasis
-    Z = np.zeros((F, K))
-    U = np.zeros((F, K))
+    # float32 from here: half the memory traffic of each round, far below the weights' precision.
+    Q32, denom, rho, l1 = Q.astype(np.float32), denom.astype(np.float32), np.float32(rho), np.float32(l1)
+    dAtd = fft.dct(Atd.astype(np.float32), type=2, axis=0, norm="ortho")
+    # Warm start: the problem without the bounds and the sparsity (one linear step), clipped.
+    # (a key the markers cannot see has a 0 there: a whiff of ridge keeps it at 0)
+    Z = np.clip(fft.idct(dAtd / (denom - 0.99 * rho), type=2, axis=0, norm="ortho") @ Q32.T, 0.0, 1.0)
+    U = np.zeros((F, K), np.float32)
     rounds = 0
     while rounds < _ROUNDS:
         rounds += 1
-        rhs = Atd + rho * ((Z - U) @ Q)
-        W = fft.idct(fft.dct(rhs, type=2, axis=0, norm="ortho") / denom, type=2, axis=0, norm="ortho") @ Q.T
+        Y = (dAtd + rho * (fft.dct(Z - U, type=2, axis=0, norm="ortho") @ Q32)) / denom
+        W = fft.idct(Y, type=2, axis=0, norm="ortho") @ Q32.T
+        W = _RELAX * W + (1.0 - _RELAX) * Z  # over-relaxation: fewer rounds for the same answer
         Z_old = Z
         Z = np.clip(W + U - l1 / rho, 0.0, 1.0)
-        U = U + W - Z
+        U += W - Z
         if np.abs(Z - Z_old).max() < _TOL and np.abs(W - Z).max() < 10 * _TOL:
             break
-    return Z, rounds
+    return Z.astype(np.float64), rounds
