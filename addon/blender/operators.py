@@ -166,7 +166,9 @@ class FACELBS_OT_solve_shapes(FaceOperator, bpy.types.Operator):
     bl_label = "Solve Shape Keys"
 
     keys: StringProperty(
-        name="Keys", description="Comma-separated shape keys to solve for (empty: every key the markers can see)"
+        name="Keys",
+        description="Comma-separated shape keys to solve for (empty: every key the markers can see; "
+        "ARKIT: ARKit's 52 in any spelling)",
     )
     residual: EnumProperty(
         name="Residual",

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 
+from ..core.deform.arkit import arkit_keys
 from ..core.deform.shapes import SMOOTHING, SPARSITY
 from ..core.deform.shapes import solve_shapes as solve_core
 from ..core.errors import FaceLBSError
@@ -76,7 +77,8 @@ def _feature_vertices(ob, names):
 
 def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsity=SPARSITY, scene=None,
                  context=None) -> Result:  # fmt: skip
-    """Key the face's own shape keys (all eligible ones, or ``keys``: 'a, b' or a list) to follow the take.
+    """Key the face's own shape keys (all eligible ones, ``keys``: 'a, b' or a list, or 'ARKIT': ARKit's 52
+    in any common spelling) to follow the take.
 
     residual='LBS': what they cannot explain is baked on top with the face's clusters (FaceLBS keys),
     so the feature points follow the markers exactly; 'NONE': the shapes alone (the take's FaceLBS
@@ -91,6 +93,12 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     have = candidate_keys(ob)
     if not have:
         raise FaceLBSError(f"{ob.name!r} has no shape keys of its own to solve for (only a Basis or FaceLBS's)")
+    if isinstance(keys, str) and keys.strip().upper() == "ARKIT":
+        # ARKit's 52 in any spelling, the ones the markers can see.
+        have = list(arkit_keys(have).values())
+        if not have:
+            raise FaceLBSError(f"{ob.name!r} has none of ARKit's 52 shape keys (jawOpen, mouthSmileLeft, ...)")
+        keys = None
     wanted = _parse_keys(keys, have)
     names, frames, dF, _held, _gains, _plan, _group_warnings = bake_inputs(ob, s)
     warnings = []

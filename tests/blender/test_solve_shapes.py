@@ -146,3 +146,12 @@ def test_cli_solves_onto_the_shape_keys_of_a_blend(ict, tmp_path):
     key = bpy.data.objects[name].data.shape_keys
     paths = {fc.data_path for fc in anim.fcurves(key)}
     assert 'key_blocks["jawLeft"].value' in paths and any(p.startswith('key_blocks["FaceLBS.') for p in paths)
+
+
+def test_arkit_preset_finds_the_faces_arkit_keys(ict):
+    ob = ict[0]
+    res = pipeline.solve_shapes(ob, keys="ARKIT")
+    used = set(res.info["keys"])
+    assert "mouthSmile_L" in used and "jawLeft" in used
+    assert not used & {"cheekRaiser_L", "cheekRaiser_R"}  # ICT's own, not ARKit's
+    assert "eyeLookDown_L" in res.info["solve"].left_out  # ARKit's, but no marker sees it
