@@ -18,6 +18,7 @@ from .faceobjects import (
     FCURVE_GROUP,
     KEY_PREFIX,
     SCALES_PROP,
+    SHAPES_GROUP,
     Result,
     bbox_diagonal,
     check_face,
@@ -350,6 +351,8 @@ def bake(
     assign_take(key, act)
     others = [bag for bag in (take_channelbag(t.action) for t in s.takes if t.name != take) if bag is not None]
     scales = dict(key[SCALES_PROP].to_dict()) if SCALES_PROP in key else {}
+    # A take solved onto the face's own keys becomes an LBS take: their curves go, or both would move it.
+    n_solved = 0 if offsets is not None else anim.remove_fcurves(key, is_solved_curve)
     with Progress(len(wanted) + 2, context) as prog:
         _drop_stale(ob, key, wanted, others, scales)
         n_rescaled, red = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
@@ -362,6 +365,8 @@ def bake(
     item.n_markers = len(names)
     s.take_index = list(s.takes).index(item)
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
+    if n_solved:
+        msg += f"; the take's {n_solved} solved shape-key curves replaced by this bake"
     reduced = reduction_note("shape-key", red, bbox_diagonal(rest_positions(ob)))
     if reduced:
         msg += f"; {reduced}"
@@ -369,6 +374,17 @@ def bake(
             "action": act, "key_scales": {k: scales[k] for k in wanted}, "partial": False,
             "reduced": red}  # fmt: skip
     return Result(msg, warnings, info)
+
+
+def is_solved_curve(fc) -> bool:
+    """A curve solve_shapes keyed on one of the user's own keys."""
+    return fc.group is not None and fc.group.name == SHAPES_GROUP
+
+
+def take_is_solved(ob) -> bool:
+    """True if the take playing now was solved onto the face's own keys (solve_shapes)."""
+    found = _take_bag(ob, ob.facelbs)
+    return found is not None and any(is_solved_curve(fc) for fc in found[1].fcurves)
 
 
 def _take_bag(ob, s):
@@ -396,6 +412,8 @@ def _baked_as_planned(ob, s, wanted):
     have = {fc.data_path for fc in bag.fcurves if fc.data_path.startswith(f'key_blocks["{KEY_PREFIX}')}
     if have != {key_path(n) for n in wanted} or not _has_keys(key, bag, wanted):
         return None
+    if any(is_solved_curve(fc) for fc in bag.fcurves):
+        return None  # its FaceLBS keys carry a residual: new marker motion needs the solve again
     return key, bag
 
 

@@ -32,6 +32,7 @@ KEY_PREFIX = "FaceLBS."
 FC_PREFIX = f'key_blocks["{KEY_PREFIX}'
 AXES = "XYZ"
 FCURVE_GROUP = "FaceLBS"
+SHAPES_GROUP = "FaceLBS shapes"  # the channel group of the curves solve_shapes keys on the user's own keys
 MARKER_FCURVE_GROUP = "Object Transforms"  # Blender's own group for transforms
 SNAP_ELEMENTS = {"VERTEX", "FACE_NEAREST"}
 

@@ -22,7 +22,7 @@ from bpy.app.handlers import persistent
 
 from ..core.deform.weights import GROUP_PREFIX
 from ..core.errors import FaceLBSError
-from .bake import bake
+from .bake import bake, take_is_solved
 from .faceobjects import marker_empties
 
 # session_uid -> name of the armed faces (the name to find it fast, the uid to follow a rename).
@@ -95,6 +95,10 @@ def _unfinished() -> bool:
 
 def _rebake(ob, groups, markers) -> None:
     global _busy
+    if markers and take_is_solved(ob):
+        # A solved take's FaceLBS keys hold the residual: new marker motion needs the solve again.
+        ob.facelbs.live_status = "Live: this take is solved onto shape keys: solve again after editing markers"
+        markers = []
     if not groups and not markers:
         return
     _busy = True

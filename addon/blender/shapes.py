@@ -18,6 +18,7 @@ from .bake import bake, bake_inputs
 from .faceobjects import (
     FC_PREFIX,
     KEY_PREFIX,
+    SHAPES_GROUP,
     Result,
     bbox_diagonal,
     check_face,
@@ -29,7 +30,6 @@ from .faceobjects import (
 from .takes import assign_take, ensure_take, push_user_action
 
 RESIDUALS = ("NONE", "LBS")
-SHAPES_GROUP = "FaceLBS shapes"  # the channel group of the solved keys' curves
 
 
 def candidate_keys(ob) -> list:

@@ -107,6 +107,21 @@ def test_residual_lbs_makes_the_feature_points_exact_and_clear_keeps_the_keys(ic
     for f in (20, 45, 70):
         ev = evaluated_coords(ob, frames[f])
         np.testing.assert_allclose(ev[idx] - rest[idx], pos[f] - pos[0], atol=1e-5 * size)
+    # Live leaves a solved take's markers to a new solve; a plain Bake makes it an LBS take again.
+    from addon.blender import live
+
+    ob.facelbs.live = True
+    e = pipeline.marker_empties(ob)["ForeHead_M"]
+    at, val = anim.read_fcurve(e, "location", 1)
+    anim.write_fcurve(e, "location", 1, at, val + 0.01)
+    n = len(live.history)
+    bpy.context.view_layer.update()
+    assert len(live.history) == n and "solve again" in ob.facelbs.live_status
+    ob.facelbs.live = False
+    res = pipeline.bake(ob)
+    assert "solved shape-key curves replaced" in res.message
+    key = ob.data.shape_keys
+    assert not [fc for fc in anim.fcurves(key) if not fc.data_path.startswith('key_blocks["FaceLBS.')]
     assert bpy.ops.facelbs.clear() == {"FINISHED"}
     after = user_keys(ob)
     assert set(after) == set(before) and all(np.array_equal(after[n][0], before[n][0]) for n in before)
