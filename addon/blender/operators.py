@@ -4,7 +4,7 @@ import bpy
 from bpy.props import EnumProperty, FloatProperty, StringProperty
 
 from ..core.capture import readers
-from ..core.deform.shapes import SMOOTHING, SPARSITY
+from ..core.deform.shapes import CURVATURE, SMOOTHING, SPARSITY
 from ..core.errors import FaceLBSError
 from . import options_ui, pipeline
 from .props import FALLOFF_ITEMS, METHOD_ITEMS
@@ -181,6 +181,9 @@ class FACELBS_OT_solve_shapes(FaceOperator, bpy.types.Operator):
     smoothing: FloatProperty(
         name="Smoothing", default=SMOOTHING, min=0.0, soft_max=10.0, description="Penalty on the weights' change"
     )
+    curvature: FloatProperty(
+        name="Curvature", default=CURVATURE, min=0.0, soft_max=200.0, description="Penalty on the weights' bending"
+    )
     sparsity: FloatProperty(
         name="Sparsity", default=SPARSITY, min=0.0, soft_max=0.1, description="Penalty on the weights' sum (fewer keys)"
     )
@@ -188,6 +191,7 @@ class FACELBS_OT_solve_shapes(FaceOperator, bpy.types.Operator):
     def run(self, context, ob):
         return pipeline.solve_shapes(
             ob, keys=self.keys, residual=self.residual, smoothing=self.smoothing, sparsity=self.sparsity,
+            curvature=self.curvature,
             scene=context.scene, context=context,
         )  # fmt: skip
 

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 from ..core.deform.arkit import arkit_keys
-from ..core.deform.shapes import SMOOTHING, SPARSITY
+from ..core.deform.shapes import CURVATURE, SMOOTHING, SPARSITY
 from ..core.deform.shapes import solve_shapes as solve_core
 from ..core.errors import FaceLBSError
 from . import anim
@@ -75,8 +75,8 @@ def _feature_vertices(ob, names):
     return np.array([int(np.argmin(np.linalg.norm(rest - p, axis=1))) for p in at])
 
 
-def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsity=SPARSITY, scene=None,
-                 context=None) -> Result:  # fmt: skip
+def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsity=SPARSITY, curvature=CURVATURE,
+                 scene=None, context=None) -> Result:  # fmt: skip
     """Key the face's own shape keys (all eligible ones, ``keys``: 'a, b' or a list, or 'ARKIT': ARKit's 52
     in any common spelling) to follow the take.
 
@@ -105,7 +105,7 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     verts = _feature_vertices(ob, names)
     size = bbox_diagonal(rest_positions(ob))
     sol = solve_core(dF, key_deltas(ob, have, verts), have, size, smoothing=smoothing, sparsity=sparsity,
-                     keys=wanted)  # fmt: skip
+                     curvature=curvature, keys=wanted)  # fmt: skip
     key = ob.data.shape_keys
     take = s.take or "take"
     pushed = push_user_action(ob, key)

@@ -4,9 +4,10 @@ shape keys, and what the shapes leave over (the residual) for the paper's LBS to
 Each key k moves feature point p by B_k(p) (its delta there). For every frame the weights w(t) in
 [0, 1]^K minimise
 
-    1/2 |sum_k w_k(t) B_k - dF(t)|^2 + smoothing/2 |w(t) - w(t-1)|^2 + sparsity sum_k w_k(t)
+    1/2 |sum_k w_k(t) B_k - dF(t)|^2 + smoothing/2 |w(t) - w(t-1)|^2
+        + curvature/2 |w(t+1) - 2 w(t) + w(t-1)|^2 + sparsity sum_k w_k(t)
 
-(smoothing and sparsity in units of the keys' mean squared motion at the feature points, so they do
+(smoothing, curvature and sparsity in units of the keys' mean squared motion at the feature points, so they do
 not depend on the face's size or the number of markers), solved for all frames at once by ADMM. Its
 linear step is diagonal in a DCT over time and the eigenvectors of B^T B, so a round costs a few
 whole-array products, not a loop over frames or keys.
@@ -26,6 +27,10 @@ MIN_MOTION = 0.005
 # Two keys whose motions at the feature points are this alike (cosine) cannot be told apart.
 ALIKE = 0.995
 SMOOTHING = 0.1
+# A penalty on the weights' second differences, off by default: it takes marker noise out of the weights
+# (ICT-FaceKit, 0.1 % noise, slow expressions: skin error 1.4-2.7 % at 30 against 3.3-5.6 % at 0), but it
+# also flattens expressions shorter than about ten frames (a 6-14-frame take: 6 % against 1.5-3 %).
+CURVATURE = 0.0
 SPARSITY = 0.0005
 _RHO = 0.1  # the ADMM penalty, in units of the mean eigenvalue of B^T B
 _ROUNDS = 1000
@@ -74,7 +79,9 @@ def _dct_eigen(F):
     return 2.0 - 2.0 * np.cos(np.pi * np.arange(F) / F)
 
 
-def solve_shapes(dF, B, names, size, *, smoothing=SMOOTHING, sparsity=SPARSITY, keys=None) -> ShapeSolve:
+def solve_shapes(
+    dF, B, names, size, *, smoothing=SMOOTHING, sparsity=SPARSITY, curvature=CURVATURE, keys=None
+) -> ShapeSolve:
     """Shape-key weights for marker motion dF (F, M, 3) (NaN: no data, held at rest) from keys B (K, M, 3).
 
     size: the face's size (for the eligibility rule and the report). keys: the names to use (None: all
@@ -86,8 +93,8 @@ def solve_shapes(dF, B, names, size, *, smoothing=SMOOTHING, sparsity=SPARSITY, 
         raise FaceLBSError(f"the solve needs dF (F, M, 3) and keys (K, M, 3), got {dF.shape} and {B.shape}")
     if len(names) != len(B):
         raise FaceLBSError(f"{len(names)} key names for {len(B)} keys")
-    if not (smoothing >= 0 and sparsity >= 0):
-        raise FaceLBSError("smoothing and sparsity must be numbers >= 0")
+    if not (smoothing >= 0 and sparsity >= 0 and curvature >= 0):
+        raise FaceLBSError("smoothing, curvature and sparsity must be numbers >= 0")
     F, K = len(dF), len(B)
     used, left, pairs = eligible(B, list(names), size)
     notes = []
@@ -102,7 +109,7 @@ def solve_shapes(dF, B, names, size, *, smoothing=SMOOTHING, sparsity=SPARSITY, 
     W = np.zeros((F, K))
     d = np.nan_to_num(dF).reshape(F, -1)
     if used.any() and F:
-        W[:, used], rounds = _admm(d, B[used].reshape(used.sum(), -1).T, smoothing, sparsity)
+        W[:, used], rounds = _admm(d, B[used].reshape(used.sum(), -1).T, smoothing, curvature, sparsity)
     else:
         rounds = 0
     fit = np.einsum("fk,kmc->fmc", W, B)
@@ -111,15 +118,16 @@ def solve_shapes(dF, B, names, size, *, smoothing=SMOOTHING, sparsity=SPARSITY, 
     return ShapeSolve(list(names), W, used, left, pairs, fit, res, err, rounds, notes)
 
 
-def _admm(d, A, smoothing, sparsity):
-    """(W, rounds): min 1/2 |W A^T - d|^2 + s/2 |D W|^2 + l sum W, 0 <= W <= 1; d (F, n), A (n, K)."""
+def _admm(d, A, smoothing, curvature, sparsity):
+    """(W, rounds): min 1/2 |W A^T - d|^2 + s/2 |D W|^2 + c/2 |D2 W|^2 + l sum W, 0 <= W <= 1; d (F, n), A (n, K)."""
     F, K = d.shape[0], A.shape[1]
     AtA = A.T @ A
     lam, Q = np.linalg.eigh(AtA)
     scale = max(float(lam.mean()), 1e-30)
-    s, l1, rho = smoothing * scale, sparsity * scale, _RHO * scale
-    # (AtA + rho) W_t + s (L W)_t = rhs: diagonal in (DCT over time) x (eigenvectors of AtA).
-    denom = (lam[None, :] + rho) + s * _dct_eigen(F)[:, None]
+    s, c, l1, rho = smoothing * scale, curvature * scale, sparsity * scale, _RHO * scale
+    # (AtA + rho) W_t + (s L + c L^2) W = rhs: diagonal in (DCT over time) x (eigenvectors of AtA).
+    mu = _dct_eigen(F)[:, None]
+    denom = (lam[None, :] + rho) + s * mu + c * mu**2
     Atd = (d @ A) @ Q  # in the eigenbasis
     # float32 from here: half the memory traffic of each round, far below the weights' precision.
     Q32, denom, rho, l1 = Q.astype(np.float32), denom.astype(np.float32), np.float32(rho), np.float32(l1)

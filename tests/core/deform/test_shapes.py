@@ -64,8 +64,11 @@ def test_sparse_takes_are_solved_back_into_their_weights(ict, seed):
             assert face_error(r.weights, Wt, D) <= face_goal
             assert np.median(r.error) <= 1e-4 * size
         else:
-            # Not yet the 2 % the noisy takes should reach (measured 4-8 %): the noise is fitted.
-            assert face_error(r.weights, Wt, D) <= 0.12
+            # The goal is 2 %. By default the noise is fitted (3.3-5.6 % measured); the curvature penalty
+            # takes most of it out of these slow expressions (1.4-2.7 %).
+            assert face_error(r.weights, Wt, D) <= 0.07
+            smooth = solve_shapes(data, B, names, size, curvature=30.0)
+            assert face_error(smooth.weights, Wt, D) <= 0.035
 
 
 def test_asked_keys_and_bad_input(ict):
