@@ -10,6 +10,7 @@ import numpy as np
 from ..core.deform import weights
 from ..core.errors import FaceLBSError
 from ..core.retarget.neutral import neutral_range
+from ..core.take.options import ImportOptions
 from ..core.take.plan import bake_keys, bake_offsets
 from ..core.take.reduce import key_tolerance, reduce_keys, reduction_note
 from . import anim, vgroups
@@ -203,6 +204,11 @@ def _drop_stale(ob, key, wanted, others, scales):
         scales.pop(n, None)
 
 
+def _other_bags(s, take) -> list:
+    """The channelbags of the face's other baked takes (their curves share the keys' scales)."""
+    return [bag for bag in (take_channelbag(t.action) for t in s.takes if t.name != take) if bag is not None]
+
+
 def _shared_scale(name, sc, scales, others) -> tuple:
     """(the key's common scale, curves re-normalised): the largest motion of any take on this key.
     Raising it divides the other takes' curves by the same factor, so what they evaluate to stays."""
@@ -225,16 +231,16 @@ def _key_column(basis, a, w, sc) -> np.ndarray:
     return basis[:, a] + w * np.float32(sc)
 
 
-def key_curves(ob, wanted, dF, frames, scale_of):
+def key_curves(ob, wanted, dF, frames, scale_of, size):
     """name -> (frames, values) of each wanted key's value curve as the bake keys it: dF / scale,
-    reduced (ob.facelbs.reduce_keys) so that no key moves a vertex by more than the tolerance off
-    it along its axis, rests exactly 0; and the reduction (None when off)."""
+    reduced (ob.facelbs.reduce_keys) so that no key moves a vertex by more than the tolerance (of
+    the face's size ``size``) off it along its axis, rests exactly 0; and the reduction (None when off)."""
     names = list(wanted)
     if not names:
         return {}, None
     vals = np.stack([dF[:, j, a] / scale_of[n] for n, (j, a, _g) in wanted.items()], axis=1)
     s = ob.facelbs
-    tol = key_tolerance(s.reduce_keys, s.key_tolerance, bbox_diagonal(rest_positions(ob)))
+    tol = key_tolerance(s.reduce_keys, s.key_tolerance, size)
     if tol is None:
         return {n: (frames, vals[:, i]) for i, n in enumerate(names)}, None
     # A value error e moves a vertex of weight w by w * e * scale along the key's axis.
@@ -246,7 +252,7 @@ def key_curves(ob, wanted, dF, frames, scale_of):
 
 def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> tuple:
     """The shape keys (data and value curves) of ``wanted``; (the number of other takes' curves
-    rescaled, the curves' key reduction or None)."""
+    rescaled, the curves' key reduction or None, the summary's line on it)."""
     ref = key.reference_key
     gnames = sorted({g for (_j, _a, g) in wanted.values()})
     col = {g: i for i, g in enumerate(gnames)}
@@ -258,7 +264,8 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
     for name, (j, a, _g) in wanted.items():
         scales[name], n = _shared_scale(name, float(scale[j, a]), scales, others)
         n_rescaled += n
-    curves, red = key_curves(ob, wanted, dF, frames, scales)
+    size = bbox_diagonal(basis)
+    curves, red = key_curves(ob, wanted, dF, frames, scales, size)
     for name, (_j, a, g) in wanted.items():
         sc = scales[name]
         kb = key.key_blocks.get(name)
@@ -276,7 +283,7 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
         anim.write_fcurve(key, key_path(name), 0, *curves[name], group=FCURVE_GROUP,
                           default_action_name=act.name)  # fmt: skip
         prog.step()
-    return n_rescaled, red
+    return n_rescaled, red, reduction_note("shape-key", red, size)
 
 
 def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene) -> str:
@@ -317,9 +324,7 @@ def bake(
     if reduce_keys is not None:
         s.reduce_keys = bool(reduce_keys)
     if key_tolerance is not None:
-        if not (isinstance(key_tolerance, (int, float)) and key_tolerance >= 0):
-            raise FaceLBSError(f"key_tolerance must be a number >= 0 (% of the face size), got {key_tolerance!r}")
-        s.key_tolerance = float(key_tolerance)
+        s.key_tolerance = ImportOptions(key_tolerance=key_tolerance).key_tolerance  # the import's own check
     scene = scene if scene is not None else bpy.context.scene
     if groups and not markers and offsets is None:
         part = _rebake_weights(ob, s, set(groups))
@@ -331,9 +336,9 @@ def bake(
             f"no FP.* vertex groups for the markers of {s.take!r} on {ob.name!r}: "
             "build clusters first (FaceLBS panel, step 3)"
         )
-    if offsets is not None and np.shape(offsets) != dF.shape:
-        raise FaceLBSError(f"offsets must be {dF.shape} (frames, markers, 3) for {s.take!r}, got {np.shape(offsets)}")
     if offsets is not None:
+        if np.shape(offsets) != dF.shape:
+            raise FaceLBSError(f"offsets must be {dF.shape} (frames, markers, 3), not {np.shape(offsets)}")
         # What another solve leaves over (solve_shapes' residual): the same frames and markers, held gaps at rest.
         dF = np.where(held[:, :, None], 0.0, np.nan_to_num(np.asarray(offsets, dtype=np.float64)))
         groups = markers = None
@@ -349,13 +354,13 @@ def bake(
     item = ensure_take(ob, key, take)
     act = item.action
     assign_take(key, act)
-    others = [bag for bag in (take_channelbag(t.action) for t in s.takes if t.name != take) if bag is not None]
+    others = _other_bags(s, take)
     scales = dict(key[SCALES_PROP].to_dict()) if SCALES_PROP in key else {}
     # A take solved onto the face's own keys becomes an LBS take: their curves go, or both would move it.
     n_solved = 0 if offsets is not None else anim.remove_fcurves(key, is_solved_curve)
     with Progress(len(wanted) + 2, context) as prog:
         _drop_stale(ob, key, wanted, others, scales)
-        n_rescaled, red = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
+        n_rescaled, red, reduced = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
         key[SCALES_PROP] = scales
         prog.step()
     ob.data.update()
@@ -367,7 +372,6 @@ def bake(
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
     if n_solved:
         msg += f"; the take's {n_solved} solved shape-key curves replaced by this bake"
-    reduced = reduction_note("shape-key", red, bbox_diagonal(rest_positions(ob)))
     if reduced:
         msg += f"; {reduced}"
     info = {"keys": list(wanted), "frames": frames, "dF": dF, "scales": scale, "held": held, "gains": gains,
@@ -417,12 +421,11 @@ def _baked_as_planned(ob, s, wanted):
     return key, bag
 
 
-def _write_points(ob, key, redo, scale_of) -> list:
+def _write_points(ob, key, redo, scale_of, basis) -> list:
     """Rewrite the points of the keys redo {name: (j, a, group)} whose data differ from the bake's now
-    (scale_of: name -> the key's scale); the names written."""
+    (scale_of: name -> the key's scale; basis: the rest positions, float32); the names written."""
     gnames = sorted({g for (_j, _a, g) in redo.values()})
     W = vgroups.read_groups(ob, gnames) if gnames else None
-    basis = rest_positions(ob).astype(np.float32)
     buf = np.empty(basis.size, dtype=np.float32)
     written = []
     for name, (_j, a, g) in redo.items():
@@ -454,7 +457,8 @@ def _rebake_weights(ob, s, groups):
     if not _has_keys(key, bag, look):
         return None
     scales = key[SCALES_PROP]
-    written = _write_points(ob, key, look, {n: float(scales[n]) for n in look})
+    basis = rest_positions(ob).astype(np.float32)
+    written = _write_points(ob, key, look, {n: float(scales[n]) for n in look}, basis)
     if written:
         ob.data.update()
     info = {"keys": written, "looked_at": list(look), "partial": True}
@@ -478,7 +482,7 @@ def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
         return None
     key, bag = found
     take = s.take or "take"
-    others = [b for b in (take_channelbag(t.action) for t in s.takes if t.name != take) if b is not None]
+    others = _other_bags(s, take)
     scales = dict(key[SCALES_PROP].to_dict())
     look = {n: v for n, v in wanted.items() if v[2] in groups or names[v[0]] in markers}
     new_scale, n_rescaled = {}, 0
@@ -490,9 +494,10 @@ def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
             new_scale[name] = scales[name]
     # The points change with a changed group or scale; reading the groups is the costly part.
     redo = {n: v for n, v in look.items() if v[2] in groups or new_scale[n] != scales[n]}
-    written = set(_write_points(ob, key, redo, new_scale))
+    basis = rest_positions(ob).astype(np.float32)
+    written = set(_write_points(ob, key, redo, new_scale, basis))
     act_name = s.takes[find_take(ob, take)].action.name
-    curves, _red = key_curves(ob, look, dF, frames, new_scale)
+    curves, _red = key_curves(ob, look, dF, frames, new_scale, bbox_diagonal(basis))
     for name in look:
         at, values = curves[name]
         if not _curve_is(bag.fcurves.find(key_path(name), index=0), at, values):

@@ -118,12 +118,10 @@ def _rebake(ob, groups, markers) -> None:
         ob.facelbs.live_status = f"Live: {res.message} ({dt * 1e3:.0f} ms)"
 
 
-def _changes(faces, depsgraph) -> dict:
-    """face name -> (geometry updated, markers whose curves were edited) from one depsgraph update."""
-    ids = {}
-    for u in depsgraph.updates:
-        ids[u.id.original.as_pointer()] = u
-    out = {}
+def _changes(faces, depsgraph) -> list:
+    """[(face, geometry updated, markers whose curves were edited)] from one depsgraph update."""
+    ids = {u.id.original.as_pointer(): u for u in depsgraph.updates}
+    out = []
     actions = {p for p, u in ids.items() if isinstance(u.id, bpy.types.Action)}
     for ob in faces:
         geo = any((u := ids.get(idb.as_pointer())) is not None and u.is_updated_geometry for idb in (ob, ob.data))
@@ -134,7 +132,7 @@ def _changes(faces, depsgraph) -> dict:
                 if adt is not None and adt.action is not None and adt.action.as_pointer() in actions:
                     edited.append(m)
         if geo or edited:
-            out[ob.name] = (geo, edited)
+            out.append((ob, geo, edited))
     return out
 
 
@@ -143,8 +141,7 @@ def on_depsgraph_update(scene, depsgraph) -> None:
     if _busy or not _armed or _unfinished():
         return
     faces = [ob for ob in armed_faces() if scene.objects.get(ob.name) is not None]
-    for name, (geo, edited) in _changes(faces, depsgraph).items():
-        ob = bpy.data.objects[name]
+    for ob, geo, edited in _changes(faces, depsgraph):
         _rebake(ob, _watched_groups(ob) if geo else [], edited)
 
 

@@ -12,6 +12,7 @@ import numpy as np
 from ..core.deform.arkit import arkit_keys
 from ..core.deform.shapes import CURVATURE, SMOOTHING, SPARSITY
 from ..core.deform.shapes import solve_shapes as solve_core
+from ..core.deform.weights import nearest_vertices
 from ..core.errors import FaceLBSError
 from . import anim
 from .bake import bake, bake_inputs
@@ -25,6 +26,7 @@ from .faceobjects import (
     check_track,
     feature_points,
     key_path,
+    local_positions,
     rest_positions,
 )
 from .takes import assign_take, ensure_take, push_user_action
@@ -41,10 +43,10 @@ def candidate_keys(ob) -> list:
     return [kb.name for kb in key.key_blocks if kb != ref and not kb.name.startswith(KEY_PREFIX)]
 
 
-def key_deltas(ob, names, vertices) -> np.ndarray:
-    """(K, M, 3) each named key's offset from the reference key at the given vertices (face-local)."""
+def key_deltas(ob, names, vertices, basis) -> np.ndarray:
+    """(K, M, 3) each named key's offset from the reference key (basis: its positions) at the given
+    vertices (face-local)."""
     key = ob.data.shape_keys
-    basis = rest_positions(ob)
     n = len(basis)
     buf = np.empty(3 * n, dtype=np.float32)
     out = np.empty((len(names), len(vertices), 3))
@@ -64,15 +66,13 @@ def _parse_keys(keys, have):
     return names
 
 
-def _feature_vertices(ob, names):
+def _feature_vertices(ob, names, rest):
     """(M,) the vertex nearest each marker's feature point; FaceLBSError if a marker has none."""
     fps = feature_points(ob)
     missing = [m for m in names if m not in fps]
     if missing:
         raise FaceLBSError(f"marker {missing[0]!r} has no feature point: import the track again")
-    rest = rest_positions(ob)
-    at = np.array([tuple(fps[m].location) for m in names])
-    return np.array([int(np.argmin(np.linalg.norm(rest - p, axis=1))) for p in at])
+    return nearest_vertices(rest, local_positions(ob, [fps[m] for m in names]))
 
 
 def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsity=SPARSITY, curvature=CURVATURE,
@@ -102,9 +102,10 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     wanted = _parse_keys(keys, have)
     names, frames, dF, _held, _gains, _plan, _group_warnings = bake_inputs(ob, s)
     warnings = []
-    verts = _feature_vertices(ob, names)
-    size = bbox_diagonal(rest_positions(ob))
-    sol = solve_core(dF, key_deltas(ob, have, verts), have, size, smoothing=smoothing, sparsity=sparsity,
+    rest = rest_positions(ob)
+    verts = _feature_vertices(ob, names, rest)
+    size = bbox_diagonal(rest)
+    sol = solve_core(dF, key_deltas(ob, have, verts, rest), have, size, smoothing=smoothing, sparsity=sparsity,
                      curvature=curvature, keys=wanted)  # fmt: skip
     key = ob.data.shape_keys
     take = s.take or "take"

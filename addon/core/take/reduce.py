@@ -190,7 +190,7 @@ def key_tolerance(reduce, percent, size) -> float | None:
 
 
 def reduction_note(what, red, size) -> str:
-    """'marker keys: 9.6 % of 184,377 samples kept, within 0.05 % of the face size' ('' for none)."""
+    """'marker keys: 9.6 % of 184,377 samples kept, largest change 0.05 % of the face size' ('' for none)."""
     if red is None or red.n_samples == 0:
         return ""
     worst = float(red.error.max()) if red.error.size else 0.0
