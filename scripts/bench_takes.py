@@ -14,7 +14,7 @@ from pathlib import Path
 
 import bpy
 import numpy as np
-from bench_common import Row, face_grid, remove_object, say
+from bench_common import Row, best_of, face_grid, remove_object, say
 
 from addon.blender import anim, pipeline, vgroups
 from addon.blender.faceobjects import bbox_diagonal
@@ -265,22 +265,27 @@ def bench_solve_shapes(ctx):
         pipeline.import_track(ob, path, align="NONE", stabilize=False, reduce_keys=False)
         size = bbox_diagonal(rest)
         B = z["deltas"][:, idx].astype(np.float64)
-        t0 = time.perf_counter()
-        solve_core(pos - pos[0], B, [str(n) for n in z["names"]], size)
-        t_core = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        res = pipeline.solve_shapes(ob)
-        t_all = time.perf_counter() - t0
+        names = [str(n) for n in z["names"]]
+        t_core = best_of(ctx.repeat, lambda: solve_core(pos - pos[0], B, names, size))
+        # The same take with marker noise of 0.1 % of the face size (3D RMS): a larger curvature, more rounds.
+        noisy = pos - pos[0] + rng.normal(0.0, 0.001 * size / np.sqrt(3), pos.shape)
+        loud = solve_core(noisy, B, names, size)
+        t_noisy = best_of(ctx.repeat, lambda: solve_core(noisy, B, names, size))
+        out = {}
+        t_all = best_of(ctx.repeat, lambda: out.update(res=pipeline.solve_shapes(ob)))
+        res = out["res"]
     finally:
         remove_object(ob)
+    sol = res.info["solve"]
     return [
         Row(
             f"solve_shapes ({F:,} frames x {K} keys x {len(idx)} markers)",
             t_all,
             1.0,
             notes=[
-                f"solve_shapes: the core solve alone {t_core:.3f} s ({res.info['solve'].rounds} ADMM rounds); "
-                "the rest reads the keys and curves and keys the weights"
+                f"solve_shapes: the core solve alone {t_core:.3f} s ({sol.rounds} ADMM rounds, curvature "
+                f"{sol.curvature:.3g}); the rest reads the keys and curves and keys the weights; with 0.1 % marker "
+                f"noise the core solve takes {t_noisy:.3f} s ({loud.rounds} rounds, curvature {loud.curvature:.3g})"
             ],  # fmt: skip
         )
     ]

@@ -171,6 +171,13 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("NONE", "LBS"),
         help="with --solve-shapes: LBS bakes what the shape keys cannot explain on top (default NONE)",
     )
+    ap.add_argument(
+        "--curvature",
+        default=None,
+        type=_curvature,
+        metavar="AUTO|N",
+        help="with --solve-shapes: the penalty on the weights' bending (default AUTO: from the take's noise)",
+    )
     ap.add_argument("--out", metavar="RESULT.blend", help="save the baked scene here")
     ap.add_argument(
         "--compress",
@@ -254,6 +261,19 @@ def parse_resolution(text):
     if not m or not (4 <= int(m.group(1)) <= 65536 and 4 <= int(m.group(2)) <= 65536):
         raise UsageError(f"--resolution: expected WIDTHxHEIGHT like 640x480, got {text!r}")
     return int(m.group(1)), int(m.group(2))
+
+
+def _curvature(text):
+    """--curvature: None for AUTO, else a number >= 0."""
+    if str(text).strip().upper() == "AUTO":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value >= 0:
+        raise argparse.ArgumentTypeError(f"expected AUTO or a number >= 0, got {text!r}")
+    return value
 
 
 def _existing_file(path, what) -> str:
@@ -750,10 +770,10 @@ def _one_line(text) -> str:
 
 def run_pipeline(
     api, ob, track_path, *, options=None, neutral=None, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="",
-    scene=None, log=None, solve=None, residual="NONE", **import_kwargs,
+    scene=None, log=None, solve=None, residual="NONE", curvature=None, **import_kwargs,
 ):  # fmt: skip
     """import_track -> build_clusters -> bake on ``ob`` (or solve_shapes with ``solve``: '' for every key
-    the markers see, or 'a, b'; ``residual`` 'NONE' or 'LBS').
+    the markers see, or 'a, b'; ``residual`` 'NONE' or 'LBS'; ``curvature`` None: from the noise).
 
     options: an ImportOptions, and/or its options as keywords; neutral: a sample index or an (A, B)
     range (neutral_frame, neutral_frame_end). None means the pipeline's default.
@@ -793,7 +813,8 @@ def run_pipeline(
 
     t = time.perf_counter()
     if solve is not None:
-        res = step("solve shapes", pl.solve_shapes, ob, keys=solve, residual=residual, scene=scene)
+        res = step("solve shapes", pl.solve_shapes, ob, keys=solve, residual=residual, curvature=curvature,
+                   scene=scene)  # fmt: skip
         log("solve", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
     else:
         res = step("bake", pl.bake, ob, scene=scene)
@@ -832,7 +853,7 @@ def main(argv=None) -> int:
             ob.select_set(True)
         run_pipeline(api, ob, args.track, options=args.options, method=args.method, falloff=args.falloff,
                      mask_group=args.mask_group, scene=scene, log=log, solve=args.solve_shapes,
-                     residual=args.residual)  # fmt: skip
+                     residual=args.residual, curvature=args.curvature)  # fmt: skip
 
         s = ob.facelbs
         if args.frame_range is not None:

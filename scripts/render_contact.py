@@ -1,7 +1,8 @@
-"""Contact sheet of a real capture retargeted onto a real face (the README's picture).
+"""Contact sheet of a real capture retargeted onto a real face (the README's pictures).
 
     .venv/bin/python scripts/render_contact.py [--out docs/animface_contact.png] [--cells 4] [--size 320]
                                                [--head-motion] [--falloff PAPER_AXIS,SMOOTH]
+    .venv/bin/python scripts/render_contact.py --face ict [--take Cheeks] [--rows GEODESIC:SMOOTH,SHAPES]
 
 Imports Blender's OBJ of the MediaPipe canonical face (../shared/data/meshes), puts the AnimFace
 'Cheeks' capture on it with the add-on's defaults for a 3D take (align AUTO, head stabilization;
@@ -10,6 +11,10 @@ paper's hard PAPER_AXIS clusters and the seam-free SMOOTH weights by default) bu
 bakes, and renders the neutral frame plus the take's most expressive frames (spread over the take)
 with Workbench from a camera in front of the face, tiled into one PNG with the frame number and the
 falloff on each cell. --head-motion also keys the removed head motion (the face then turns like the actor's).
+
+--face ict: ICT-FaceKit's head with its 47 expression targets as shape keys instead, framed on the markers;
+a row SHAPES is the take solved onto those keys (solve_shapes), SHAPES+LBS with the residual baked on top,
+any other row a bake with that falloff (METHOD:FALLOFF picks the cluster method too).
 """
 
 from __future__ import annotations
@@ -32,8 +37,10 @@ import addon  # noqa: E402
 from addon.blender import pipeline  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
-TAKE = DATA / "face_mocap" / "AnimFace_CheeksMoCap_41markers_60Hz.csv"
+TAKE = DATA / "face_mocap" / "AnimFace_{}MoCap_41markers_60Hz.csv"
 MESH = DATA / "meshes" / "mediapipe_canonical_face_model.obj"
+ICT = DATA / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
+ICT_KEYS = DATA / "meshes" / "ictfacekit_expressions47.npz"
 
 
 def pick_frames(ob, n_cells):
@@ -50,11 +57,21 @@ def pick_frames(ob, n_cells):
     return [picks[0]] + sorted(picks[1:]), motion
 
 
-def setup_view(scene, ob, size):
-    """An orthographic camera in front of the face (world -Y), a label in its corner, Workbench."""
+def world_points(ob, local):
+    m = np.array(ob.matrix_world)
+    return local @ m[:3, :3].T + m[:3, 3]
+
+
+def setup_view(scene, ob, size, on_markers=False):
+    """An orthographic camera in front of the face (world -Y), a label in its corner, Workbench; framed
+    on the whole mesh, or on the feature points (a head with its back and inner parts)."""
     bpy.context.view_layer.update()
-    corners = np.array([ob.matrix_world @ v.co for v in ob.data.vertices])
-    lo, hi = corners.min(axis=0), corners.max(axis=0)
+    pts = world_points(ob, pipeline.rest_positions(ob))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    if on_markers:
+        fp = np.array([o.matrix_world.translation for o in pipeline.feature_points(ob).values()])
+        mid, half = 0.5 * (fp.min(axis=0) + fp.max(axis=0)), 0.5 * (fp.max(axis=0) - fp.min(axis=0))
+        lo[[0, 2]], hi[[0, 2]] = (mid - 1.15 * half)[[0, 2]], (mid + 1.15 * half)[[0, 2]]
     centre = 0.5 * (lo + hi)
     extent = max(hi[0] - lo[0], hi[2] - lo[2]) * 1.12
     cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
@@ -122,6 +139,30 @@ def save_sheet(scene, rows, path):
     bpy.data.images.remove(out)
 
 
+def add_ict_keys(ob) -> int:
+    """ICT-FaceKit's expression targets as the face's own shape keys, at rest (value 0)."""
+    z = np.load(ICT_KEYS)
+    rest = pipeline.rest_positions(ob)
+    ob.shape_key_add(name="Basis", from_mix=False)
+    for name, d in zip(z["names"], z["deltas"]):
+        kb = ob.shape_key_add(name=str(name), from_mix=False)
+        kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
+        kb.value = 0.0
+    return len(z["names"])
+
+
+def make_row(ob, scene, row):
+    """Animate the face as one row asks: a bake with a falloff (METHOD:FALLOFF), or SHAPES[+LBS]."""
+    if row.startswith("SHAPES"):
+        res = pipeline.solve_shapes(ob, residual="LBS" if row.endswith("+LBS") else "NONE", scene=scene)
+        for w in res.warnings:
+            print("warning:", w)
+        return res.message
+    method, _, falloff = row.rpartition(":")
+    print(pipeline.build_clusters(ob, method=method or "EUCLIDEAN", falloff=falloff).message)
+    return pipeline.bake(ob, scene=scene).message
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default=str(ROOT / "docs" / "animface_contact.png"))
@@ -130,12 +171,19 @@ def main(argv=None) -> int:
     ap.add_argument("--head-motion", action="store_true", help="key the removed head motion too")
     ap.add_argument(
         "--falloff",
-        default="PAPER_AXIS,SMOOTH",
-        help="cluster weights, one row each (PAPER_AXIS: the paper's hard clusters; SMOOTH; LINEAR)",
+        "--rows",
+        dest="rows",
+        default=None,
+        help="one row each: cluster weights (PAPER_AXIS: the paper's hard clusters; SMOOTH; LINEAR; "
+        "METHOD:FALLOFF), SHAPES, SHAPES+LBS (default PAPER_AXIS,SMOOTH; with --face ict GEODESIC:SMOOTH,SHAPES)",
     )
+    ap.add_argument("--face", choices=("mediapipe", "ict"), default="mediapipe")
+    ap.add_argument("--take", choices=("Cheeks", "Eyebrows"), default="Cheeks")
     args = ap.parse_args(argv)
-    if not TAKE.is_file() or not MESH.is_file():
-        print(f"render_contact: needs {TAKE} and {MESH}", file=sys.stderr)
+    take, mesh = Path(str(TAKE).format(args.take)), ICT if args.face == "ict" else MESH
+    rows = args.rows or ("GEODESIC:SMOOTH,SHAPES" if args.face == "ict" else "PAPER_AXIS,SMOOTH")
+    if not take.is_file() or not mesh.is_file():
+        print(f"render_contact: needs {take} and {mesh}", file=sys.stderr)
         return 2
     out = Path(args.out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -144,12 +192,14 @@ def main(argv=None) -> int:
     try:
         scene = bpy.context.scene
         scene.render.fps, scene.render.fps_base = 60, 1.0
-        bpy.ops.wm.obj_import(filepath=str(MESH))
+        bpy.ops.wm.obj_import(filepath=str(mesh))
         ob = bpy.context.selected_objects[0]
         bpy.context.view_layer.objects.active = ob
         ob.data.shade_smooth()
+        if args.face == "ict":
+            print(f"{add_ict_keys(ob)} expression shape keys on {ob.name}")
         res = pipeline.import_track(
-            ob, TAKE, align="AUTO", units="CM", up_axis="Y", head_motion="EMPTY" if args.head_motion else "NONE"
+            ob, take, align="AUTO", units="CM", up_axis="Y", head_motion="EMPTY" if args.head_motion else "NONE"
         )
         print(res.message)
         for w in res.warnings:
@@ -162,13 +212,12 @@ def main(argv=None) -> int:
                 f"sample {k} (largest marker motion {100 * motion[k] / size:.1f}% of the face)" for k in samples
             )
         )
-        label = setup_view(scene, ob, args.size)
-        rows = []
-        for falloff in [f.strip() for f in args.falloff.split(",") if f.strip()]:
-            print(pipeline.build_clusters(ob, falloff=falloff).message)
-            print(pipeline.bake(ob, scene=scene).message)
-            rows.append(render_row(scene, ob, samples, label, args.size, falloff))
-        save_sheet(scene, rows, out)
+        label = setup_view(scene, ob, args.size, on_markers=args.face == "ict")
+        sheet = []
+        for row in [r.strip().upper() for r in rows.split(",") if r.strip()]:
+            print(make_row(ob, scene, row))
+            sheet.append(render_row(scene, ob, samples, label, args.size, row.replace("SHAPES", "shape keys")))
+        save_sheet(scene, sheet, out)
         print(f"contact sheet {out} ({out.stat().st_size // 1024} KB)")
     finally:
         addon.unregister()  # bpy 4.5 hangs at exit with classes still registered

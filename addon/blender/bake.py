@@ -19,7 +19,6 @@ from .faceobjects import (
     FCURVE_GROUP,
     KEY_PREFIX,
     SCALES_PROP,
-    SHAPES_GROUP,
     Result,
     bbox_diagonal,
     check_face,
@@ -38,9 +37,12 @@ from .takes import (
     ensure_take,
     fcurve_abs_max,
     find_take,
+    is_solved_curve,
     keys_used,
     push_user_action,
+    rest_unkeyed,
     scale_fcurve,
+    solved_keys,
     take_channelbag,
 )
 
@@ -226,6 +228,14 @@ def _shared_scale(name, sc, scales, others) -> tuple:
     return sc, n
 
 
+def set_key_options(s, reduce_keys=None, key_tolerance=None) -> None:
+    """Keep a bake's or solve's reduce_keys / key_tolerance (per cent) on the face's settings s (None: as they are)."""
+    if reduce_keys is not None:
+        s.reduce_keys = bool(reduce_keys)
+    if key_tolerance is not None:
+        s.key_tolerance = ImportOptions(key_tolerance=key_tolerance).key_tolerance  # the import's own check
+
+
 def _key_column(basis, a, w, sc) -> np.ndarray:
     """Axis a of a key's points as the bake writes them (float32): the basis moved by w * sc."""
     return basis[:, a] + w * np.float32(sc)
@@ -321,10 +331,7 @@ def bake(
     """
     check_face(ob)
     s = check_track(ob)
-    if reduce_keys is not None:
-        s.reduce_keys = bool(reduce_keys)
-    if key_tolerance is not None:
-        s.key_tolerance = ImportOptions(key_tolerance=key_tolerance).key_tolerance  # the import's own check
+    set_key_options(s, reduce_keys, key_tolerance)
     scene = scene if scene is not None else bpy.context.scene
     if groups and not markers and offsets is None:
         part = _rebake_weights(ob, s, set(groups))
@@ -357,7 +364,10 @@ def bake(
     others = _other_bags(s, take)
     scales = dict(key[SCALES_PROP].to_dict()) if SCALES_PROP in key else {}
     # A take solved onto the face's own keys becomes an LBS take: their curves go, or both would move it.
-    n_solved = 0 if offsets is not None else anim.remove_fcurves(key, is_solved_curve)
+    bag = anim.channelbag(key) if offsets is None else None
+    solved = solved_keys([bag]) if bag is not None else set()
+    n_solved = anim.remove_fcurves(key, is_solved_curve) if solved else 0
+    rest_unkeyed(key, sorted(solved))
     with Progress(len(wanted) + 2, context) as prog:
         _drop_stale(ob, key, wanted, others, scales)
         n_rescaled, red, reduced = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
@@ -378,11 +388,6 @@ def bake(
             "action": act, "key_scales": {k: scales[k] for k in wanted}, "partial": False,
             "reduced": red}  # fmt: skip
     return Result(msg, warnings, info)
-
-
-def is_solved_curve(fc) -> bool:
-    """A curve solve_shapes keyed on one of the user's own keys."""
-    return fc.group is not None and fc.group.name == SHAPES_GROUP
 
 
 def take_is_solved(ob) -> bool:

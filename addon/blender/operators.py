@@ -1,10 +1,10 @@
 """Operators: thin wrappers over pipeline.py on the active mesh object."""
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 
 from ..core.capture import readers
-from ..core.deform.shapes import CURVATURE, SMOOTHING, SPARSITY
+from ..core.deform.shapes import CURVATURE_FIXED, SMOOTHING, SPARSITY
 from ..core.errors import FaceLBSError
 from . import options_ui, pipeline
 from .props import FALLOFF_ITEMS, METHOD_ITEMS
@@ -181,8 +181,17 @@ class FACELBS_OT_solve_shapes(FaceOperator, bpy.types.Operator):
     smoothing: FloatProperty(
         name="Smoothing", default=SMOOTHING, min=0.0, soft_max=10.0, description="Penalty on the weights' change"
     )
+    auto_curvature: BoolProperty(
+        name="Curvature from Noise",
+        default=True,
+        description="Choose the penalty on the weights' bending from the take's own marker noise (cross-validation)",
+    )
     curvature: FloatProperty(
-        name="Curvature", default=CURVATURE, min=0.0, soft_max=200.0, description="Penalty on the weights' bending"
+        name="Curvature",
+        default=CURVATURE_FIXED,
+        min=0.0,
+        soft_max=200.0,
+        description="Penalty on the weights' bending, when not chosen from the noise",
     )
     sparsity: FloatProperty(
         name="Sparsity", default=SPARSITY, min=0.0, soft_max=0.1, description="Penalty on the weights' sum (fewer keys)"
@@ -191,7 +200,7 @@ class FACELBS_OT_solve_shapes(FaceOperator, bpy.types.Operator):
     def run(self, context, ob):
         return pipeline.solve_shapes(
             ob, keys=self.keys, residual=self.residual, smoothing=self.smoothing, sparsity=self.sparsity,
-            curvature=self.curvature,
+            curvature=None if self.auto_curvature else self.curvature,
             scene=context.scene, context=context,
         )  # fmt: skip
 

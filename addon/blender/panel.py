@@ -144,10 +144,17 @@ class FACELBS_PT_main(bpy.types.Panel):
         row.prop(s, "live", text="Live", toggle=True, icon="REC" if s.live else "RADIOBUT_OFF")
         if s.live and s.live_status:
             box.label(text=s.live_status, icon="INFO")
-        own = pipeline.candidate_keys(ob)
-        if own:
+        seen, unseen = pipeline.visible_keys(ob) if s.has_track else ([], [])
+        if seen:
             row = box.row(align=True)
-            row.operator("facelbs.solve_shapes", text=f"Solve onto {len(own)} Shape Keys", icon="SHAPEKEY_DATA")
+            row.operator("facelbs.solve_shapes", text=f"Solve onto {len(seen)} Shape Keys", icon="SHAPEKEY_DATA")
+            col = box.column(align=True)
+            col.scale_y = 0.8
+            for line in _wrapped(", ".join(seen)):
+                col.label(text=line)
+            if unseen:
+                for i, line in enumerate(_wrapped("Markers cannot see: " + ", ".join(unseen))):
+                    col.label(text=line, icon="BLANK1" if i else "INFO")
         row = box.row(align=True)
         row.prop(s, "reduce_keys")
         sub = row.row(align=True)

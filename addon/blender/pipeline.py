@@ -47,7 +47,7 @@ from .faceobjects import (
     scene_fps,
 )
 from .importer import import_track, import_track_data
-from .shapes import candidate_keys, solve_shapes
+from .shapes import candidate_keys, solve_shapes, visible_keys
 from .takes import active_take, find_take, remove_take, set_take
 
 __all__ = [
@@ -91,4 +91,5 @@ __all__ = [
     "set_take",
     "snap_feature_points",
     "solve_shapes",
+    "visible_keys",
 ]

@@ -10,12 +10,13 @@ import time
 import numpy as np
 
 from ..core.deform.arkit import arkit_keys
-from ..core.deform.shapes import CURVATURE, SMOOTHING, SPARSITY
+from ..core.deform.shapes import CURVATURE, SMOOTHING, SPARSITY, eligible
 from ..core.deform.shapes import solve_shapes as solve_core
 from ..core.deform.weights import nearest_vertices
 from ..core.errors import FaceLBSError
+from ..core.take import reduce as keyreduce
 from . import anim
-from .bake import bake, bake_inputs
+from .bake import bake, bake_inputs, set_key_options
 from .faceobjects import (
     FC_PREFIX,
     KEY_PREFIX,
@@ -29,7 +30,7 @@ from .faceobjects import (
     local_positions,
     rest_positions,
 )
-from .takes import assign_take, ensure_take, push_user_action
+from .takes import assign_take, ensure_take, push_user_action, rest_unkeyed
 
 RESIDUALS = ("NONE", "LBS")
 
@@ -43,17 +44,61 @@ def candidate_keys(ob) -> list:
     return [kb.name for kb in key.key_blocks if kb != ref and not kb.name.startswith(KEY_PREFIX)]
 
 
-def key_deltas(ob, names, vertices, basis) -> np.ndarray:
-    """(K, M, 3) each named key's offset from the reference key (basis: its positions) at the given
-    vertices (face-local)."""
+def key_offsets(ob, names, vertices, basis) -> tuple:
+    """((K, M, 3) each named key's offset from the reference key (basis: its positions) at the given
+    vertices (face-local), (K,) the largest offset of each key over the whole mesh)."""
     key = ob.data.shape_keys
     n = len(basis)
     buf = np.empty(3 * n, dtype=np.float32)
     out = np.empty((len(names), len(vertices), 3))
+    reach = np.zeros(len(names))
     for k, name in enumerate(names):
         key.key_blocks[name].points.foreach_get("co", buf)
-        out[k] = buf.reshape(n, 3)[vertices] - basis[vertices]
-    return out
+        delta = buf.reshape(n, 3) - basis
+        out[k] = delta[vertices]
+        reach[k] = np.sqrt((delta**2).sum(axis=1).max()) if n else 0.0
+    return out, reach
+
+
+def key_deltas(ob, names, vertices, basis) -> np.ndarray:
+    """(K, M, 3) each named key's offset from the reference key at the given vertices."""
+    return key_offsets(ob, names, vertices, basis)[0]
+
+
+def weight_curves(ob, frames, weights, reach, size) -> tuple:
+    """([(frames, values)] per column of weights (F, K), the reduction or None): reduced
+    (ob.facelbs.reduce_keys) so that no vertex moves by more than the tolerance off its sampled place; a
+    weight error e moves the vertex of a key's largest offset (reach) by e * reach."""
+    s = ob.facelbs
+    tol = keyreduce.key_tolerance(s.reduce_keys, s.key_tolerance, size)
+    if tol is None or not weights.shape[1]:
+        return [(frames, weights[:, i]) for i in range(weights.shape[1])], None
+    reach = np.maximum(reach, 1e-12 * size)
+    red = keyreduce.reduce_keys(frames, weights, tol / reach, rest=True)
+    curves = [(frames[red.kept[:, i]], red.values[red.kept[:, i], i]) for i in range(weights.shape[1])]
+    red.error *= reach  # in the face's units from here on
+    return curves, red
+
+
+_seen_cache: dict = {}
+
+
+def visible_keys(ob) -> tuple:
+    """(seen, left_out): the face's own keys the feature points see and the ones they cannot, for the
+    panel; remembered per face, its keys and feature points, so a redraw reads no shape key."""
+    have = candidate_keys(ob)
+    fps = feature_points(ob)
+    if not have or not fps:
+        return [], []
+    markers = sorted(fps)
+    sig = (ob.session_uid, len(ob.data.vertices), tuple(have), tuple(tuple(fps[m].location) for m in markers))
+    if _seen_cache.get("sig") != sig:
+        rest = rest_positions(ob)
+        verts = nearest_vertices(rest, local_positions(ob, [fps[m] for m in markers]))
+        used, left, _pairs = eligible(key_deltas(ob, have, verts, rest), have, bbox_diagonal(rest))
+        _seen_cache.clear()
+        _seen_cache.update(sig=sig, out=([n for n, u in zip(have, used) if u], list(left)))
+    return _seen_cache["out"]
 
 
 def _parse_keys(keys, have):
@@ -66,6 +111,20 @@ def _parse_keys(keys, have):
     return names
 
 
+def _chosen_keys(ob, keys) -> tuple:
+    """(the keys a solve may use, the ones asked for or None for every eligible one)."""
+    have = candidate_keys(ob)
+    if not have:
+        raise FaceLBSError(f"{ob.name!r} has no shape keys of its own to solve for (only a Basis or FaceLBS's)")
+    if isinstance(keys, str) and keys.strip().upper() == "ARKIT":
+        # ARKit's 52 in any spelling, the ones the markers can see.
+        have = list(arkit_keys(have).values())
+        if not have:
+            raise FaceLBSError(f"{ob.name!r} has none of ARKit's 52 shape keys (jawOpen, mouthSmileLeft, ...)")
+        keys = None
+    return have, _parse_keys(keys, have)
+
+
 def _feature_vertices(ob, names, rest):
     """(M,) the vertex nearest each marker's feature point; FaceLBSError if a marker has none."""
     fps = feature_points(ob)
@@ -76,37 +135,34 @@ def _feature_vertices(ob, names, rest):
 
 
 def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsity=SPARSITY, curvature=CURVATURE,
-                 scene=None, context=None) -> Result:  # fmt: skip
+                 reduce_keys=None, key_tolerance=None, scene=None, context=None) -> Result:  # fmt: skip
     """Key the face's own shape keys (all eligible ones, ``keys``: 'a, b' or a list, or 'ARKIT': ARKit's 52
     in any common spelling) to follow the take.
 
     residual='LBS': what they cannot explain is baked on top with the face's clusters (FaceLBS keys),
     so the feature points follow the markers exactly; 'NONE': the shapes alone (the take's FaceLBS
-    curves, if any, are taken out of it). Report: the fit error at the feature points per frame
-    (median, max, % of the face size), the keys used and left out.
+    curves, if any, are taken out of it). curvature=None chooses the penalty on the weights' bending
+    from the take's own noise (cross-validation); a number fixes it. reduce_keys, key_tolerance (per cent
+    of the face's size): fewer keys on the weight curves, as the bake's (None: the face's settings).
+    Report: the fit error at the feature points per frame (median, max, % of the face size), the keys
+    used and left out.
     """
     t0 = time.perf_counter()
     check_face(ob)
     s = check_track(ob)
+    set_key_options(s, reduce_keys, key_tolerance)
     if residual not in RESIDUALS:
         raise FaceLBSError(f"unknown residual {residual!r}; expected one of {', '.join(RESIDUALS)}")
-    have = candidate_keys(ob)
-    if not have:
-        raise FaceLBSError(f"{ob.name!r} has no shape keys of its own to solve for (only a Basis or FaceLBS's)")
-    if isinstance(keys, str) and keys.strip().upper() == "ARKIT":
-        # ARKit's 52 in any spelling, the ones the markers can see.
-        have = list(arkit_keys(have).values())
-        if not have:
-            raise FaceLBSError(f"{ob.name!r} has none of ARKit's 52 shape keys (jawOpen, mouthSmileLeft, ...)")
-        keys = None
-    wanted = _parse_keys(keys, have)
+    have, wanted = _chosen_keys(ob, keys)
     names, frames, dF, _held, _gains, _plan, _group_warnings = bake_inputs(ob, s)
     warnings = []
     rest = rest_positions(ob)
     verts = _feature_vertices(ob, names, rest)
     size = bbox_diagonal(rest)
-    sol = solve_core(dF, key_deltas(ob, have, verts, rest), have, size, smoothing=smoothing, sparsity=sparsity,
-                     curvature=curvature, keys=wanted)  # fmt: skip
+    B, reach = key_offsets(ob, have, verts, rest)
+    sol = solve_core(dF, B, have, size, smoothing=smoothing, sparsity=sparsity, curvature=curvature,
+                     keys=wanted)  # fmt: skip
+    curves, red = weight_curves(ob, frames, sol.weights[:, sol.used], reach[sol.used], size)
     key = ob.data.shape_keys
     take = s.take or "take"
     pushed = push_user_action(ob, key)
@@ -117,30 +173,38 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     s.bake_frame_end = item.frame_end = float(frames[-1])
     item.n_markers = len(names)
     s.take_index = list(s.takes).index(item)
+    column = np.cumsum(sol.used) - 1
+    dropped = []
     for k, name in enumerate(have):
         path = key_path(name)
         if sol.used[k]:
-            anim.write_fcurve(key, path, 0, frames, sol.weights[:, k], group=SHAPES_GROUP,
+            anim.write_fcurve(key, path, 0, *curves[column[k]], group=SHAPES_GROUP,
                               default_action_name=act.name)  # fmt: skip
-        else:
-            anim.remove_fcurves(key, lambda fc, p=path: fc.data_path == p)
+        elif anim.remove_fcurves(key, lambda fc, p=path: fc.data_path == p):
+            dropped.append(name)
     if residual == "LBS":
         lbs = bake(ob, scene=scene, context=context, offsets=sol.residual)
         warnings = warnings + lbs.warnings
     else:
         anim.remove_fcurves(key, lambda fc: fc.data_path.startswith(FC_PREFIX))
+        dropped += [kb.name for kb in key.key_blocks if kb.name.startswith(KEY_PREFIX)]
+    rest_unkeyed(key, dropped)  # what no curve drives now rests, not where the last frame left it
     err = 100 * sol.error / size
     used = [n for n, u in zip(have, sol.used) if u]
     msg = (
         f"Solved {len(frames)} frames onto {len(used)} shape keys in {time.perf_counter() - t0:.2f} s; fit at the "
         f"feature points {np.median(err):.3f} % median, {err.max():.3f} % max of the face size"
     )
+    how = "from the take's noise" if curvature is None else "as given"
+    msg += f"; curvature {sol.curvature:.3g} ({how})"
     msg += "; the rest baked by LBS on top" if residual == "LBS" else "; shapes only"
     if sol.left_out:
         msg += f"; left out: {', '.join(sol.left_out)}"
+    if red is not None:
+        msg += f"; {keyreduce.reduction_note('weight', red, size)}"
     if pushed:
         msg += f"; {pushed}"
     warnings = warnings + [f"{a} and {b} move the markers alike: their weights share the motion" for a, b in sol.alike]
     warnings += sol.notes
-    info = {"solve": sol, "keys": used, "frames": frames, "vertices": verts, "error_pct": err}
+    info = {"solve": sol, "keys": used, "frames": frames, "vertices": verts, "error_pct": err, "reduced": red}
     return Result(msg, warnings, info)

@@ -19,6 +19,7 @@ from .faceobjects import (
     ROLE,
     ROLE_KEY_ACTION,
     SCALES_PROP,
+    SHAPES_GROUP,
     TAKE_PROP,
     USER_TRACK,
     Result,
@@ -63,6 +64,28 @@ def take_channelbag(action) -> object:
         return None
     slot = take_slot(action)
     return anim_utils.action_get_channelbag_for_slot(action, slot) if slot is not None else None
+
+
+def is_solved_curve(fc) -> bool:
+    """A curve solve_shapes keyed on one of the user's own keys."""
+    return fc.group is not None and fc.group.name == SHAPES_GROUP
+
+
+def solved_keys(bags) -> set:
+    """Names of the user's keys that solve_shapes keys in any of the channelbags."""
+    head, tail = len('key_blocks["'), len('"].value')
+    return {fc.data_path[head:-tail] for b in bags for fc in b.fcurves if is_solved_curve(fc)}
+
+
+def rest_unkeyed(key, names) -> None:
+    """Put the named keys that no curve of the playing action drives back at 0: a key with no curve keeps
+    the value the last frame left on it (another take's, or a curve just removed)."""
+    bag = anim.channelbag(key)
+    driven = {fc.data_path for fc in bag.fcurves} if bag is not None else set()
+    for name in names:
+        kb = key.key_blocks.get(name)
+        if kb is not None and kb != key.reference_key and key_path(name) not in driven:
+            kb.value = 0.0
 
 
 def keys_used(key, bags) -> set:
@@ -124,12 +147,11 @@ def assign_take(key, action) -> None:
     # The take's channels are its own: it replaces nothing the user's strip animates.
     adt.action_blend_type = "REPLACE"
     adt.action_influence = 1.0
-    # A key this take has no curve for would keep the value the previous take left on it.
-    bag = take_channelbag(action)
-    used = keys_used(key, [bag]) if bag is not None else set()
-    for kb in key.key_blocks:
-        if kb.name.startswith(KEY_PREFIX) and kb != key.reference_key and kb.name not in used:
-            kb.value = 0.0
+    # A key this take has no curve for would keep the value the previous take left on it: FaceLBS's, and
+    # the user's keys another take solved onto.
+    others = [take_channelbag(a) for a in bpy.data.actions if is_take_action(a) and a != action]
+    names = [kb.name for kb in key.key_blocks if kb.name.startswith(KEY_PREFIX)]
+    rest_unkeyed(key, names + sorted(solved_keys([b for b in others if b is not None])))
 
 
 def push_user_action(ob, key) -> str:

@@ -120,3 +120,54 @@ def fcurve_keys(fc):
     co = np.empty(2 * n, dtype=np.float32)
     fc.keyframe_points.foreach_get("co", co)
     return co.reshape(-1, 2).astype(np.float64)
+
+
+class _Layout:
+    """Records what the panel draws and checks every property and operator it names."""
+
+    def __init__(self, log):
+        self._log = log
+
+    def _child(self, *args, **kwargs):
+        return _Layout(self._log)
+
+    row = column = box = split = _child
+
+    def label(self, text="", **kwargs):
+        self._log.append(text)
+
+    def separator(self, **kwargs):
+        pass
+
+    def prop(self, data, name, **kwargs):
+        assert name in data.bl_rna.properties, name
+
+    def prop_search(self, data, name, search_data, search_name, **kwargs):
+        assert name in data.bl_rna.properties and search_name in search_data.bl_rna.properties
+
+    def template_list(self, list_type, list_id, data, name, active_data, active_name, **kwargs):
+        assert hasattr(bpy.types, list_type) and name in data.bl_rna.properties
+        assert active_name in active_data.bl_rna.properties
+
+    def operator(self, idname, **kwargs):
+        mod, name = idname.split(".")
+        rna = getattr(getattr(bpy.ops, mod), name).get_rna_type()
+        return _OpProps(rna)
+
+
+class _OpProps:
+    def __init__(self, rna):
+        object.__setattr__(self, "_rna", rna)
+
+    def __setattr__(self, name, value):
+        assert name in self._rna.properties, name
+
+
+def draw_panel() -> list:
+    """The labels FaceLBS's main panel draws for the active object (each property and operator it
+    names is checked to exist)."""
+    from types import SimpleNamespace
+
+    log = []
+    bpy.types.FACELBS_PT_main.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
+    return log

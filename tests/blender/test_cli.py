@@ -406,6 +406,8 @@ def test_bad_options_are_bad_input(inputs):
     # Checked by the pipeline itself: FaceLBSError becomes the same one line.
     line = one_error(run_cli("--mesh", inputs["obj"], "--track", inputs["csv"], "--falloff", "CUBIC"))
     assert line.startswith("facelbs: error: build clusters: ") and "falloff 'CUBIC'" in line
+    line = one_error(run_cli("--mesh", inputs["obj"], "--track", inputs["csv"], "--solve-shapes", "--curvature", "-3"))
+    assert "--curvature" in line and "AUTO or a number >= 0" in line and "'-3'" in line
 
 
 def test_an_internal_error_is_exit_2_with_a_traceback(inputs):

@@ -12,6 +12,7 @@ bpy = pytest.importorskip("bpy")
 from blhelpers import (  # noqa: E402
     activate,
     dense_weights_from_groups,
+    draw_panel,
     evaluated_coords,
     fcurve_keys,
     make_face,
@@ -669,69 +670,20 @@ def test_snap_feature_points_and_snap_toggle(scene, tmp_path):
 # ---------------------------------------------------------------- panel
 
 
-class _Layout:
-    """Records what the panel draws and checks every property and operator it names."""
-
-    def __init__(self, log):
-        self._log = log
-
-    def _child(self, *args, **kwargs):
-        return _Layout(self._log)
-
-    row = column = box = split = _child
-
-    def label(self, text="", **kwargs):
-        self._log.append(text)
-
-    def separator(self, **kwargs):
-        pass
-
-    def prop(self, data, name, **kwargs):
-        assert name in data.bl_rna.properties, name
-
-    def prop_search(self, data, name, search_data, search_name, **kwargs):
-        assert name in data.bl_rna.properties and search_name in search_data.bl_rna.properties
-
-    def template_list(self, list_type, list_id, data, name, active_data, active_name, **kwargs):
-        assert hasattr(bpy.types, list_type) and name in data.bl_rna.properties
-        assert active_name in active_data.bl_rna.properties
-
-    def operator(self, idname, **kwargs):
-        mod, name = idname.split(".")
-        rna = getattr(getattr(bpy.ops, mod), name).get_rna_type()
-        return _OpProps(rna)
-
-
-class _OpProps:
-    def __init__(self, rna):
-        object.__setattr__(self, "_rna", rna)
-
-    def __setattr__(self, name, value):
-        assert name in self._rna.properties, name
-
-
-def _draw_panel():
-    from types import SimpleNamespace
-
-    log = []
-    bpy.types.FACELBS_PT_main.draw(SimpleNamespace(layout=_Layout(log)), bpy.context)
-    return log
-
-
 def test_panel_draws_in_every_state(scene, tmp_path):
-    assert "Select the face mesh" in _draw_panel()  # nothing active
+    assert "Select the face mesh" in draw_panel()  # nothing active
     empty = bpy.data.objects.new("E", None)
     scene.collection.objects.link(empty)
     activate(empty)
-    assert "Select the face mesh" in _draw_panel()  # not a mesh
+    assert "Select the face mesh" in draw_panel()  # not a mesh
     ob = make_face(scene)
-    assert "No track imported" in _draw_panel()
+    assert "No track imported" in draw_panel()
     import_take(scene, tmp_path, ob)
-    log = _draw_panel()
+    log = draw_panel()
     assert "take1: 5 markers, 12 frames, 30 Hz, unknown" in log and "5 feature points" in log
     assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
-    log = _draw_panel()
+    log = draw_panel()
     assert "PAPER_AXIS, 15 groups" in log and "15 keys, frames 1-12" in log
 
 

@@ -8,7 +8,7 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blhelpers import activate, evaluated_coords, write_wide_csv  # noqa: E402
+from blhelpers import activate, draw_panel, evaluated_coords, write_wide_csv  # noqa: E402
 
 from addon.blender import anim, pipeline  # noqa: E402
 from addon.core.capture import sample  # noqa: E402
@@ -20,7 +20,8 @@ F = 90
 
 
 @pytest.fixture
-def ict(scene, shared_data, tmp_path):
+def ict_rig(scene, shared_data):
+    """ICT-FaceKit's head with its 47 expression targets as shape keys: (ob, names, deltas, rest)."""
     z = np.load(shared_data / "meshes" / "ictfacekit_expressions47.npz")
     assert bpy.ops.wm.obj_import(filepath=str(shared_data / "meshes" / "ictfacekit_generic_neutral_mesh.obj")) == {
         "FINISHED"
@@ -34,6 +35,12 @@ def ict(scene, shared_data, tmp_path):
         kb = ob.shape_key_add(name=name, from_mix=False)
         kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
         kb.value = 0.0  # a rig at rest (a new key's value is 1 in Blender 5)
+    return ob, names, D, rest
+
+
+@pytest.fixture
+def ict(ict_rig, tmp_path):
+    ob, names, D, rest = ict_rig
     at = sample.place_markers(rest[:SKIN], front_axis="Z", up_axis="Y")
     idx = np.array([np.argmin(np.linalg.norm(rest[:SKIN] - p, axis=1)) for p in at])
     # Sparse, smooth weights of the keys the markers see (eye rotations and pupils move no skin marker).
@@ -152,11 +159,12 @@ def test_cli_solves_onto_the_shape_keys_of_a_blend(ict, tmp_path):
     cli = Path(__file__).resolve().parents[2] / "scripts" / "facelbs.py"
     proc = subprocess.run(
         [sys.executable, str(cli), "--blend", src, "--mesh", ob.name, "--track", csv, "--align", "NONE",
-         "--no-stabilize", "--solve-shapes", "--residual", "LBS", "--out", out],
+         "--no-stabilize", "--solve-shapes", "--residual", "LBS", "--curvature", "5", "--out", out],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "[facelbs] solve: Solved 90 frames onto 35 shape keys" in proc.stdout
+    assert "curvature 5 (as given)" in proc.stdout
     bpy.ops.wm.open_mainfile(filepath=str(out))
     key = bpy.data.objects[name].data.shape_keys
     paths = {fc.data_path for fc in anim.fcurves(key)}
@@ -170,3 +178,109 @@ def test_arkit_preset_finds_the_faces_arkit_keys(ict):
     assert "mouthSmile_L" in used and "jawLeft" in used
     assert not used & {"cheekRaiser_L", "cheekRaiser_R"}  # ICT's own, not ARKit's
     assert "eyeLookDown_L" in res.info["solve"].left_out  # ARKit's, but no marker sees it
+
+
+def test_reduced_weight_curves_stay_within_the_tolerance(ict):
+    """With key reduction on, each weight curve keeps a few of its samples, and no vertex of the face
+    moves by more than the tolerance (of the face's size) off where the unreduced curves put it."""
+    ob, names, D, Wt, idx, rest = ict
+    full = pipeline.solve_shapes(ob, reduce_keys=False)
+    assert full.info["reduced"] is None
+    key = ob.data.shape_keys
+    frames = pipeline.bake_frames(ob)
+    used = full.info["keys"]
+    sampled = {n: np.interp(frames, *anim.read_fcurve(key, pipeline.key_path(n))) for n in used}
+    res = pipeline.solve_shapes(ob, reduce_keys=True, key_tolerance=0.05)
+    print("\n" + res.message)
+    assert "weight keys:" in res.message and ob.facelbs.reduce_keys
+    red = res.info["reduced"]
+    assert red.fraction < 0.5
+    size = float(np.linalg.norm(np.ptp(rest, axis=0)))
+    k_of = {n: k for k, n in enumerate(names)}
+    worst = 0.0
+    n_keys = 0
+    for n in used:
+        at, val = anim.read_fcurve(key, pipeline.key_path(n))
+        n_keys += len(at)
+        reach = np.linalg.norm(D[k_of[n]], axis=1).max()
+        worst = max(worst, float(np.abs(np.interp(frames, at, val) - sampled[n]).max() * reach))
+    assert n_keys < 0.5 * len(used) * len(frames)
+    assert worst <= 0.0005 * size * 1.001  # 0.05 % of the face size, float32 keys
+
+
+def test_no_key_keeps_a_value_no_curve_drives(ict, tmp_path):
+    """After a bake, a solve with residual NONE plays the shapes alone (the LBS keys rest, not where the
+    last frame left them); a take that solves nothing leaves the keys another take solved at rest."""
+    ob, names, D, Wt, idx, rest = ict
+    frames = pipeline.bake_frames(ob)
+    scene = bpy.context.scene
+    assert bpy.ops.facelbs.build_clusters(falloff="SMOOTH") == {"FINISHED"}
+    pipeline.bake(ob)
+    scene.frame_set(int(frames[45]))  # the LBS keys now hold that frame's values
+    pipeline.solve_shapes(ob, residual="NONE")
+    size = float(np.linalg.norm(np.ptp(rest, axis=0)))
+    for f in (0, 45):
+        true = np.einsum("k,kvc->vc", Wt[f], D)
+        ev = evaluated_coords(ob, frames[f]) - rest
+        assert np.abs(ev - true).max() <= 0.02 * size, f
+    assert np.abs(evaluated_coords(ob, frames[0]) - rest).max() <= 1e-3 * size
+    # A second take, baked by LBS from the same markers: the solved keys rest while it plays.
+    pos = pipeline.sample_markers(ob)
+    csv = write_wide_csv(tmp_path / "lbs.csv", list(sample.FACE_MARKERS_33), pos, rate=30.0)
+    pipeline.import_track(ob, csv, align="NONE", stabilize=False, reduce_keys=False, take_name="LBS")
+    pipeline.bake(ob)
+    scene.frame_set(int(frames[45]))
+    key = ob.data.shape_keys
+    assert pipeline.active_take(ob) == "LBS"
+    assert all(key.key_blocks[n].value == 0.0 for n in names)
+    pipeline.set_take(ob, "shapes")
+    scene.frame_set(int(frames[45]))
+    assert max(key.key_blocks[n].value for n in names) > 0.2
+
+
+@pytest.mark.parametrize(
+    "take, fit_median, fit_max", [("Cheeks", 0.77, 1.82), ("Eyebrows", 0.36, 0.92)]
+)  # fmt: skip
+def test_real_animface_takes_onto_the_ict_rig(ict_rig, shared_data, take, fit_median, fit_max):
+    """The real AnimFace captures (41 markers, cm, Y up) on ICT-FaceKit's 47 keys: the report's fit at
+    the feature points (the actor's face is not the rig's: what the shapes cannot explain), the keys
+    used, the weights within [0, 1]; with residual LBS the feature points follow the markers exactly."""
+    ob, names, D, rest = ict_rig
+    path = shared_data / "face_mocap" / f"AnimFace_{take}MoCap_41markers_60Hz.csv"
+    pipeline.import_track(ob, path, align="AUTO", units="CM", up_axis="Y")
+    res = pipeline.solve_shapes(ob)
+    print(f"\n{take}: {res.message}")
+    sol, err = res.info["solve"], res.info["error_pct"]
+    assert len(res.info["keys"]) == 35 and {"eyeLookDown_L", "PupilDilate_R"} <= set(sol.left_out)
+    assert sol.weights.min() >= 0.0 and sol.weights.max() <= 1.0
+    assert sol.weights.max() >= 0.5  # the take does move the rig
+    # Measured: Cheeks 0.77 % median, 1.82 % max; Eyebrows 0.36 % / 0.92 % of the face size.
+    assert np.median(err) <= 1.25 * fit_median and err.max() <= 1.25 * fit_max
+    assert f"{np.median(err):.3f} % median" in res.message
+    key = ob.data.shape_keys
+    for n in res.info["keys"]:
+        at, val = anim.read_fcurve(key, pipeline.key_path(n))
+        assert val.min() >= 0.0 and val.max() <= 1.0
+    assert pipeline.build_clusters(ob, method="GEODESIC", falloff="SMOOTH")
+    res = pipeline.solve_shapes(ob, residual="LBS", reduce_keys=False)  # exact: no key reduction
+    frames = pipeline.bake_frames(ob)
+    sol, verts = res.info["solve"], res.info["vertices"]
+    size = float(np.linalg.norm(np.ptp(rest, axis=0)))
+    f = int(np.argmax(res.info["error_pct"]))  # where the shapes leave the most over
+    ev = evaluated_coords(ob, frames[f])
+    dF = sol.fit[f] + sol.residual[f]  # the markers' motion in the face's space, as the bake reads it
+    assert np.linalg.norm(sol.residual[f], axis=1).max() >= 0.01 * size
+    np.testing.assert_allclose(ev[verts] - rest[verts], dF, atol=1e-5 * size)
+
+
+def test_the_panel_lists_the_keys_the_markers_see(ict):
+    ob, names, D, Wt, idx, rest = ict
+    seen, unseen = pipeline.visible_keys(ob)
+    assert len(seen) == 35 and len(unseen) == 12 and "eyeLookUp_L" in unseen and "jawLeft" in seen
+    assert pipeline.visible_keys(ob) == (seen, unseen)  # remembered: a redraw reads no key
+    log = draw_panel()
+    assert any(text.startswith("browDown_L, browDown_R, browOuterUp_L") for text in log)
+    assert any(text.startswith("Markers cannot see: PupilDilate_L") for text in log)
+    ob.shape_key_remove(ob.data.shape_keys.key_blocks["jawLeft"])
+    seen2, _ = pipeline.visible_keys(ob)
+    assert "jawLeft" not in seen2 and len(seen2) == 34

@@ -26,13 +26,15 @@ def ict(shared_data):
     return [str(n) for n in z["names"]], D, idx, float(np.linalg.norm(np.ptp(skin, axis=0)))
 
 
-def sparse_take(rng, keys, K, F=600):
-    """(F, K) weights in [0, 1]: a smooth bump of a random key starting every 12 frames (3-10 keys at a time)."""
+def sparse_take(rng, keys, K, F=600, every=12.0, widths=(12, 30)):
+    """(F, K) weights in [0, 1]: a smooth bump of a random key starting every ``every`` frames (3-10 keys at
+    a time), ``widths`` frames wide (standard deviation)."""
     W = np.zeros((F, K))
     t = np.arange(F)
-    for c in np.arange(0.0, F, 12.0):
+    for c in np.arange(0.0, F, every):
         k = rng.choice(keys)
-        W[:, k] += rng.uniform(0.3, 1.0) * np.exp(-0.5 * ((t - c - rng.uniform(0, 12)) / rng.uniform(12, 30)) ** 2)
+        width = rng.uniform(*widths)
+        W[:, k] += rng.uniform(0.3, 1.0) * np.exp(-0.5 * ((t - c - rng.uniform(0, every)) / width) ** 2)
     return np.clip(W, 0.0, 1.0)
 
 
@@ -40,6 +42,12 @@ def face_error(W, Wt, D):
     """RMS of the whole skin's error over the RMS of its motion (every 10th frame)."""
     est, true = np.einsum("fk,kvc->fvc", W[::10], D), np.einsum("fk,kvc->fvc", Wt[::10], D)
     return float(np.sqrt(((est - true) ** 2).sum() / (true**2).sum()))
+
+
+def check_weights(r, Wt, seen, data):
+    assert r.weights.min() >= 0.0 and r.weights.max() <= 1.0
+    assert np.median(np.abs(r.weights[:, seen] - Wt[:, seen])) <= 0.05
+    np.testing.assert_allclose(r.fit + r.residual, data, atol=1e-9)  # what LBS would carry on top
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -54,21 +62,43 @@ def test_sparse_takes_are_solved_back_into_their_weights(ict, seed):
     rng = np.random.default_rng(seed)
     Wt = sparse_take(rng, seen, len(names))
     dF = np.einsum("fk,kmc->fmc", Wt, B)
-    noisy = dF + rng.normal(0.0, 0.001 * size, dF.shape)  # marker noise of 0.1 % of the face size
-    for data, face_goal in ((dF, 0.02), (noisy, None)):
-        r = solve_shapes(data, B, names, size)
-        assert r.weights.min() >= 0.0 and r.weights.max() <= 1.0
-        assert np.median(np.abs(r.weights[:, seen] - Wt[:, seen])) <= 0.05
-        np.testing.assert_allclose(r.fit + r.residual, data, atol=1e-9)  # what LBS would carry on top
-        if face_goal is not None:
-            assert face_error(r.weights, Wt, D) <= face_goal
-            assert np.median(r.error) <= 1e-4 * size
-        else:
-            # The goal is 2 %. By default the noise is fitted (3.3-5.6 % measured); the curvature penalty
-            # takes most of it out of these slow expressions (1.4-2.7 %).
-            assert face_error(r.weights, Wt, D) <= 0.07
-            smooth = solve_shapes(data, B, names, size, curvature=30.0)
-            assert face_error(smooth.weights, Wt, D) <= 0.035
+    clean = solve_shapes(dF, B, names, size)
+    check_weights(clean, Wt, seen, dF)
+    assert face_error(clean.weights, Wt, D) <= 0.02  # 0.4-0.8 % measured
+    assert np.median(clean.error) <= 1e-4 * size
+    assert clean.curvature < 1.0  # a clean take gets next to no curvature penalty
+    # Marker noise of 0.1 % of the face size: each marker's 3D error has that RMS (0.058 % per axis).
+    noisy = dF + rng.normal(0.0, 0.001 * size / np.sqrt(3), dF.shape)
+    r = solve_shapes(noisy, B, names, size)
+    check_weights(r, Wt, seen, noisy)
+    assert r.curvature >= 10.0  # chosen from the noise (GCV): 56 measured
+    assert face_error(r.weights, Wt, D) <= 0.02  # 1.0-1.84 % measured
+    # Louder, 0.1 % along each axis: 1.5-2.8 % measured; a fixed curvature of 0 fits the noise (4.4-7.6 %).
+    louder = dF + rng.normal(0.0, 0.001 * size, dF.shape)
+    r = solve_shapes(louder, B, names, size)
+    check_weights(r, Wt, seen, louder)
+    assert face_error(r.weights, Wt, D) <= 0.035
+    fixed = solve_shapes(louder, B, names, size, curvature=0.0)
+    assert fixed.curvature == 0.0 and face_error(fixed.weights, Wt, D) >= 2.0 * face_error(r.weights, Wt, D)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fast_expressions_stay_sharp(ict, seed):
+    """Expressions 6-14 frames wide: the chosen curvature is small enough not to flatten them."""
+    names, D, idx, size = ict
+    B = D[:, idx]
+    seen = np.flatnonzero(solve_shapes(np.zeros((2, len(idx), 3)), B, names, size).used)
+    rng = np.random.default_rng(10 + seed)
+    Wt = sparse_take(rng, seen, len(names), every=8.0, widths=(6, 14))
+    dF = np.einsum("fk,kmc->fmc", Wt, B)
+    r = solve_shapes(dF, B, names, size)
+    check_weights(r, Wt, seen, dF)
+    assert face_error(r.weights, Wt, D) <= 0.02  # 0.6 % measured
+    noisy = dF + rng.normal(0.0, 0.001 * size / np.sqrt(3), dF.shape)
+    r = solve_shapes(noisy, B, names, size)
+    check_weights(r, Wt, seen, noisy)
+    assert 1.0 <= r.curvature <= 30.0  # less than a slow take's (56) for the same noise: 5.6-10 measured
+    assert face_error(r.weights, Wt, D) <= 0.035  # 1.9-2.6 % measured
 
 
 def test_asked_keys_and_bad_input(ict):
@@ -80,3 +110,24 @@ def test_asked_keys_and_bad_input(ict):
         solve_shapes(np.zeros((3, len(idx), 3)), B, names, size, keys=["jawOpen"])
     with pytest.raises(FaceLBSError, match=r"\(F, M, 3\)"):
         solve_shapes(np.zeros((3, 5, 3)), B, names, size)
+
+
+def test_the_coarse_levels_only_start_the_solve(ict, monkeypatch):
+    """A long take is warm-started from its block means at a quarter and a sixteenth of the frames; the
+    answer is the one-level solve's (both stop at the same tolerance)."""
+    from addon.core.deform import shapes
+
+    names, D, idx, size = ict
+    B = D[:, idx]
+    seen = np.flatnonzero(solve_shapes(np.zeros((2, len(idx), 3)), B, names, size).used)
+    rng = np.random.default_rng(7)
+    Wt = sparse_take(rng, seen, len(names), F=2400)
+    dF = np.einsum("fk,kmc->fmc", Wt, B)
+    noisy = dF + rng.normal(0.0, 0.001 * size / np.sqrt(3), dF.shape)
+    for data in (dF, noisy):
+        levels = solve_shapes(data, B, names, size, curvature=30.0)
+        with monkeypatch.context() as m:
+            m.setattr(shapes, "_COARSEST", 10**9)
+            one = solve_shapes(data, B, names, size, curvature=30.0)
+        assert np.abs(levels.weights - one.weights).max() <= 0.01
+        assert np.median(np.abs(levels.weights - one.weights)) <= 1e-4
