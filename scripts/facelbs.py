@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import glob
 import importlib
 import math
 import os
@@ -135,7 +136,14 @@ def build_parser() -> argparse.ArgumentParser:
         required=True,
         help="the face: a mesh file (.obj .fbx .gltf .glb .ply .stl) or a mesh object's name in the opened .blend",
     )
-    ap.add_argument("--track", required=True, help="the marker track (C3D, TRC, Motive CSV, generic CSV)")
+    ap.add_argument(
+        "--track",
+        required=True,
+        nargs="+",
+        metavar="TRACK",
+        help="the marker track (C3D, TRC, Motive CSV, generic CSV); several files, a folder of them or a quoted "
+        "glob make one take each, on the same face and clusters",
+    )
     ap.add_argument("--blend", metavar="FILE.blend", help="open this .blend first (what `blender -b FILE.blend` does)")
     ap.add_argument(
         "--neutral",
@@ -178,7 +186,14 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="AUTO|N",
         help="with --solve-shapes: the penalty on the weights' bending (default AUTO: from the take's noise)",
     )
-    ap.add_argument("--out", metavar="RESULT.blend", help="save the baked scene here")
+    ap.add_argument(
+        "--out", metavar="RESULT.blend", help="save the baked scene here (several takes: each as soon as it is done)"
+    )
+    ap.add_argument(
+        "--out-dir",
+        metavar="DIR",
+        help="instead of --out: one DIR/<take>.blend per take, each from the scene as it was before the first",
+    )
     ap.add_argument(
         "--compress",
         action="store_true",
@@ -285,12 +300,30 @@ def _existing_file(path, what) -> str:
     return p
 
 
+def expand_tracks(args) -> tuple:
+    """(the capture files of --track, their take names): one given file keeps --take-name or the import's
+    own name; several are named after their files."""
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    files = importlib.import_module("addon.core.take.files")
+    FaceLBSError = importlib.import_module("addon.core.errors").FaceLBSError
+    if len(args.track) == 1 and not os.path.isdir(args.track[0]) and not glob.has_magic(args.track[0]):
+        return [_existing_file(args.track[0], "--track")], [args.take_name]
+    try:
+        tracks = files.expand_tracks(args.track)
+    except FaceLBSError as err:
+        raise UsageError(f"--track: {_one_line(err)}") from None
+    if args.take_name and len(tracks) > 1:
+        raise UsageError(f"--take-name: names one take; {len(tracks)} tracks were given (each is named after its file)")
+    return tracks, [args.take_name] if len(tracks) == 1 else files.take_names(tracks)
+
+
 def check_args(args):
     """Everything about the arguments that needs no Blender: fail before the slow work starts."""
     args.neutral_value = parse_neutral(args.neutral)
     args.frame_range = parse_frames(args.frames) if args.frames else None
     args.size = parse_resolution(args.resolution) if args.resolution else None
-    args.track = _existing_file(args.track, "--track")
+    args.tracks, args.take_names = expand_tracks(args)
     if args.blend:
         args.blend = _existing_file(args.blend, "--blend")
     args.mesh_file = None
@@ -301,10 +334,18 @@ def check_args(args):
                 f"--mesh: {args.mesh_file}: not a mesh file Blender imports here "
                 f"({', '.join(MESH_IMPORTERS)}); or give a mesh object's name"
             )
+    if args.out and args.out_dir:
+        raise UsageError("--out and --out-dir: give one (all takes in one .blend, or one .blend per take)")
     if args.out:
         args.out = os.path.abspath(os.path.expanduser(args.out))
         if not args.out.lower().endswith(".blend"):
             raise UsageError(f"--out: {args.out}: the result is a .blend file")
+    if args.out_dir:
+        args.out_dir = os.path.abspath(os.path.expanduser(args.out_dir))
+        if os.path.exists(args.out_dir) and not os.path.isdir(args.out_dir):
+            raise UsageError(f"--out-dir: {args.out_dir}: not a folder")
+    if args.render and len(args.tracks) > 1:
+        raise UsageError(f"--render: renders one take; {len(args.tracks)} were given (see the README's 'Render farm')")
     if args.render:
         args.render = os.path.abspath(os.path.expanduser(args.render))
         ext = os.path.splitext(args.render)[1].lower()
@@ -770,13 +811,15 @@ def _one_line(text) -> str:
 
 def run_pipeline(
     api, ob, track_path, *, options=None, neutral=None, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="",
-    scene=None, log=None, solve=None, residual="NONE", curvature=None, **import_kwargs,
+    scene=None, log=None, solve=None, residual="NONE", curvature=None, build=True, **import_kwargs,
 ):  # fmt: skip
     """import_track -> build_clusters -> bake on ``ob`` (or solve_shapes with ``solve``: '' for every key
     the markers see, or 'a, b'; ``residual`` 'NONE' or 'LBS'; ``curvature`` None: from the noise).
 
     options: an ImportOptions, and/or its options as keywords; neutral: a sample index or an (A, B)
-    range (neutral_frame, neutral_frame_end). None means the pipeline's default.
+    range (neutral_frame, neutral_frame_end). None means the pipeline's default. build=False keeps the
+    face's clusters where every marker of the take has its groups (a later take of a batch shares the
+    first one's); a take with other markers gets clusters of its own.
     """
     import bpy
 
@@ -805,11 +848,12 @@ def run_pipeline(
         log("warning", _one_line(w))
     log("take", ob.facelbs.take)
 
-    t = time.perf_counter()
-    res = step("build clusters", pl.build_clusters, ob, method=method, falloff=falloff, mask_group=mask_group)
-    log("clusters", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
-    for w in res.warnings:
-        log("warning", _one_line(w))
+    if build or not pl.has_clusters(ob):
+        t = time.perf_counter()
+        res = step("build clusters", pl.build_clusters, ob, method=method, falloff=falloff, mask_group=mask_group)
+        log("clusters", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
+        for w in res.warnings:
+            log("warning", _one_line(w))
 
     t = time.perf_counter()
     if solve is not None:
@@ -822,6 +866,133 @@ def run_pipeline(
     for w in res.warnings:
         log("warning", _one_line(w))
     return res
+
+
+def open_face(args, log, reopen=False):
+    """(the face, the scene): the --blend (or an empty scene) opened again if ``reopen``, the face imported
+    or found there and made active."""
+    import bpy
+
+    if reopen:
+        if args.blend:
+            bpy.ops.wm.open_mainfile(filepath=args.blend)
+        else:
+            bpy.ops.wm.read_homefile(use_empty=True)
+    if bpy.context.mode != "OBJECT" and bpy.ops.object.mode_set.poll():
+        bpy.ops.object.mode_set(mode="OBJECT")
+    ob = import_mesh(args.mesh_file, log) if args.mesh_file else find_mesh_object(args.mesh, log)
+    vl = bpy.context.view_layer
+    if ob.name in vl.objects:
+        vl.objects.active = ob
+        ob.select_set(True)
+    return ob, bpy.context.scene
+
+
+class Counted:
+    """A log that also counts the warnings it is given."""
+
+    def __init__(self, log):
+        self.log, self.warnings = log, 0
+
+    def __call__(self, step, msg):
+        self.warnings += step == "warning"
+        self.log(step, msg)
+
+
+def bake_take(api, args, ob, scene, track, name, log, build, fresh, span):
+    """One take through the pipeline, the scene's frame range set (span: the frames of the takes so far,
+    widened by this one), the render set up; (frames, markers, warnings)."""
+    counted = Counted(log)
+    run_pipeline(api, ob, track, options=args.options, method=args.method, falloff=args.falloff,
+                 mask_group=args.mask_group, scene=scene, log=counted, solve=args.solve_shapes,
+                 residual=args.residual, curvature=args.curvature, build=build, take_name=name)  # fmt: skip
+    s = ob.facelbs
+    span[0], span[1] = min(span[0], s.bake_frame_start), max(span[1], s.bake_frame_end)
+    if args.frame_range is not None:
+        scene.frame_start, scene.frame_end = args.frame_range
+    elif fresh:
+        scene.frame_start, scene.frame_end = int(math.floor(span[0])), int(math.ceil(span[1]))
+    if args.render:
+        ensure_camera(scene, ob, log)
+        if args.size is None and fresh:
+            args.size = DEFAULT_RESOLUTION
+        # Before saving: `blender -b result.blend -a` then renders the same.
+        setup_render(scene, args.render, engine=args.engine, size=args.size)
+    frames = int(round(s.bake_frame_end - s.bake_frame_start)) + 1
+    return frames, len(s.markers), counted.warnings
+
+
+def save_blend(args, scene, path, log) -> None:
+    import bpy
+
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    try:
+        bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False, compress=args.compress)
+    except RuntimeError as err:
+        raise UsageError(f"--out: {path}: cannot save: {_one_line(err)}") from None
+    log("save", f"{path} (frames {scene.frame_start}-{scene.frame_end}; plays without the add-on)")
+
+
+def drop_failed_take(api, ob, name) -> None:
+    """What a take that failed half-way made (its action), so the saved file holds finished takes only."""
+    try:
+        if name and api.pipeline.find_take(ob, name) >= 0:
+            api.pipeline.remove_take(ob, name)
+    except (api.FaceLBSError, ReferenceError):
+        pass
+
+
+def summary_table(rows) -> str:
+    """The batch's summary: take, frames, markers, warnings, seconds, result; one line each."""
+    head = ("take", "frames", "markers", "warnings", "seconds", "result")
+    body = [(r["take"], str(r.get("frames", "-")), str(r.get("markers", "-")), str(r.get("warnings", "-")),
+             f"{r['seconds']:.1f}", r["result"]) for r in rows]  # fmt: skip
+    widths = [max(len(row[i]) for row in [head, *body]) for i in range(len(head) - 1)]
+    lines = ["  ".join(c.ljust(w) for c, w in zip(row[:-1], widths)) + "  " + row[-1] for row in [head, *body]]
+    return "\n".join(lines)
+
+
+def run_takes(api, args, log, fresh) -> int:
+    """Every take of --track onto the face: in the one scene (--out, clusters shared, saved after each take)
+    or each in the scene as it was (--out-dir). A take that fails is one line and the others go on;
+    exit 1 if any failed."""
+    rows, built, span = [], False, [math.inf, -math.inf]
+    ob, scene = open_face(args, log)
+    many = len(args.tracks) > 1
+    for i, (track, name) in enumerate(zip(args.tracks, args.take_names)):
+        t0 = time.perf_counter()
+        row = {"take": name or os.path.splitext(os.path.basename(track))[0]}
+        if many:
+            log("take", f"{i + 1}/{len(args.tracks)}: {track}")
+        try:
+            if args.out_dir and i:
+                ob, scene = open_face(args, log, reopen=True)
+                built, span = False, [math.inf, -math.inf]
+            frames, markers, warnings = bake_take(api, args, ob, scene, track, name, log, not built, fresh, span)
+            built = True
+            row.update(take=ob.facelbs.take, frames=frames, markers=markers, warnings=warnings, result="ok")
+            out = os.path.join(args.out_dir, f"{ob.facelbs.take}.blend") if args.out_dir else args.out
+            if out:
+                save_blend(args, scene, out, log)
+        except KeyboardInterrupt:
+            row.update(seconds=time.perf_counter() - t0, result="interrupted")
+            rows.append(row)
+            print(f"{PROG}: interrupted: the takes done are saved", file=sys.stderr, flush=True)
+            log("summary", "\n" + summary_table(rows))
+            return 130
+        except Exception as err:
+            if not many or not isinstance(err, (UsageError, api.FaceLBSError)):
+                raise
+            print(f"{PROG}: error: take {row['take']}: {track}: {_one_line(err)}", file=sys.stderr, flush=True)
+            drop_failed_take(api, ob, name)
+            row["result"] = f"failed: {_one_line(err)}"
+        row["seconds"] = time.perf_counter() - t0
+        rows.append(row)
+    if args.render:
+        render_animation(scene, args.render, engine=args.engine, size=args.size, log=log, verbose=args.verbose)
+    if many:
+        log("summary", f"{sum(r['result'] == 'ok' for r in rows)} of {len(rows)} takes\n" + summary_table(rows))
+    return 1 if any(r["result"] != "ok" for r in rows) else 0
 
 
 def main(argv=None) -> int:
@@ -843,41 +1014,9 @@ def main(argv=None) -> int:
             f"{bpy.app.version_string}, FaceLBS from {api.package!r}"
             + (f", {os.path.basename(bpy.data.filepath)}" if bpy.data.filepath else ", new scene"),
         )
-        scene = bpy.context.scene
-        if bpy.context.mode != "OBJECT" and bpy.ops.object.mode_set.poll():
-            bpy.ops.object.mode_set(mode="OBJECT")
-        ob = import_mesh(args.mesh_file, log) if args.mesh_file else find_mesh_object(args.mesh, log)
-        vl = bpy.context.view_layer
-        if ob.name in vl.objects:
-            vl.objects.active = ob
-            ob.select_set(True)
-        run_pipeline(api, ob, args.track, options=args.options, method=args.method, falloff=args.falloff,
-                     mask_group=args.mask_group, scene=scene, log=log, solve=args.solve_shapes,
-                     residual=args.residual, curvature=args.curvature)  # fmt: skip
-
-        s = ob.facelbs
-        if args.frame_range is not None:
-            scene.frame_start, scene.frame_end = args.frame_range
-        elif fresh:
-            scene.frame_start = int(math.floor(s.bake_frame_start))
-            scene.frame_end = int(math.ceil(s.bake_frame_end))
-        if args.render:
-            ensure_camera(scene, ob, log)
-            if args.size is None and fresh:
-                args.size = DEFAULT_RESOLUTION
-            # Before saving: `blender -b result.blend -a` then renders the same.
-            setup_render(scene, args.render, engine=args.engine, size=args.size)
-        if args.out:
-            os.makedirs(os.path.dirname(args.out), exist_ok=True)
-            try:
-                bpy.ops.wm.save_as_mainfile(filepath=args.out, check_existing=False, compress=args.compress)
-            except RuntimeError as err:
-                raise UsageError(f"--out: {args.out}: cannot save: {_one_line(err)}") from None
-            log("save", f"{args.out} (frames {scene.frame_start}-{scene.frame_end}; plays without the add-on)")
-        if args.render:
-            render_animation(scene, args.render, engine=args.engine, size=args.size, log=log, verbose=args.verbose)
+        code = run_takes(api, args, log, fresh)
         log("done", f"{log.elapsed():.1f} s")
-        return 0
+        return code
     except UsageError as err:
         print(f"{PROG}: error: {_one_line(err)}", file=sys.stderr, flush=True)
         return 1

@@ -41,6 +41,17 @@ def snap_feature_points(ob) -> Result:
     return Result(f"Snapped {len(objs)} feature points to vertices", info={"vertices": idx})
 
 
+def has_clusters(ob) -> bool:
+    """True if every marker of the face's track has its vertex groups (as the clusters were last built):
+    a later take with the same markers can be baked on them as they are, painted weights and all."""
+    s = ob.facelbs
+    names = marker_names(ob)
+    if not s.built_falloff or not names:
+        return False
+    have = set(ob.vertex_groups.keys())
+    return all(g in have for m in names for g in weights.group_names(m, s.built_falloff))
+
+
 def set_snapping(scene, settings, enable) -> None:
     """Scene snapping to vertices / nearest face while on; the user's own setting back when off."""
     ts = scene.tool_settings

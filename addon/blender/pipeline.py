@@ -3,7 +3,8 @@ through here. Each step is a room of its own; this module is their one documente
 
 - import_track(ob, path, options=None, **options) / import_track_data(ob, track, ...): marker empties
   (keyed location) + feature-point empties; gaps left after clean-up stored per marker (importer)
-- snap_feature_points / build_clusters: vertex groups FP.<marker>[.X/.Y/.Z] (clusters)
+- snap_feature_points / build_clusters: vertex groups FP.<marker>[.X/.Y/.Z] (clusters); has_clusters: built for
+  every marker of the track
 - bake: shape keys FaceLBS.<marker>.<axis> + their value curves in the take's own action
   FaceLBS.<take> on the Key (bake, takes)
 - solve_shapes: the take onto the face's own shape keys (weights keyed in the take's action), the
@@ -24,7 +25,7 @@ from ..core.take.options import ImportOptions
 from ..core.take.plan import scene_rate_for
 from .bake import bake, bake_frames, gap_mask, marker_gains, neutral_sample_range, sample_markers
 from .clear import clear
-from .clusters import build_clusters, set_snapping, snap_feature_points
+from .clusters import build_clusters, has_clusters, set_snapping, snap_feature_points
 from .faceobjects import (
     AXES,
     KEY_PREFIX,
@@ -71,6 +72,7 @@ __all__ = [
     "feature_points",
     "find_take",
     "gap_mask",
+    "has_clusters",
     "import_track",
     "import_track_data",
     "key_name",

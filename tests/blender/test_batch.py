@@ -1,0 +1,111 @@
+"""The batch command line: a folder (or files, or a glob) of real takes from ../shared/data onto one face,
+each take its own action on the one .blend (clusters shared) or its own .blend; a broken file fails alone."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+bpy = pytest.importorskip("bpy")
+
+from blhelpers import evaluated_coords  # noqa: E402
+
+from addon.blender import pipeline  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+CLI = ROOT / "scripts" / "facelbs.py"
+CHEEKS, BROWS = "AnimFace_CheeksMoCap_41markers_60Hz", "AnimFace_EyebrowsMoCap_41markers_60Hz"
+GAIT, BROKEN = "btk_Eb015pi", "ezc3dtf_Kistler"  # a C3D with other markers; a C3D with no markers at all
+
+
+def run_cli(*args, timeout=300):
+    return subprocess.run([sys.executable, str(CLI), *map(str, args)], capture_output=True, text=True,
+                          timeout=timeout, cwd=str(ROOT))  # fmt: skip
+
+
+@pytest.fixture
+def day(scene, shared_data, tmp_path):
+    """A capture day's folder: the real takes linked in place (never copied)."""
+    folder = tmp_path / "day"
+    folder.mkdir()
+    for rel in (f"face_mocap/{CHEEKS}.csv", f"face_mocap/{BROWS}.csv", f"c3d/{GAIT}.c3d", f"c3d/{BROKEN}.c3d"):
+        (folder / Path(rel).name).symlink_to(shared_data / rel)
+    return folder, shared_data / "meshes" / "mediapipe_canonical_face_model.obj"
+
+
+def errors(stderr) -> list:
+    return [ln for ln in stderr.splitlines() if ln.startswith("facelbs:")]
+
+
+def summary(stdout) -> dict:
+    """take -> its row of the summary table (frames, markers, warnings, seconds, result)."""
+    lines = stdout[stdout.index("[facelbs] summary: ") :].splitlines()[2:]
+    return {ln.split()[0]: ln.split(None, 5)[1:] for ln in lines if ln and not ln.startswith("[facelbs]")}
+
+
+def test_a_folder_of_takes_bakes_into_one_blend_and_a_broken_file_fails_alone(day, tmp_path):
+    folder, mesh = day
+    out = tmp_path / "all.blend"
+    proc = run_cli("--mesh", mesh, "--track", folder, "--out", out, "--falloff", "SMOOTH")
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # The broken file: one line with the take, its file and why.
+    (line,) = errors(proc.stderr)
+    assert line.startswith(f"facelbs: error: take {BROKEN}: {folder / BROKEN}.c3d: import: ")
+    assert "no marker data" in line
+    rows = summary(proc.stdout)
+    assert "[facelbs] summary: 3 of 4 takes" in proc.stdout
+    assert [rows[t][0] for t in (CHEEKS, BROWS, GAIT)] == ["600", "361", "216"]  # frames at the scene's 24 fps
+    assert [rows[t][1] for t in (CHEEKS, BROWS, GAIT)] == ["41", "41", "26"]
+    assert rows[BROKEN][:3] == ["-", "-", "-"] and rows[BROKEN][4].startswith("failed: import: ")
+    # The clusters are built once for the 41 AnimFace markers, again for the gait take's own markers.
+    assert proc.stdout.count("[facelbs] clusters: ") == 2
+
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    ob = bpy.data.objects["mediapipe_canonical_face_model"]
+    assert [t.name for t in ob.facelbs.takes] == [CHEEKS, BROWS, GAIT]
+    rest = pipeline.rest_positions(ob)
+    size = float(np.linalg.norm(np.ptp(rest, axis=0)))
+    seen = {}
+    for take, frame in ((CHEEKS, 300), (BROWS, 300), (GAIT, 100)):
+        assert pipeline.set_take(ob, take)
+        assert pipeline.active_take(ob) == take
+        seen[take] = evaluated_coords(ob, frame)
+        assert np.abs(seen[take] - rest).max() > 0.01 * size  # each take plays
+    assert np.abs(seen[CHEEKS] - seen[BROWS]).max() > 0.01 * size
+    assert bpy.context.scene.frame_start == 1 and bpy.context.scene.frame_end == 600  # every take's frames
+
+
+def test_one_blend_per_take_each_from_the_scene_as_it_was(day, tmp_path):
+    folder, mesh = day
+    out = tmp_path / "takes"
+    proc = run_cli("--mesh", mesh, "--track", f"{folder}/*.csv", folder / f"{GAIT}.c3d", "--out-dir", out)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert sorted(p.name for p in out.iterdir()) == sorted(f"{t}.blend" for t in (CHEEKS, BROWS, GAIT))
+    # The first take of the batch and the same take alone: the same .blend contents.
+    alone = tmp_path / "alone.blend"
+    assert run_cli("--mesh", mesh, "--track", folder / f"{BROWS}.csv", "--out", alone).returncode == 0
+    played = []
+    for path in (out / f"{BROWS}.blend", alone):
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+        ob = bpy.data.objects["mediapipe_canonical_face_model"]
+        assert [t.name for t in ob.facelbs.takes] == [BROWS]
+        played.append(evaluated_coords(ob, 200))
+    np.testing.assert_allclose(played[0], played[1], atol=1e-6)
+
+
+def test_batch_usage_errors(day, tmp_path):
+    folder, mesh = day
+    for extra, words in (
+        (["--take-name", "x"], "--take-name: names one take; 4 tracks were given"),
+        (["--render", tmp_path / "x.mp4"], "--render: renders one take; 4 were given"),
+        (["--out", tmp_path / "a.blend", "--out-dir", tmp_path / "d"], "--out and --out-dir: give one"),
+    ):
+        proc = run_cli("--mesh", mesh, "--track", folder, *extra)
+        assert proc.returncode == 1 and len(errors(proc.stderr)) == 1, proc.stderr
+        assert errors(proc.stderr)[0].startswith(f"facelbs: error: {words}")
+    proc = run_cli("--mesh", mesh, "--track", f"{folder}/*.bvh")
+    assert proc.returncode == 1 and "--track: " in errors(proc.stderr)[0] and "no file matches" in proc.stderr
