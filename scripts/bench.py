@@ -421,7 +421,13 @@ def bench_clusters_smooth(ctx):
     ]
 
 
-from bench_takes import bench_playback, bench_reduce_animface, bench_solve_shapes, bench_take_size  # noqa: E402
+from bench_takes import (  # noqa: E402
+    bench_batch_jobs,
+    bench_playback,
+    bench_reduce_animface,
+    bench_solve_shapes,
+    bench_take_size,
+)
 
 BENCHMARKS = [
     bench_c3d_load,
@@ -436,6 +442,7 @@ BENCHMARKS = [
     bench_take_size,
     bench_playback,
     bench_solve_shapes,
+    bench_batch_jobs,
 ]
 
 SETUP = (bench_import, bench_clusters_paper)

@@ -289,3 +289,45 @@ def bench_solve_shapes(ctx):
             ],  # fmt: skip
         )
     ]
+
+
+def bench_batch_jobs(ctx):
+    """The batch command line on 4 takes of the bench's frame count, 33 markers each, onto a 10,000-vertex
+    face in one .blend: --jobs 1 (one process) against --jobs 2 (this process and one worker)."""
+    import subprocess
+    import sys
+
+    face, verts = face_grid(10_000)
+    quads = np.array([p.vertices[:] for p in face.data.polygons])
+    remove_object(face)
+    mesh, takes = ctx.tmp / "jobs_face.obj", ctx.tmp / "jobs_takes"
+    with open(mesh, "w") as f:  # an OBJ the CLI imports: the scene stays what a user's would be
+        np.savetxt(f, verts, fmt="v %.6f %.6f %.6f")
+        np.savetxt(f, quads + 1, fmt="f %d %d %d %d")
+    takes.mkdir(exist_ok=True)
+    neutral = sample.place_markers(verts, front_axis="-Y", up_axis="Z")
+    for k in range(4):
+        take = sample.sample_performance(neutral, rate=24.0, seconds=ctx.n_frames / 24.0, seed=10 + k)
+        sample.write_csv(take, takes / f"take{k + 1}.csv")
+    cli = Path(__file__).resolve().parent / "facelbs.py"
+    times = {}
+    for jobs in (1, 2):
+        cmd = [sys.executable, str(cli), "--mesh", str(mesh), "--track", str(takes), "--align", "NONE",
+               "--no-stabilize", "--out", str(ctx.tmp / f"jobs{jobs}.blend"), "--jobs", str(jobs)]  # fmt: skip
+        t0 = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+        times[jobs] = time.perf_counter() - t0
+        if proc.returncode != 0:
+            raise RuntimeError(f"batch --jobs {jobs} failed: {proc.stderr[-1500:]}")
+    return [
+        Row(f"batch CLI, 4 takes x {ctx.n_frames:,} frames, --jobs 1", times[1]),
+        Row(
+            f"batch CLI, 4 takes x {ctx.n_frames:,} frames, --jobs 2",
+            times[2],
+            times[1],
+            notes=[
+                f"batch --jobs 2: {times[2]:.1f} s against {times[1]:.1f} s with --jobs 1 "
+                f"({times[1] / times[2]:.2f}x); the goal: faster"
+            ],
+        ),  # fmt: skip
+    ]

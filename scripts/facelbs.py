@@ -34,6 +34,7 @@ import importlib
 import math
 import os
 import re
+import subprocess
 import sys
 import tempfile
 import time
@@ -156,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--falloff", default="PAPER_AXIS", help="PAPER_AXIS (default) or LINEAR")
     ap.add_argument("--mask-group", default="", metavar="GROUP", help="only this vertex group's vertices are clustered")
     ap.add_argument("--take-name", metavar="NAME", help="name of the take (and its action FaceLBS.NAME)")
+    ap.add_argument(
+        "--keep-clusters",
+        action="store_true",
+        help="bake on the clusters the face has (painted weights of the --blend), built only for a take whose "
+        "markers have none",
+    )
     add_import_options(ap)
     ap.add_argument(
         "--no-reduce",
@@ -188,6 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument(
         "--out", metavar="RESULT.blend", help="save the baked scene here (several takes: each as soon as it is done)"
+    )
+    ap.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        metavar="N",
+        help="with several takes: N Blender processes at once, one take each (merged into --out in take order)",
     )
     ap.add_argument(
         "--out-dir",
@@ -334,6 +348,8 @@ def check_args(args):
                 f"--mesh: {args.mesh_file}: not a mesh file Blender imports here "
                 f"({', '.join(MESH_IMPORTERS)}); or give a mesh object's name"
             )
+    if args.jobs < 1:
+        raise UsageError(f"--jobs: expected 1 or more processes, got {args.jobs}")
     if args.out and args.out_dir:
         raise UsageError("--out and --out-dir: give one (all takes in one .blend, or one .blend per take)")
     if args.out:
@@ -956,7 +972,7 @@ def run_takes(api, args, log, fresh) -> int:
     """Every take of --track onto the face: in the one scene (--out, clusters shared, saved after each take)
     or each in the scene as it was (--out-dir). A take that fails is one line and the others go on;
     exit 1 if any failed."""
-    rows, built, span = [], False, [math.inf, -math.inf]
+    rows, built, span = [], args.keep_clusters, [math.inf, -math.inf]
     ob, scene = open_face(args, log)
     many = len(args.tracks) > 1
     for i, (track, name) in enumerate(zip(args.tracks, args.take_names)):
@@ -967,7 +983,7 @@ def run_takes(api, args, log, fresh) -> int:
         try:
             if args.out_dir and i:
                 ob, scene = open_face(args, log, reopen=True)
-                built, span = False, [math.inf, -math.inf]
+                built, span = args.keep_clusters, [math.inf, -math.inf]
             frames, markers, warnings = bake_take(api, args, ob, scene, track, name, log, not built, fresh, span)
             built = True
             row.update(take=ob.facelbs.take, frames=frames, markers=markers, warnings=warnings, result="ok")
@@ -995,6 +1011,200 @@ def run_takes(api, args, log, fresh) -> int:
     return 1 if any(r["result"] != "ok" for r in rows) else 0
 
 
+# ---------------------------------------------------------------- takes in worker processes
+
+# The CLI's own flags a worker is given anew (value count; -1: all values up to the next flag).
+_WORKER_FLAGS = {"--track": -1, "--out": 1, "--out-dir": 1, "--jobs": 1, "--take-name": 1, "--keep-clusters": 0}
+
+
+def worker_argv(argv, own, drop=()) -> list:
+    """A worker's command line: this CLI on one take (``own``: its flags), with every other flag of
+    ``argv`` as given, the flags in ``drop`` left out too."""
+    skip = {**_WORKER_FLAGS, **{f: 1 for f in drop}}
+    rest, i = [], 0
+    while i < len(argv):
+        flag = argv[i].split("=", 1)[0]
+        if flag in skip:
+            n = skip[flag]
+            i += 1
+            if "=" in argv[i - 1]:
+                continue
+            while n and i < len(argv) and not (argv[i].startswith("--") and len(argv[i]) > 2):
+                i, n = i + 1, n - 1
+            continue
+        rest.append(argv[i])
+        i += 1
+    cli = os.path.abspath(__file__)
+    if in_blender():
+        import bpy
+
+        return [bpy.app.binary_path, "-b", "--python", cli, "--", *own, *rest]
+    return [sys.executable, cli, *own, *rest]
+
+
+def _worker_result(proc, out, err) -> tuple:
+    """(warnings, reason or '') of a finished worker from its output."""
+    warnings = sum(ln.startswith(f"[{PROG}] warning:") for ln in out.splitlines())
+    if proc.returncode == 0:
+        return warnings, ""
+    lines = [ln for ln in err.splitlines() if ln.startswith(f"{PROG}: ")]
+    reason = lines[0].split(": ", 1)[1] if lines else f"exit {proc.returncode}"
+    return warnings, reason.removeprefix("error: ")
+
+
+class Workers:
+    """Worker processes of the batch, each on one take: start, and collect the finished ones."""
+
+    def __init__(self):
+        self.running = {}
+
+    def start(self, k, argv) -> None:
+        files = tempfile.TemporaryFile("w+"), tempfile.TemporaryFile("w+")
+        self.running[k] = (subprocess.Popen(argv, stdout=files[0], stderr=files[1], text=True), files)
+
+    def finished(self) -> list:
+        """[(k, warnings, reason)] of the workers done since the last call."""
+        out = []
+        for k, (proc, files) in list(self.running.items()):
+            if proc.poll() is not None:
+                text, err = (f.seek(0) or f.read() for f in files)
+                out.append((k, *_worker_result(proc, text, err)))
+                del self.running[k]
+        return out
+
+    def stop(self) -> None:
+        for proc, _files in self.running.values():
+            proc.kill()
+
+
+def _first_take(api, args, log, fresh, tracks, rows):
+    """(face, scene, span): takes baked here until one lands (the clusters are built on it); the ones that
+    fail are rows."""
+    ob, scene = open_face(args, log)
+    span = [math.inf, -math.inf]
+    while tracks:
+        k, track, name = tracks.pop(0)
+        row = bake_here(api, args, ob, scene, k, track, name, log, not args.keep_clusters, fresh, span)
+        rows.append(row)
+        if row["result"] == "ok":
+            break
+    return ob, scene, span
+
+
+def bake_here(api, args, ob, scene, k, track, name, log, build, fresh, span) -> dict:
+    """One take in this process; its summary row (a failure is one line on stderr)."""
+    t0 = time.perf_counter()
+    row = {"k": k, "take": name}
+    log("take", f"{k + 1}/{len(args.tracks)}: {track}")
+    try:
+        frames, markers, warnings = bake_take(api, args, ob, scene, track, name, log, build, fresh, span)
+    except (UsageError, api.FaceLBSError) as err:
+        print(f"{PROG}: error: take {name}: {track}: {_one_line(err)}", file=sys.stderr, flush=True)
+        drop_failed_take(api, ob, name)
+        row.update(seconds=time.perf_counter() - t0, result=f"failed: {_one_line(err)}")
+        return row
+    row.update(take=ob.facelbs.take, frames=frames, markers=markers, warnings=warnings, result="ok")
+    if args.out:
+        save_blend(args, scene, args.out, log)
+    row["seconds"] = time.perf_counter() - t0
+    return row
+
+
+def run_takes_parallel(api, args, log, fresh, argv) -> int:
+    """--jobs N: N processes bake the takes, this one among them. The first take is baked here (the
+    clusters are built on it); then this process bakes takes from the front of the list while N - 1
+    workers bake takes from its back on a copy of that scene, each merged in as it lands and the takes
+    put in their order, --out saved after each. With --out-dir every take is a worker's."""
+    import bpy
+
+    rows, tmp, workers = [], tempfile.TemporaryDirectory(prefix="facelbs-jobs-"), Workers()
+    tracks = [(k, t, n) for k, (t, n) in enumerate(zip(args.tracks, args.take_names))]
+    ob = scene = None
+    if args.out_dir:
+        n_workers, base = args.jobs, None
+    else:
+        ob, scene, span = _first_take(api, args, log, fresh, tracks, rows)
+        n_workers, base = args.jobs - 1, os.path.join(tmp.name, "base.blend")
+        if rows[-1]["result"] == "ok":
+            bpy.ops.wm.save_as_mainfile(filepath=base, check_existing=False, copy=True)
+        else:
+            tracks = []  # no take landed: nothing for a worker to start from
+    started, t0 = {}, time.perf_counter()
+
+    def launch(k, track, name):
+        out = os.path.join(args.out_dir or tmp.name, f"{name}.blend")
+        own = ["--track", track, "--take-name", name, "--out", out]
+        if args.out_dir:
+            workers.start(k, worker_argv(argv, own))
+        else:
+            own += ["--blend", base, "--mesh", ob.name, "--keep-clusters"]
+            workers.start(k, worker_argv(argv, own, drop=("--blend", "--mesh")))
+        started[k] = (track, name, out, time.perf_counter())
+
+    def landed(k, warnings, reason):
+        track, name, out, t_start = started.pop(k)
+        row = {"k": k, "take": name, "seconds": time.perf_counter() - t_start}
+        if reason:
+            print(f"{PROG}: error: take {name}: {track}: {_one_line(reason)}", file=sys.stderr, flush=True)
+            row["result"] = f"failed: {_one_line(reason)}"
+        elif args.out_dir:
+            row.update(warnings=warnings, result="ok")
+            log("take", f"{name}: {out}")
+        else:
+            log("merge", api.pipeline.merge_take(ob, out, name).message)
+            item = ob.facelbs.takes[api.pipeline.find_take(ob, name)]
+            row.update(frames=int(round(item.frame_end - item.frame_start)) + 1, markers=item.n_markers,
+                       warnings=warnings, result="ok")  # fmt: skip
+            span[0], span[1] = min(span[0], item.frame_start), max(span[1], item.frame_end)
+            _in_order(ob, rows + [row])
+            if args.frame_range is None and fresh:
+                scene.frame_start, scene.frame_end = int(math.floor(span[0])), int(math.ceil(span[1]))
+            if args.out:
+                save_blend(args, scene, args.out, log)
+        rows.append(row)
+
+    log("jobs", f"{len(tracks)} takes, {args.jobs} processes")
+    try:
+        while tracks or workers.running:
+            while tracks and len(workers.running) < n_workers:
+                launch(*tracks.pop())  # workers from the back
+            if tracks and not args.out_dir:
+                k, track, name = tracks.pop(0)  # this process from the front
+                rows.append(bake_here(api, args, ob, scene, k, track, name, log, False, fresh, span))
+                _in_order(ob, rows)
+            else:
+                time.sleep(0.05)
+            for done in workers.finished():
+                landed(*done)
+    except KeyboardInterrupt:
+        workers.stop()
+        print(f"{PROG}: interrupted: the takes done are saved", file=sys.stderr, flush=True)
+        return 130
+    finally:
+        workers.stop()
+        tmp.cleanup()
+    rows.sort(key=lambda r: r["k"])
+    log("summary", f"{sum(r['result'] == 'ok' for r in rows)} of {len(rows)} takes "
+        f"({time.perf_counter() - t0:.1f} s after the first)\n" + summary_table(rows))  # fmt: skip
+    return 1 if any(r["result"] != "ok" for r in rows) else 0
+
+
+def _in_order(ob, rows) -> None:
+    """The batch's takes in the order of --track, where the first of them is (a worker's take lands when it
+    is done, not in its turn)."""
+    order = [r["take"] for r in sorted(rows, key=lambda r: r["k"]) if r["result"] == "ok"]
+    takes = ob.facelbs.takes
+    names = [t.name for t in takes]
+    order = [n for n in order if n in names]
+    if not order:
+        return
+    start = min(names.index(n) for n in order)
+    for to, name in enumerate(order, start):
+        at = [t.name for t in takes].index(name)
+        if at != to:
+            takes.move(at, to)
+
+
 def main(argv=None) -> int:
     log = Log()
     api = None
@@ -1014,7 +1224,10 @@ def main(argv=None) -> int:
             f"{bpy.app.version_string}, FaceLBS from {api.package!r}"
             + (f", {os.path.basename(bpy.data.filepath)}" if bpy.data.filepath else ", new scene"),
         )
-        code = run_takes(api, args, log, fresh)
+        if args.jobs > 1 and len(args.tracks) > 1:
+            code = run_takes_parallel(api, args, log, fresh, script_args(argv))
+        else:
+            code = run_takes(api, args, log, fresh)
         log("done", f"{log.elapsed():.1f} s")
         return code
     except UsageError as err:

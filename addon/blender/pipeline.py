@@ -9,7 +9,8 @@ through here. Each step is a room of its own; this module is their one documente
   FaceLBS.<take> on the Key (bake, takes)
 - solve_shapes: the take onto the face's own shape keys (weights keyed in the take's action), the
   rest optionally baked on top by LBS (shapes)
-- set_take / remove_take: switch the Key between baked takes / drop one (takes)
+- set_take / remove_take: switch the Key between baked takes / drop one (takes); merge_take: a take
+  of the same face baked in another .blend brought in (merge)
 - clear: removes exactly what the above made (clear)
 
 Options are ``addon.core.take.ImportOptions`` (one declaration: type, default, allowed values, words).
@@ -48,6 +49,7 @@ from .faceobjects import (
     scene_fps,
 )
 from .importer import import_track, import_track_data
+from .merge import merge_take
 from .shapes import candidate_keys, solve_shapes, visible_keys
 from .takes import active_take, find_take, remove_take, set_take
 
@@ -80,6 +82,7 @@ __all__ = [
     "marker_empties",
     "marker_gains",
     "marker_names",
+    "merge_take",
     "mesh_connectivity",
     "mesh_triangles",
     "neutral_sample_range",

@@ -109,3 +109,57 @@ def test_batch_usage_errors(day, tmp_path):
         assert errors(proc.stderr)[0].startswith(f"facelbs: error: {words}")
     proc = run_cli("--mesh", mesh, "--track", f"{folder}/*.bvh")
     assert proc.returncode == 1 and "--track: " in errors(proc.stderr)[0] and "no file matches" in proc.stderr
+
+
+def _played(path, frame=200) -> dict:
+    """take -> the face it plays at ``frame``, for every take of a .blend."""
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    ob = bpy.data.objects["mediapipe_canonical_face_model"]
+    out = {}
+    for take in [t.name for t in ob.facelbs.takes]:
+        pipeline.set_take(ob, take)
+        out[take] = evaluated_coords(ob, frame)
+    return out
+
+
+def test_jobs_give_the_same_takes_in_the_same_order(day, tmp_path):
+    """--jobs 2: the first take here, the others in two worker processes, merged in take order; the .blend
+    plays every take as the one-process run does (the gait take's keys are new ones, below 0 too)."""
+    folder, mesh = day
+    one, two = tmp_path / "one.blend", tmp_path / "two.blend"
+    p1 = run_cli("--mesh", mesh, "--track", folder, "--out", one, "--falloff", "SMOOTH")
+    p2 = run_cli("--mesh", mesh, "--track", folder, "--out", two, "--falloff", "SMOOTH", "--jobs", "2")
+    assert p1.returncode == p2.returncode == 1, p2.stdout[-3000:] + p2.stderr[-3000:]
+    assert errors(p2.stderr) == errors(p1.stderr)  # the broken file, in the same words
+    assert "[facelbs] jobs: 3 takes, 2 processes" in p2.stdout
+    r1, r2 = summary(p1.stdout), summary(p2.stdout)
+    assert list(r1) == list(r2) == [CHEEKS, BROWS, GAIT, BROKEN]
+    assert all(r1[t][:3] == r2[t][:3] for t in r1)  # frames, markers, warnings
+    a, b = _played(one), _played(two)
+    assert list(a) == list(b) == [CHEEKS, BROWS, GAIT]
+    for take in a:
+        np.testing.assert_allclose(b[take], a[take], atol=1e-5, err_msg=take)
+    out = tmp_path / "dir"
+    p3 = run_cli("--mesh", mesh, "--track", f"{folder}/*.csv", "--out-dir", out, "--jobs", "2")
+    assert p3.returncode == 0, p3.stderr[-2000:]
+    assert sorted(p.name for p in out.iterdir()) == [f"{CHEEKS}.blend", f"{BROWS}.blend"]
+    assert list(_played(out / f"{BROWS}.blend")) == [BROWS]
+
+
+def test_a_merged_take_replaces_one_of_its_name(day, tmp_path):
+    folder, mesh = day
+    base, other = tmp_path / "base.blend", tmp_path / "other.blend"
+    assert run_cli("--mesh", mesh, "--track", folder / f"{CHEEKS}.csv", "--out", base).returncode == 0
+    proc = run_cli("--blend", base, "--mesh", "mediapipe_canonical_face_model", "--track", folder / f"{BROWS}.csv",
+                   "--keep-clusters", "--out", other)  # fmt: skip
+    assert proc.returncode == 0 and "[facelbs] clusters: " not in proc.stdout  # kept, not built again
+    bpy.ops.wm.open_mainfile(filepath=str(base))
+    ob = bpy.data.objects["mediapipe_canonical_face_model"]
+    n_actions = len(bpy.data.actions)
+    for _ in range(2):
+        res = pipeline.merge_take(ob, other, BROWS)
+        assert [t.name for t in ob.facelbs.takes] == [CHEEKS, BROWS] and pipeline.active_take(ob) == BROWS
+    assert len(bpy.data.actions) == n_actions + 1 and len(bpy.data.meshes) == 1  # nothing else came along
+    assert "123 keys" in res.message
+    with pytest.raises(Exception, match="take 'nope' is not the one its face plays"):
+        pipeline.merge_take(ob, other, "nope")
