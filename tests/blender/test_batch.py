@@ -70,8 +70,9 @@ def test_a_folder_of_takes_bakes_into_one_blend_and_a_broken_file_fails_alone(da
     rest = pipeline.rest_positions(ob)
     size = float(np.linalg.norm(np.ptp(rest, axis=0)))
     seen = {}
+    bpy.context.view_layer.objects.active = ob
     for take, frame in ((CHEEKS, 300), (BROWS, 300), (GAIT, 100)):
-        assert pipeline.set_take(ob, take)
+        assert bpy.ops.facelbs.set_take(take=take) == {"FINISHED"}  # the panel's switch
         assert pipeline.active_take(ob) == take
         seen[take] = evaluated_coords(ob, frame)
         assert np.abs(seen[take] - rest).max() > 0.01 * size  # each take plays
@@ -163,3 +164,26 @@ def test_a_merged_take_replaces_one_of_its_name(day, tmp_path):
     assert "123 keys" in res.message
     with pytest.raises(Exception, match="take 'nope' is not the one its face plays"):
         pipeline.merge_take(ob, other, "nope")
+
+
+def test_an_interrupted_batch_keeps_the_takes_it_finished(day, tmp_path):
+    """Ctrl-C after the first take is saved: exit 130, and the .blend holds that take."""
+    import signal
+
+    folder, mesh = day
+    out = tmp_path / "all.blend"
+    proc = subprocess.Popen([sys.executable, str(CLI), "--mesh", str(mesh), "--track", str(folder), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT))  # fmt: skip
+    try:
+        for line in proc.stdout:
+            if line.startswith("[facelbs] save: "):
+                proc.send_signal(signal.SIGINT)
+                break
+        rest, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err[-2000:]
+    assert "facelbs: interrupted: the takes done are saved" in err
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    ob = bpy.data.objects["mediapipe_canonical_face_model"]
+    assert [t.name for t in ob.facelbs.takes][:1] == [CHEEKS]
