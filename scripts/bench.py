@@ -87,7 +87,7 @@ def _naive_clusters(ctx, falloff):
 
 
 def _bench_clusters(ctx, falloff):
-    t = best_of(ctx.repeat, lambda: pipeline.build_clusters(ctx.ob, falloff=falloff))
+    t = best_of(ctx.repeat, lambda: pipeline.build_clusters(ctx.ob, method="EUCLIDEAN", falloff=falloff))
     n_groups = ctx.ob.facelbs.n_groups
     naive = _naive_clusters(ctx, falloff)
     return [Row(f"build_clusters {falloff} ({n_groups} groups)", t, 0.5, naive)]
@@ -259,7 +259,7 @@ def bench_rebake(ctx):
         take = sample.sample_performance(neutral, rate=24.0, seconds=1000 / 24.0, seed=0)
         path = Path(sample.write_csv(take, ctx.tmp / f"rebake_{n}.csv"))
         pipeline.import_track(ob, path, align="NONE")
-        pipeline.build_clusters(ob, falloff="PAPER_AXIS")
+        pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS")
         pipeline.bake(ob)
         rows.append((len(verts), _time_rebake(ob, ctx.repeat)))
         pipeline.clear(ob)

@@ -47,7 +47,7 @@ def bench_reduce_animface(ctx):
             res = pipeline.import_track(ob, path, align="AUTO", units="CM", up_axis="Y")
             t_import = time.perf_counter() - t0
             mk = res.info["reduced"]
-            pipeline.build_clusters(ob)
+            pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS")
             t0 = time.perf_counter()
             keys = pipeline.bake(ob).info["reduced"]
             t_bake = time.perf_counter() - t0
@@ -80,7 +80,7 @@ def _take_face(n):
 def _import_and_bake(ob, track_path, reduce):
     pipeline.import_track(ob, track_path, align="NONE", reduce_keys=reduce)
     if not any(g.name.startswith("FP.") for g in ob.vertex_groups):
-        pipeline.build_clusters(ob, falloff="PAPER_AXIS")
+        pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS")
     return pipeline.bake(ob, reduce_keys=reduce)
 
 
@@ -183,7 +183,7 @@ def _playback_rows(ob, label, frames_all):
     """Playback of one face: its baked keys reduced and not (SMOOTH clusters), and the Armature route."""
     scene = bpy.context.scene
     frames = frames_all[np.linspace(0, len(frames_all) - 1, PLAYBACK_FRAMES).astype(int)]
-    pipeline.build_clusters(ob, falloff="SMOOTH")
+    pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="SMOOTH")
     res = pipeline.bake(ob, reduce_keys=False)
     t_every = _playback_ms(scene, frames)
     pipeline.bake(ob, reduce_keys=True)

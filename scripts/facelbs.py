@@ -153,8 +153,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the rest pose: sample index from 0 (after the frame range and resampling), "
         "or a range A-B where the pipeline accepts one (default 0)",
     )
-    ap.add_argument("--method", default="EUCLIDEAN", help="clustering method (default EUCLIDEAN)")
-    ap.add_argument("--falloff", default="PAPER_AXIS", help="PAPER_AXIS (default) or LINEAR")
+    ap.add_argument("--method", default=None, help="clustering method: GEODESIC (default) or EUCLIDEAN (the paper's)")
+    ap.add_argument(
+        "--falloff", default=None, help="cluster weights: SMOOTH (default), LINEAR or PAPER_AXIS (the paper's)"
+    )
     ap.add_argument("--mask-group", default="", metavar="GROUP", help="only this vertex group's vertices are clustered")
     ap.add_argument("--take-name", metavar="NAME", help="name of the take (and its action FaceLBS.NAME)")
     ap.add_argument(
@@ -370,8 +372,8 @@ def check_args(args):
                 f"--render: {args.render}: expected a movie ({', '.join(VIDEO_FORMATS)}) or "
                 f"a PNG sequence like frames/####.png"
             )
-    args.method = args.method.upper()
-    args.falloff = args.falloff.upper()
+    args.method = args.method.upper() if args.method else None
+    args.falloff = args.falloff.upper() if args.falloff else None
     args.options = import_options(args)
     return args
 
@@ -826,7 +828,7 @@ def _one_line(text) -> str:
 
 
 def run_pipeline(
-    api, ob, track_path, *, options=None, neutral=None, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="",
+    api, ob, track_path, *, options=None, neutral=None, method=None, falloff=None, mask_group="",
     scene=None, log=None, solve=None, residual="NONE", curvature=None, build=True, **import_kwargs,
 ):  # fmt: skip
     """import_track -> build_clusters -> bake on ``ob`` (or solve_shapes with ``solve``: '' for every key
@@ -866,7 +868,8 @@ def run_pipeline(
 
     if build or not pl.has_clusters(ob):
         t = time.perf_counter()
-        res = step("build clusters", pl.build_clusters, ob, method=method, falloff=falloff, mask_group=mask_group)
+        chosen = {k: v for k, v in (("method", method), ("falloff", falloff)) if v}  # else the pipeline's
+        res = step("build clusters", pl.build_clusters, ob, mask_group=mask_group, **chosen)
         log("clusters", f"{_one_line(res.message)} ({time.perf_counter() - t:.1f} s)")
         for w in res.warnings:
             log("warning", _one_line(w))

@@ -68,8 +68,15 @@ def set_snapping(scene, settings, enable) -> None:
         settings.snap_applied = False
 
 
-def build_clusters(ob, *, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="", context=None) -> Result:
-    """fp-NN clusters around the feature points' current positions, as vertex groups."""
+# The defaults of Build Clusters everywhere (panel, operator, command line, pipeline): seam-free weights over
+# the surface. The paper's hard per-axis clusters (EUCLIDEAN, PAPER_AXIS) tear lips and chin into facets
+# on real captures; they are one choice away, and what reproduces the paper asks for them.
+METHOD, FALLOFF = "GEODESIC", "SMOOTH"
+
+
+def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context=None) -> Result:
+    """Clusters around the feature points' current positions, as vertex groups (default: GEODESIC, SMOOTH;
+    the paper's: method='EUCLIDEAN', falloff='PAPER_AXIS')."""
     check_face(ob)
     s = check_track(ob)
     names = marker_names(ob)

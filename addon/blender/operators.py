@@ -7,6 +7,7 @@ from ..core.capture import readers
 from ..core.deform.shapes import CURVATURE_FIXED, SMOOTHING, SPARSITY
 from ..core.errors import FaceLBSError
 from . import options_ui, pipeline
+from .clusters import FALLOFF, METHOD
 from .props import FALLOFF_ITEMS, METHOD_ITEMS
 
 
@@ -126,8 +127,8 @@ class FACELBS_OT_build_clusters(FaceOperator, bpy.types.Operator):
     bl_idname = "facelbs.build_clusters"
     bl_label = "Build Clusters"
 
-    method: EnumProperty(name="Method", items=METHOD_ITEMS, default="EUCLIDEAN")
-    falloff: EnumProperty(name="Falloff", items=FALLOFF_ITEMS, default="PAPER_AXIS")
+    method: EnumProperty(name="Method", items=METHOD_ITEMS, default=METHOD)
+    falloff: EnumProperty(name="Falloff", items=FALLOFF_ITEMS, default=FALLOFF)
     mask_group: StringProperty(
         name="Mask Group", description="Only vertices in this vertex group are clustered (empty: all)"
     )

@@ -17,11 +17,11 @@ from bpy.props import (
 )
 
 from . import live
-from .clusters import set_snapping
+from .clusters import FALLOFF, METHOD, set_snapping
 from .options_ui import add_properties, import_properties
 
 FALLOFF_ITEMS = (
-    ("PAPER_AXIS", "Paper (per axis)", "w_a = 1 - n_a / n_max,a on each axis: groups FP.<marker>.X/.Y/.Z"),
+    ("PAPER_AXIS", "Paper (per axis)", "The paper's: w_a = 1 - n_a / n_max,a on each axis: groups FP.<marker>.X/.Y/.Z"),
     ("LINEAR", "Linear", "w = 1 - |v - c| / max |v - c| on all axes: one group FP.<marker>"),
     (
         "SMOOTH",
@@ -30,7 +30,7 @@ FALLOFF_ITEMS = (
     ),
 )
 METHOD_ITEMS = (
-    ("EUCLIDEAN", "Euclidean", "Each vertex joins the cluster of its nearest feature point"),
+    ("EUCLIDEAN", "Euclidean (paper)", "The paper's: each vertex joins the cluster of its nearest feature point"),
     (
         "GEODESIC",
         "Geodesic",
@@ -206,8 +206,8 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
     saved_snap_elements: StringProperty(options={"HIDDEN"})
 
     # Clusters (step 3): the inputs the panel edits ...
-    cluster_method: EnumProperty(name="Method", items=METHOD_ITEMS, default="EUCLIDEAN")
-    cluster_falloff: EnumProperty(name="Falloff", items=FALLOFF_ITEMS, default="PAPER_AXIS")
+    cluster_method: EnumProperty(name="Method", items=METHOD_ITEMS, default=METHOD)
+    cluster_falloff: EnumProperty(name="Falloff", items=FALLOFF_ITEMS, default=FALLOFF)
     cluster_mask_group: StringProperty(
         name="Mask", description="Only vertices in this vertex group are clustered (empty: the whole mesh)"
     )

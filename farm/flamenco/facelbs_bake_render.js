@@ -33,7 +33,7 @@ const JOB_TYPE = {
         // Bake options: FaceLBS's own command-line flags.
         { key: "align", type: "string", default: "AUTO", choices: ["AUTO", "NONE"],
           description: "Align each capture to the face (AUTO) or take its coordinates as they are" },
-        { key: "method", type: "string", default: "EUCLIDEAN", choices: ["EUCLIDEAN", "GEODESIC"],
+        { key: "method", type: "string", default: "GEODESIC", choices: ["GEODESIC", "EUCLIDEAN"],
           description: "How vertices join their nearest feature point's cluster" },
         { key: "falloff", type: "string", default: "SMOOTH", choices: ["PAPER_AXIS", "LINEAR", "SMOOTH"],
           description: "Cluster weights: the paper's per-axis clusters, or seam-free ones" },

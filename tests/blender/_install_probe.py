@@ -137,7 +137,7 @@ def run(workdir, out):
 
     results = {}
     results["import_track"] = sorted(bpy.ops.facelbs.import_track(filepath=csv_path, align="NONE"))
-    results["build_clusters"] = sorted(bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS"))
+    results["build_clusters"] = sorted(bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS"))
     results["bake"] = sorted(bpy.ops.facelbs.bake())
 
     # The written CSV (6 decimals) is what the add-on saw: use it for expectations.

@@ -82,7 +82,7 @@ def face(tmp_path_factory, registered):
     sample.write_csv(take, tmp / "take.csv")
     opts = {"stabilize": True, "head_motion": "EMPTY"} if head else {}
     pipeline.import_track(ob, tmp / "take.csv", align="NONE", scene=sc, **opts)
-    pipeline.build_clusters(ob)
+    pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS")
     pipeline.bake(ob, scene=sc)
     assert ob.facelbs.n_keys > 33
     return tmp, ob

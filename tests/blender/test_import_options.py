@@ -152,7 +152,7 @@ def test_frame_range_offset_and_neutral_frame_index_the_processed_take(scene, tm
     fp = pipeline.feature_points(ob)
     for j, m in enumerate(names):
         np.testing.assert_allclose(fp[m].location, rest[idx[j]], atol=1e-6)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     np.testing.assert_allclose(evaluated_coords(ob, 23), rest, atol=1e-6)  # at rest on the neutral
     np.testing.assert_allclose(evaluated_coords(ob, 28), reference(ob, rest, names, pos[12] - pos[7]), atol=1e-5)
@@ -333,7 +333,7 @@ def test_long_gap_bakes_to_rest_and_short_filled_gap_to_the_motion(scene, tmp_pa
     expected_mask[10:25, 0] = True
     np.testing.assert_array_equal(pipeline.gap_mask(ob), expected_mask)
 
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     res = pipeline.bake(ob)
     assert "1 markers held at rest" in res.message
     np.testing.assert_array_equal(res.info["dF"][10:25, 0], 0.0)
@@ -355,7 +355,7 @@ def test_long_gap_bakes_to_rest_and_short_filled_gap_to_the_motion(scene, tmp_pa
 def test_gaps_survive_saving_and_follow_the_animators_keys(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, filled, dF = _gap_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     path = tmp_path / "gappy.blend"
     bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False)
@@ -402,7 +402,7 @@ def test_neutral_frame_inside_a_gap_is_flagged_and_still_rests(scene, tmp_path):
 
     vi = weights.nearest_vertices(rest, pos[15, 0][None])[0]
     np.testing.assert_allclose(pipeline.feature_points(ob)["M00"].location, rest[vi], atol=1e-6)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     np.testing.assert_allclose(evaluated_coords(ob, 4), rest, atol=1e-6)
     dF = pos - pos[3]
@@ -749,7 +749,7 @@ def test_real_c3d_end_to_end(scene, shared_data):
     assert "26 markers" in s.summary and "units mm" in s.summary
     assert run_import(path, rate_mode="TIME") == {"FINISHED"}
     assert (s.n_frames, s.rate) == (450, 50.0) and s.frame_step == pytest.approx(0.6)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     assert s.n_keys > 0
 

@@ -308,7 +308,7 @@ def own_fcurve_paths(ob):
 def baked(tmp_path, ob, names, pos):
     import_3d(tmp_path, ob, names, pos)
     activate(ob)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
 
 
@@ -348,7 +348,7 @@ def test_apply_renames_the_take_everywhere(scene, tmp_path):
     np.testing.assert_array_equal(pipeline.sample_markers(ob), markers_before)
     np.testing.assert_array_equal(evaluated_coords(ob, frames[k]), before)
     # A re-bake uses the new names and gives the same face; clear removes everything.
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     assert len(ob.data.shape_keys.key_blocks) == n_keys
     np.testing.assert_allclose(evaluated_coords(ob, frames[k]), before, atol=1e-6)

@@ -114,7 +114,7 @@ def test_bake_matches_numpy_reference(scene, tmp_path, falloff, faces):
     ob.scale = (1.5, 1.5, 1.5)
     assert (len(ob.data.polygons) > 0) == faces
     rest, names, pos, _ = import_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters(falloff=falloff) == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff=falloff) == {"FINISHED"}
 
     # The groups are the core's clustering around the snapped feature points.
     cw = weights.build_clusters(rest, pos[0], falloff=falloff)
@@ -165,7 +165,7 @@ def test_published_numbers_through_blender(scene, tmp_path):
 
     pos = np.array([[C], [C + dF]])  # (2 frames, 1 marker, 3)
     import_take(scene, tmp_path, ob, name="paper", names=["P"], pos=pos)
-    assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
 
     # First principles: w_a(v) = 1 - |v_a - c_a| / max over members |m_a - c_a|.
@@ -185,7 +185,7 @@ def test_published_numbers_through_blender(scene, tmp_path):
 def test_rebake_honours_painted_weights(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     before = dense_weights_from_groups(ob, names)
     dF = pos - pos[0]
@@ -230,7 +230,7 @@ def test_rebake_honours_painted_weights(scene, tmp_path):
 def test_linear_group_used_on_all_axes_when_no_axis_groups(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob, n_markers=3)
-    assert bpy.ops.facelbs.build_clusters(falloff="LINEAR") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="LINEAR") == {"FINISHED"}
     assert not any(g.name.endswith((".X", ".Y", ".Z")) for g in ob.vertex_groups)
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     assert ob.facelbs.n_keys == 9
@@ -240,7 +240,7 @@ def test_linear_group_used_on_all_axes_when_no_axis_groups(scene, tmp_path):
 def test_rebake_honours_edited_marker_curves(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     # The animator exaggerates marker 1's X motion and flattens marker 4's Z.
     mk = pipeline.marker_empties(ob)
@@ -279,7 +279,7 @@ def test_unfilled_gaps_are_not_keyed_and_bake_to_rest(scene, tmp_path):
     assert [(g.start, g.length) for g in s.markers[2].gaps] == [(10, 2)]
     assert len(s.markers[0].gaps) == 0
 
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     # Inside a gap the marker holds its neutral offset: dF = 0 for it, the others move.
     dF = pos - pos[0]
@@ -363,7 +363,7 @@ def test_user_data_survives_bake_rebake_and_clear(scene, tmp_path):
     before = _snapshot(ob)
 
     _, names, pos, _ = import_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     for _round in range(2):  # bake, then re-bake
         assert bpy.ops.facelbs.bake() == {"FINISHED"}
         key = ob.data.shape_keys
@@ -402,7 +402,7 @@ def test_clear_removes_what_the_addon_created(scene, tmp_path):
     keeper = bpy.data.objects.new("UserChild", None)  # the user's own child of the face
     scene.collection.objects.link(keeper)
     keeper.parent = ob
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     key = ob.data.shape_keys
     assert ob.facelbs.made_basis
@@ -427,7 +427,8 @@ def test_mask_group_vertices_outside_never_move(scene, tmp_path):
     mask_w = np.where(inside, np.where(rest[:, 2] > 0, 1.0, 0.3), 0.0)  # partial weights count too
     vgroups.write_groups(ob, {"FaceMask": mask_w})
     _, names, pos, _ = import_take(scene, tmp_path, ob, seed=2)
-    assert bpy.ops.facelbs.build_clusters(mask_group="FaceMask") == {"FINISHED"}
+    op = bpy.ops.facelbs.build_clusters
+    assert op(method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="FaceMask") == {"FINISHED"}
     assert ob.facelbs.built_mask_group == "FaceMask"
     W = dense_weights_from_groups(ob, names)
     assert not W[~inside].any()
@@ -488,7 +489,7 @@ def test_bad_arguments_are_clear_errors(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, csv = import_take(scene, tmp_path, ob)
     with pytest.raises(RuntimeError, match="'Lips'") as err:
-        bpy.ops.facelbs.build_clusters(mask_group="Lips")
+        bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="Lips")
     assert "Traceback" not in str(err.value)
     assert not [g for g in ob.vertex_groups if g.name.startswith("FP.")]
     with pytest.raises(RuntimeError, match="neutral frame 40"):
@@ -496,7 +497,7 @@ def test_bad_arguments_are_clear_errors(scene, tmp_path):
     assert len(pipeline.marker_empties(ob)) == len(names)  # the previous import is intact
     vgroups.write_groups(ob, {"Empty": np.zeros(len(rest))})
     with pytest.raises(FaceLBSError, match="'Empty'"):
-        pipeline.build_clusters(ob, mask_group="Empty")
+        pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS", mask_group="Empty")
 
 
 # ---------------------------------------------------------------- import details
@@ -565,7 +566,7 @@ def test_2d_track_maps_to_the_front_plane(scene, tmp_path):
     idx = weights.nearest_vertices(rest, local)
     for j, m in enumerate(names):
         np.testing.assert_allclose(pipeline.feature_points(ob)[m].location, rest[idx[j]], atol=1e-6)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     assert not [kb for kb in ob.data.shape_keys.key_blocks if kb.name.endswith(".Y")]  # no depth motion
     dF = np.zeros((3, 2, 3))
@@ -582,7 +583,7 @@ def test_neutral_frame_is_honoured(scene, tmp_path):
     fp = pipeline.feature_points(ob)
     for j, m in enumerate(names):
         np.testing.assert_allclose(fp[m].location, rest[idx[j]], atol=1e-6)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     np.testing.assert_allclose(evaluated_coords(ob, 5), rest, atol=1e-6)  # rest at the neutral sample
     dF = pos - pos[4]
@@ -605,7 +606,7 @@ def test_track_rate_maps_onto_scene_frames(scene, tmp_path):
     e = pipeline.marker_empties(ob)[names[1]]
     scene.frame_set(13)
     np.testing.assert_allclose(e.location, pos[6, 1], atol=1e-6)  # source frame 6 at 10 + 6/2
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     assert (s.bake_frame_start, s.bake_frame_end) == (10.0, 20.0)
     for fc in own_fcurves(ob.data.shape_keys):
@@ -620,7 +621,7 @@ def test_scene_range_covers_the_take_without_shrinking(scene, tmp_path):
     scene.frame_end = 5
     rest, names, pos, csv = import_take(scene, tmp_path, ob)
     assert scene.frame_end == 12
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     scene.frame_end = 6
     res = pipeline.bake(ob)
     assert scene.frame_end == 12 and "extended" in res.message
@@ -643,7 +644,7 @@ def test_clusters_follow_moved_feature_points(scene, tmp_path):
     mw = fp[names[0]].matrix_world.copy()
     mw.translation = world
     fp[names[0]].matrix_world = mw
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     np.testing.assert_allclose(fp[names[0]].location, rest[target], atol=1e-6)  # snapped onto its centroid
     W = dense_weights_from_groups(ob, names)
     np.testing.assert_allclose(W[target, 0], 1.0)
@@ -681,7 +682,7 @@ def test_panel_draws_in_every_state(scene, tmp_path):
     import_take(scene, tmp_path, ob)
     log = draw_panel()
     assert "take1: 5 markers, 12 frames, 30 Hz, unknown" in log and "5 feature points" in log
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     log = draw_panel()
     assert "PAPER_AXIS, 15 groups" in log and "15 keys, frames 1-12" in log
@@ -704,7 +705,7 @@ def test_edit_mode_is_a_clear_error(scene, tmp_path):
 def test_baked_file_saves_and_reloads(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     expected = evaluated_coords(ob, 7)
     path = tmp_path / "baked.blend"
@@ -745,3 +746,23 @@ def test_marker_names_blender_cannot_hold_are_refused(scene, tmp_path):
     with pytest.raises(RuntimeError, match="too long") as err:
         bpy.ops.facelbs.import_track(filepath=str(csv), reduce_keys=False)
     assert long_name[:20] in str(err.value) and not ob.children
+
+
+def test_the_defaults_are_seam_free_and_the_papers_clusters_one_choice_away(scene, tmp_path):
+    """Build Clusters with nothing chosen: GEODESIC, SMOOTH (one group per marker); the paper's is named so."""
+    ob = make_face(scene)
+    _, names, _, _ = import_take(scene, tmp_path, ob)
+    assert (ob.facelbs.cluster_method, ob.facelbs.cluster_falloff) == ("GEODESIC", "SMOOTH")
+    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert ob.facelbs.built_falloff == "SMOOTH"
+    assert sorted(g.name for g in ob.vertex_groups if g.name.startswith("FP.")) == sorted(f"FP.{m}" for m in names)
+    assert "SMOOTH, 5 groups" in draw_panel()
+    res = pipeline.build_clusters(ob)
+    assert "SMOOTH" in res.message
+    rna = bpy.ops.facelbs.build_clusters.get_rna_type().properties
+    labels = {i.identifier: i.name for i in rna["method"].enum_items} | {
+        i.identifier: i.name for i in rna["falloff"].enum_items
+    }
+    assert "paper" in labels["EUCLIDEAN"].lower() and "paper" in labels["PAPER_AXIS"].lower()
+    assert pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS").info is not None
+    assert ob.facelbs.built_falloff == "PAPER_AXIS"

@@ -107,7 +107,7 @@ def test_animface_take_lands_in_named_places_and_drives_the_mediapipe_face(scene
 
     # Bake, and the face moves with the take: each feature point's centroid vertex follows its
     # marker's (stabilized, aligned) motion exactly, and at the take's busiest frames that is real motion.
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     pos = pipeline.sample_markers(ob)
     dF = pos - pos[st.neutral_frame]

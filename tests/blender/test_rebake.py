@@ -35,7 +35,7 @@ def changed(a, b) -> set:
 def baked(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob)
-    assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert pipeline.bake(ob).info["partial"] is False
     return ob, rest, names, pos
 
@@ -112,7 +112,7 @@ def test_another_take_playing_gets_the_whole_bake(baked, tmp_path):
 def test_reduced_curves_rebake_as_the_whole_bake_keys_them(scene, tmp_path):
     ob = make_face(scene)
     rest, names, pos, _ = import_take(scene, tmp_path, ob, n_frames=90, reduce_keys=True, key_tolerance=0.5)
-    assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     red = pipeline.bake(ob).info["reduced"]
     assert red is not None and red.fraction < 1.0
     e = pipeline.marker_empties(ob)[names[2]]

@@ -65,7 +65,7 @@ def test_reduced_take_stays_within_the_tolerance(face, shared_data, take):
     assert red.fraction < 0.2
 
     # The bake: reduced against the unreduced bake of the same marker curves, on the whole mesh.
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     full = pipeline.bake(ob, reduce_keys=False)
     assert full.info["reduced"] is None
     before = played(ob)

@@ -468,7 +468,7 @@ def test_bake_moves_the_face(scene, tmp_path):
     add_feature_points(ob, NAMES, neutral)
     import_2d(tmp_path, ob, NAMES, to_pixels(pos), depth="SURFACE")
     activate(ob)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     rest = pipeline.rest_positions(ob)
     frames = pipeline.bake_frames(ob)

@@ -189,7 +189,7 @@ def reference(ob, rest, dF):
 def test_bake_matches_numpy_reference_and_gains_scale_it_exactly(scene, tmp_path):
     c = setup(scene, tmp_path, k=3, s=10.0, seed=1)
     assert run_import(c.csv, align="AUTO") == {"FINISHED"}
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     frames = (5, 17, 33)
     for f in frames:
@@ -231,7 +231,7 @@ def test_feature_points_stay_editable_after_auto(scene, tmp_path):
     chin.location = Vector(tuple(moved + [0.01, 0.0, 0.0]))
     assert bpy.ops.facelbs.snap_feature_points() == {"FINISHED"}
     np.testing.assert_allclose(chin.location, moved, atol=1e-6)
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     np.testing.assert_allclose(chin.location, moved, atol=1e-6)  # re-clustered around it
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     v = int(np.argmin(np.linalg.norm(c.rest - moved, axis=1)))
@@ -282,7 +282,7 @@ def test_head_motion_empty_replays_the_head_in_world_space_and_clear_removes_it(
     bpy.context.view_layer.update()
     np.testing.assert_allclose(np.array(ob.matrix_world), W0, atol=1e-5)
     # The bake is unaffected by the head motion (it deforms in face space).
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     np.testing.assert_allclose(evaluated_coords(ob, 1 + 23), reference(ob, c.rest, c.E[23]), atol=2e-5 * c.size)
     # The user's animation is as it was.
@@ -333,7 +333,7 @@ def test_neutral_range_and_user_stable_markers(scene, tmp_path):
     mean = c.E[:6].mean(axis=0)
     pos = empties_positions(c.ob)
     assert np.abs((pos - pos[:6].mean(axis=0)) - (c.E - mean) @ lin.T).max() < 1e-6 * c.size
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     np.testing.assert_allclose(
         evaluated_coords(c.ob, 1 + 30), reference(c.ob, c.rest, (c.E[30] - mean) @ lin.T), atol=2e-5 * c.size

@@ -106,7 +106,7 @@ def test_residual_lbs_makes_the_feature_points_exact_and_clear_keeps_the_keys(ic
     before = user_keys(ob)
     with pytest.raises(FaceLBSError, match="build clusters"):
         pipeline.solve_shapes(ob, residual="LBS")
-    assert bpy.ops.facelbs.build_clusters(falloff="PAPER_AXIS") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.solve_shapes(residual="LBS", keys="") == {"FINISHED"}
     frames = pipeline.bake_frames(ob)
     pos = pipeline.sample_markers(ob)
@@ -214,7 +214,7 @@ def test_no_key_keeps_a_value_no_curve_drives(ict, tmp_path):
     ob, names, D, Wt, idx, rest = ict
     frames = pipeline.bake_frames(ob)
     scene = bpy.context.scene
-    assert bpy.ops.facelbs.build_clusters(falloff="SMOOTH") == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="SMOOTH") == {"FINISHED"}
     pipeline.bake(ob)
     scene.frame_set(int(frames[45]))  # the LBS keys now hold that frame's values
     pipeline.solve_shapes(ob, residual="NONE")

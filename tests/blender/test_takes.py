@@ -108,7 +108,7 @@ def test_takes_switch_remove_and_clear_with_user_animation(scene, tmp_path):
 
     # ---- take A
     _import(tmp_path, ob, names, pos_a, "A")
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     act_a = bpy.data.actions["FaceLBS.A"]
     adt = key.animation_data
@@ -190,7 +190,7 @@ def test_takes_without_user_animation_and_errors(scene, tmp_path):
     rest = mesh_coords(ob)
     names, pos_a, pos_b = _takes(rest)
     _import(tmp_path, ob, names, pos_a, "A")
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     csv_b = write_wide_csv(tmp_path / "second.csv", names, pos_b)
     pipeline.import_track(ob, csv_b, align="NONE", stabilize=False, take_name="B", reduce_keys=False)
@@ -234,7 +234,7 @@ def test_takes_survive_save_and_reload(scene, tmp_path):
     rest = mesh_coords(ob)
     names, pos_a, pos_b = _takes(rest)
     _import(tmp_path, ob, names, pos_a, "A")
-    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
     _import(tmp_path, ob, names, pos_b, "B")
     assert bpy.ops.facelbs.bake() == {"FINISHED"}
@@ -271,7 +271,7 @@ def test_takes_list_draws_and_marks_the_playing_take(scene, tmp_path):
     names, pos_a, pos_b = _takes(rest)
     for stem, pos in (("A", pos_a), ("B", pos_b)):
         _import(tmp_path, ob, names, pos, stem)
-        assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+        assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="PAPER_AXIS") == {"FINISHED"}
         assert bpy.ops.facelbs.bake() == {"FINISHED"}
     ul = bpy.types.FACELBS_UL_takes
     s = ob.facelbs

@@ -48,7 +48,7 @@ def test_extracted_video_drives_the_face(scene, footage):
     tracks = {t.name: t for t in clip.tracking.tracks}
     assert sorted(tracks) == sorted(names)
 
-    assert pipeline.build_clusters(ob).message
+    assert pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS").message
     pipeline.bake(ob)
 
     # Which dot each marker is: nearest on the neutral frame (truth is in the Track's pixels).

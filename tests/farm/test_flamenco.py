@@ -54,7 +54,7 @@ def test_three_takes_two_chunks_each(tmp_path):
         assert cmd["name"] == "exec" and cmd["parameters"]["exe"] == "{blender}"
         assert cmd["parameters"]["args"] == [
             "-b", "/farm/scene.blend", "--python", "/repo/scripts/facelbs.py", "--",
-            "--mesh", "Face", "--track", file, "--take-name", t, "--align", "AUTO", "--method", "EUCLIDEAN",
+            "--mesh", "Face", "--track", file, "--take-name", t, "--align", "AUTO", "--method", "GEODESIC",
             "--falloff", "SMOOTH", "--units", "CM", "--up-axis", "Y", "--frames", "1-20",
             "--out", f"/out/{t}/{t}.blend",
         ]  # fmt: skip
@@ -123,7 +123,7 @@ def test_the_bake_commands_make_the_batch_cli_takes(tmp_path, shared_data):
                               text=True, timeout=300, cwd=str(ROOT))  # fmt: skip
         assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     proc = subprocess.run([sys.executable, str(CLI), "--blend", str(scene), "--mesh", face, "--track", *map(str, takes),
-                           "--out-dir", str(batch), "--align", "AUTO", "--method", "EUCLIDEAN", "--falloff", "SMOOTH",
+                           "--out-dir", str(batch), "--align", "AUTO", "--method", "GEODESIC", "--falloff", "SMOOTH",
                            "--frames", "1-40"], capture_output=True, text=True, timeout=300, cwd=str(ROOT))  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     for take in takes:
