@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.deform import parts as headparts
 from ..core.deform import weights
 from ..core.errors import FaceLBSError
 from . import vgroups
@@ -97,8 +98,10 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
             raise FaceLBSError(f"mask group {mask_group!r} has no vertices with weight > 0")
     pos = local_positions(ob, [fps[m] for m in use])
     with Progress(len(use) + 1, context) as prog:
-        edges, tris = mesh_connectivity(ob) if (method == "GEODESIC" or falloff == "SMOOTH") else (None, None)
-        cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=mask, edges=edges, tris=tris)
+        edges, tris = mesh_connectivity(ob)
+        surface = method == "GEODESIC" or falloff == "SMOOTH"
+        cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=mask,
+                                    edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
         prog.step()
         # Only this take's names: a user's group that merely starts with FP. stays.
         vgroups.remove_groups(ob, all_group_names(names))
@@ -120,4 +123,22 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         f"Built {len(use)} clusters ({falloff}, {n_groups} groups) over "
         f"{int((cw.labels >= 0).sum())} vertices; smallest {int(sizes.min())}, largest {int(sizes.max())}"
     )
-    return Result(msg, warnings, {"clusters": cw, "markers": use})
+    parts = head_parts(ob, rest, edges, tris, cw.centroid_index)
+    if len(parts) > 1:
+        msg += f"; parts: {headparts.parts_report(parts)}"
+    return Result(msg, warnings, {"clusters": cw, "markers": use, "parts": parts})
+
+
+def head_parts(ob, rest, edges, tris, feature_vertices) -> list:
+    """The face's mesh islands as skin, parts on the skin and rigid parts (core.deform.parts), their names
+    from the materials; [] for a point cloud."""
+    if edges is None or tris is None:
+        return []
+    me = ob.data
+    mi = np.empty(len(me.loop_triangles), dtype=np.int32)
+    me.loop_triangles.foreach_get("material_index", mi)
+    slots = [sl.material.name if sl.material is not None else "" for sl in ob.material_slots] or [""]
+    names = np.empty(len(rest), dtype=object)
+    names[:] = ""
+    names[tris.ravel()] = np.asarray(slots, dtype=object)[np.clip(np.repeat(mi, 3), 0, len(slots) - 1)]
+    return headparts.classify_parts(rest, edges, tris, feature_vertices, names=names if any(slots) else None)
