@@ -102,6 +102,10 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         surface = method == "GEODESIC" or falloff == "SMOOTH"
         cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=mask,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
+        parts = head_parts(ob, rest, edges, tris, cw.centroid_index)
+        bound = cw.full is not None and mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
+        if bound:  # lashes and shells follow the skin where they sit (seam-free weights only)
+            cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts)
         prog.step()
         # Only this take's names: a user's group that merely starts with FP. stays.
         vgroups.remove_groups(ob, all_group_names(names))
@@ -123,9 +127,8 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         f"Built {len(use)} clusters ({falloff}, {n_groups} groups) over "
         f"{int((cw.labels >= 0).sum())} vertices; smallest {int(sizes.min())}, largest {int(sizes.max())}"
     )
-    parts = head_parts(ob, rest, edges, tris, cw.centroid_index)
     if len(parts) > 1:
-        msg += f"; parts: {headparts.parts_report(parts)}"
+        msg += f"; parts: {headparts.parts_report(parts)}" + ("; the parts on the skin bound to it" if bound else "")
     return Result(msg, warnings, {"clusters": cw, "markers": use, "parts": parts})
 
 

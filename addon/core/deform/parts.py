@@ -122,3 +122,42 @@ def parts_report(parts) -> str:
             counted = {n: names.count(n) for n in dict.fromkeys(names)}
             out.append(f"{label}: " + ", ".join(n if c == 1 else f"{n} x{c}" for n, c in counted.items()))
     return "; ".join(out)
+
+
+def barycentric(p, a, b, c) -> np.ndarray:
+    """(K, 3) barycentric coordinates of points p (K, 3) on triangles (a, b, c) (K, 3 each), clipped to the
+    triangle (a degenerate one gives its first corner)."""
+    v0, v1, v2 = b - a, c - a, p - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = d00 * d11 - d01 * d01
+    ok = np.abs(den) > 1e-30
+    v = np.where(ok, (d11 * d20 - d01 * d21) / np.where(ok, den, 1.0), 0.0)
+    w = np.where(ok, (d00 * d21 - d01 * d20) / np.where(ok, den, 1.0), 0.0)
+    out = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, 1.0)
+    return out / out.sum(axis=1, keepdims=True)
+
+
+def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
+    """Weights (n, m) with every vertex of the parts on the skin taking the skin's weights at its closest
+    skin point (barycentric over that triangle): it follows the skin there and keeps its offset from it,
+    like Blender's Surface Deform, to first order. The skin's own rows are unchanged."""
+    on = [p for p in parts if p.kind == ON_SKIN]
+    if not on:
+        return weights
+    verts = np.asarray(verts, dtype=np.float64)
+    tris = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    skin = np.zeros(len(verts), bool)
+    for p in parts:
+        if p.kind == SKIN:
+            skin[p.vertices] = True
+    skin_tris = tris[skin[tris].all(axis=1)]
+    if not len(skin_tris):
+        return weights
+    vi = np.concatenate([p.vertices for p in on])
+    closest, tri, _d = MeshIndex(verts, skin_tris).closest_points(verts[vi])
+    corners = skin_tris[tri]
+    bary = barycentric(closest, *(verts[corners[:, k]] for k in range(3)))
+    out = np.array(weights, dtype=np.float64, copy=True)
+    out[vi] = np.einsum("kc,kcm->km", bary, out[corners])
+    return out

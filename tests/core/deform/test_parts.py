@@ -33,13 +33,9 @@ def read_obj(path):
     return verts, edges, tris, names
 
 
-@pytest.fixture(scope="module")
-def ict():
-    from conftest import SHARED_DATA
-
-    path = SHARED_DATA / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
-    if not path.exists():
-        pytest.skip(f"real test data not present at {SHARED_DATA}")
+@pytest.fixture
+def ict(shared_data):
+    path = shared_data / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
     verts, edges, tris, names = read_obj(path)
     at = sample.place_markers(verts[:9409], front_axis="Z", up_axis="Y")
     fv = np.array([np.argmin(np.linalg.norm(verts - p, axis=1)) for p in at])
@@ -88,3 +84,17 @@ def test_a_one_island_head_is_all_skin():
     parts = classify_parts(v, t[:, :2], t, [0, 6])
     assert [(p.kind, len(p.vertices)) for p in parts] == [(SKIN, 8)]
     assert not open_vertices(8, t).any() and len(set(islands(8, t[:, :2]))) == 1
+
+
+def test_a_part_on_the_skin_takes_the_skins_weights_where_it_sits():
+    from addon.core.deform.parts import Part, bind_to_skin
+
+    # A skin triangle in z = 0 and, above it, a lash vertex over the point (0.25, 0.25): its closest skin point.
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0.25, 0.25, 0.1]], float)
+    t = np.array([[0, 1, 2]])
+    w = np.array([[1.0, 0.0], [0.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+    parts = [Part("skin", SKIN, np.array([0, 1, 2]), 1.0, ""), Part("lash", ON_SKIN, np.array([3]), 1.0, "")]
+    out = bind_to_skin(w, v, t, parts)
+    np.testing.assert_allclose(out[3], [0.5, 0.25], atol=1e-12)  # barycentric (0.5, 0.25, 0.25)
+    np.testing.assert_array_equal(out[:3], w[:3])
+    assert bind_to_skin(w, v, t, parts[:1]) is w  # nothing on the skin: unchanged

@@ -42,3 +42,37 @@ def test_a_one_island_face_has_no_parts_line(scene, shared_data):
     ob = face_with_take(shared_data, "mediapipe_canonical_face_model.obj")
     res = pipeline.build_clusters(ob)
     assert "parts:" not in res.message and len(res.info["parts"]) == 1
+
+
+def test_lashes_stay_on_the_lids(scene, shared_data):
+    """With the default (seam-free) weights the lashes take the lid's weights where they sit: they follow
+    it and keep their distance from it (without the binding they stay behind: 7-35 % median change)."""
+    import numpy as np
+    from blhelpers import evaluated_coords
+
+    from addon.blender.faceobjects import mesh_triangles
+    from addon.core.deform.meshgeom import MeshIndex
+
+    ob = face_with_take(shared_data, "ictfacekit_generic_neutral_mesh.obj")
+    res = pipeline.build_clusters(ob)
+    assert "the parts on the skin bound to it" in res.message
+    pipeline.bake(ob)
+    parts, rest, tris = res.info["parts"], pipeline.rest_positions(ob), mesh_triangles(ob)
+    skin = np.zeros(len(rest), bool)
+    skin[parts[0].vertices] = True
+    skin_tris = tris[skin[tris].all(axis=1)]
+    lashes = [p.vertices for p in parts if p.kind == ON_SKIN and "Lash" in p.name]
+    assert len(lashes) == 12
+    vi = np.concatenate(lashes)
+    d0 = MeshIndex(rest, skin_tris).closest_points(rest[vi])[2]
+    # Each lash's own rest distance (its 90th percentile) is the yardstick: its root touches the lid.
+    ref = np.concatenate([np.full(len(v), np.percentile(d0[o : o + len(v)], 90))
+                          for o, v in zip(np.cumsum([0] + [len(v) for v in lashes[:-1]]), lashes)])  # fmt: skip
+    frames = pipeline.bake_frames(ob)
+    moved = 0.0
+    for f in (100, 300, 401, 479):  # a blink (the lids move 1.0 units, 2 % of the face), expressions
+        ev = evaluated_coords(ob, frames[f])
+        rel = np.abs(MeshIndex(ev, skin_tris).closest_points(ev[vi])[2] - d0) / ref
+        assert np.median(rel) <= 0.01 and np.percentile(rel, 95) <= 0.1, f  # measured: 0.04 % / 0.5-6 %
+        moved = max(moved, float(np.abs(ev[vi] - rest[vi]).max()))
+    assert moved >= 0.3  # the lashes do move with the lids
