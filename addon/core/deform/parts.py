@@ -73,6 +73,8 @@ def classify_parts(verts, edges, tris, feature_vertices, names=None) -> list:
     tris = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
     label = islands(n, np.concatenate([np.asarray(edges, dtype=np.int64).reshape(-1, 2), tris[:, :2], tris[:, 1:]]))
     fv = np.asarray(feature_vertices, dtype=np.int64)
+    if label.max() == 0:  # one island: all skin, nothing more to read
+        return [Part(_island_name(names, np.arange(n)) or "part 1", SKIN, np.arange(n), 0.0, "the only island")]
     counts = np.bincount(label[fv], minlength=label.max() + 1)
     skin = counts >= max(1.0, SKIN_SHARE * len(fv))
     if not skin.any():  # no feature points: the largest island
