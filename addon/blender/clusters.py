@@ -102,7 +102,7 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         surface = method == "GEODESIC" or falloff == "SMOOTH"
         cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=mask,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
-        parts = head_parts(ob, rest, edges, tris, cw.centroid_index)
+        parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, cw.centroid_index))
         bound = cw.full is not None and mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
         if bound:  # lashes and shells follow the skin where they sit (seam-free weights only)
             cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts)
@@ -130,6 +130,25 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
     if len(parts) > 1:
         msg += f"; parts: {headparts.parts_report(parts)}" + ("; the parts on the skin bound to it" if bound else "")
     return Result(msg, warnings, {"clusters": cw, "markers": use, "parts": parts})
+
+
+def keep_part_kinds(ob, parts) -> list:
+    """The parts with the kind the user gave any of them (ob.facelbs.parts, matched by first vertex and
+    size) kept, and that list rewritten from them."""
+    s = ob.facelbs
+    chosen = {(p.first_vertex, p.n_vertices): p.kind for p in s.parts if p.kind != p.found}
+    s.parts.clear()
+    if len(parts) < 2:
+        return parts
+    for part in parts:
+        found = part.kind
+        key = (int(part.vertices[0]), len(part.vertices))
+        if key in chosen:
+            part.kind, part.why = chosen[key], f"set by you ({found.lower()} by its geometry)"
+        item = s.parts.add()
+        item.name, item.found, item.kind = part.name, found, part.kind
+        item.first_vertex, item.n_vertices = key
+    return parts
 
 
 def head_parts(ob, rest, edges, tris, feature_vertices) -> list:

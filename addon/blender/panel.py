@@ -39,6 +39,15 @@ class FACELBS_UL_takes(bpy.types.UIList):
         row.operator("facelbs.remove_take", text="", icon="X").take = item.name
 
 
+class FACELBS_UL_parts(bpy.types.UIList):
+    """The face's mesh islands: skin, on the skin, rigid; change a kind and build the clusters again."""
+
+    def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0, flt_flag=0):
+        row = layout.row(align=True)
+        row.label(text=f"{item.name} ({item.n_vertices:,} v)", icon="MESH_DATA")
+        row.prop(item, "kind", text="")
+
+
 def _wrapped(text, width=42) -> list:
     """The summary in lines of about ``width`` characters, broken after its commas."""
     lines, cur = [], ""
@@ -134,6 +143,9 @@ class FACELBS_PT_main(bpy.types.Panel):
         if s.n_groups:
             mask = f", mask {s.built_mask_group}" if s.built_mask_group else ""
             box.label(text=f"{s.built_falloff or s.cluster_falloff}, {s.n_groups} groups{mask}")
+            if len(s.parts):
+                box.label(text=f"{len(s.parts)} parts: change a kind, then Build Clusters again")
+                box.template_list("FACELBS_UL_parts", "", s, "parts", s, "part_index", rows=3)
         else:
             box.label(text="No clusters built")
 
@@ -179,4 +191,4 @@ class FACELBS_PT_main(bpy.types.Panel):
         layout.operator("facelbs.clear", icon="TRASH")
 
 
-CLASSES = (FACELBS_UL_markers, FACELBS_UL_takes, FACELBS_PT_main)
+CLASSES = (FACELBS_UL_markers, FACELBS_UL_takes, FACELBS_UL_parts, FACELBS_PT_main)

@@ -101,6 +101,23 @@ class FACELBS_PG_take(bpy.types.PropertyGroup):
     n_keys: IntProperty(name="Shape Keys", min=0, description="Shape keys the take animates")
 
 
+PART_KINDS = (
+    ("SKIN", "Skin", "Moves with the clusters and weights"),
+    ("ON_SKIN", "On Skin", "Follows the skin where it sits (lashes, brow cards, tear and occlusion shells)"),
+    ("RIGID", "Rigid", "Never bends (eyeballs, teeth, gums, tongue)"),
+)
+
+
+class FACELBS_PG_part(bpy.types.PropertyGroup):
+    """One mesh island of the face as Build Clusters found it; the user may give it another kind."""
+
+    # ``name`` (built in): its material's name, or 'part N'.
+    kind: EnumProperty(name="Kind", items=PART_KINDS, default="SKIN", description="How the part moves")
+    found: EnumProperty(name="Found", items=PART_KINDS, default="SKIN", description="The kind the geometry gave")
+    first_vertex: IntProperty(name="First Vertex", min=0, description="Its lowest vertex index (which part it is)")
+    n_vertices: IntProperty(name="Vertices", min=0)
+
+
 def _snap_update(self, context):
     scene = context.scene if context is not None else bpy.context.scene
     set_snapping(scene, self, self.snap)
@@ -233,6 +250,10 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
     )
     live_status: StringProperty(name="Live Status", options={"HIDDEN"})
 
+    # The face's parts (step 3): its mesh islands, as found and as the user set them.
+    parts: CollectionProperty(type=FACELBS_PG_part, name="Parts")
+    part_index: IntProperty(name="Part", default=0)
+
     # Takes (step 5): one action per baked take; the active one is the Key's active action.
     takes: CollectionProperty(type=FACELBS_PG_take, name="Takes")
     take_index: IntProperty(name="Take", default=0, description="The take selected in the list")
@@ -252,4 +273,4 @@ add_properties(
     ),
 )
 
-CLASSES = (FACELBS_PG_gap, FACELBS_PG_marker, FACELBS_PG_take, FACELBS_PG_settings)
+CLASSES = (FACELBS_PG_gap, FACELBS_PG_marker, FACELBS_PG_take, FACELBS_PG_part, FACELBS_PG_settings)

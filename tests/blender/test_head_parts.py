@@ -76,3 +76,29 @@ def test_lashes_stay_on_the_lids(scene, shared_data):
         assert np.median(rel) <= 0.01 and np.percentile(rel, 95) <= 0.1, f  # measured: 0.04 % / 0.5-6 %
         moved = max(moved, float(np.abs(ev[vi] - rest[vi]).max()))
     assert moved >= 0.3  # the lashes do move with the lids
+
+
+def test_a_part_the_user_sets_keeps_its_kind(scene, shared_data):
+    """The panel's parts list: the lashes set to Rigid stay rigid through a new Build Clusters (their
+    weights then 0: they no longer follow the lids); a part left as found follows the geometry."""
+    import numpy as np
+    from blhelpers import draw_panel
+
+    from addon.blender import vgroups
+
+    ob = face_with_take(shared_data, "ictfacekit_generic_neutral_mesh.obj")
+    res = pipeline.build_clusters(ob)
+    s = ob.facelbs
+    assert len(s.parts) == 56 and [p.kind for p in s.parts][:1] == ["SKIN"]
+    lashes = [p for p in s.parts if p.name == "M_EyeLashes"]
+    assert len(lashes) == 12 and all(p.kind == p.found == "ON_SKIN" for p in lashes)
+    assert "56 parts: change a kind, then Build Clusters again" in draw_panel()
+    groups = [f"FP.{m}" for m in res.info["markers"]]
+    lash_v = np.concatenate([p.vertices for p in res.info["parts"] if p.name == "M_EyeLashes"])
+    assert vgroups.read_groups(ob, groups)[lash_v].max() > 0.5  # bound: the lids' weights
+    for p in lashes:
+        p.kind = "RIGID"
+    again = pipeline.build_clusters(ob)
+    assert vgroups.read_groups(ob, groups)[lash_v].max() == 0.0
+    assert all(p.kind == "RIGID" and p.found == "ON_SKIN" for p in ob.facelbs.parts if p.name == "M_EyeLashes")
+    assert "rigid: M_EyeLashes x12" in again.message or "M_EyeLashes x12" in again.message.split("rigid: ")[1]
