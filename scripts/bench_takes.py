@@ -243,11 +243,7 @@ def bench_solve_shapes(ctx):
     ob = bpy.context.selected_objects[0]
     try:
         rest = pipeline.rest_positions(ob)
-        ob.shape_key_add(name="Basis", from_mix=False)
-        for name, d in zip(z["names"], z["deltas"]):
-            kb = ob.shape_key_add(name=str(name), from_mix=False)
-            kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
-            kb.value = 0.0
+        pipeline.add_keys(ob, z["names"], z["deltas"])
         at = sample.place_markers(rest[:9409], front_axis="Z", up_axis="Y")
         idx = np.array([np.argmin(np.linalg.norm(rest[:9409] - p, axis=1)) for p in at])
         rng = np.random.default_rng(0)

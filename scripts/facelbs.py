@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import glob
 import importlib
 import math
 import os
@@ -323,8 +322,6 @@ def expand_tracks(args) -> tuple:
         sys.path.insert(0, str(ROOT))
     files = importlib.import_module("addon.core.take.files")
     FaceLBSError = importlib.import_module("addon.core.errors").FaceLBSError
-    if len(args.track) == 1 and not os.path.isdir(args.track[0]) and not glob.has_magic(args.track[0]):
-        return [_existing_file(args.track[0], "--track")], [args.take_name]
     try:
         tracks = files.expand_tracks(args.track)
     except FaceLBSError as err:
@@ -978,40 +975,31 @@ def run_takes(api, args, log, fresh) -> int:
     rows, built, span = [], args.keep_clusters, [math.inf, -math.inf]
     ob, scene = open_face(args, log)
     many = len(args.tracks) > 1
-    for i, (track, name) in enumerate(zip(args.tracks, args.take_names)):
+    for k, (track, name) in enumerate(zip(args.tracks, args.take_names)):
         t0 = time.perf_counter()
-        row = {"take": name or os.path.splitext(os.path.basename(track))[0]}
-        if many:
-            log("take", f"{i + 1}/{len(args.tracks)}: {track}")
         try:
-            if args.out_dir and i:
+            if args.out_dir and k:
                 ob, scene = open_face(args, log, reopen=True)
                 built, span = args.keep_clusters, [math.inf, -math.inf]
-            frames, markers, warnings = bake_take(api, args, ob, scene, track, name, log, not built, fresh, span)
-            built = True
-            row.update(take=ob.facelbs.take, frames=frames, markers=markers, warnings=warnings, result="ok")
-            out = os.path.join(args.out_dir, f"{ob.facelbs.take}.blend") if args.out_dir else args.out
-            if out:
-                save_blend(args, scene, out, log)
+            row = bake_here(api, args, ob, scene, k, track, name, log, not built, fresh, span, many=many)
         except KeyboardInterrupt:
-            row.update(seconds=time.perf_counter() - t0, result="interrupted")
-            rows.append(row)
+            rows.append({"k": k, "take": name or track, "seconds": time.perf_counter() - t0, "result": "interrupted"})
             print(f"{PROG}: interrupted: the takes done are saved", file=sys.stderr, flush=True)
             log("summary", "\n" + summary_table(rows))
             return 130
-        except Exception as err:
-            if not many or not isinstance(err, (UsageError, api.FaceLBSError)):
-                raise
-            print(f"{PROG}: error: take {row['take']}: {track}: {_one_line(err)}", file=sys.stderr, flush=True)
-            drop_failed_take(api, ob, name)
-            row["result"] = f"failed: {_one_line(err)}"
-        row["seconds"] = time.perf_counter() - t0
+        built = built or row["result"] == "ok"
         rows.append(row)
     if args.render:
         render_animation(scene, args.render, engine=args.engine, size=args.size, log=log, verbose=args.verbose)
     if many:
         log("summary", f"{sum(r['result'] == 'ok' for r in rows)} of {len(rows)} takes\n" + summary_table(rows))
     return 1 if any(r["result"] != "ok" for r in rows) else 0
+
+
+def take_failed(name, track, reason) -> str:
+    """One line on stderr for a take that failed (take, file, why); its summary result."""
+    print(f"{PROG}: error: take {name}: {track}: {_one_line(reason)}", file=sys.stderr, flush=True)
+    return f"failed: {_one_line(reason)}"
 
 
 # ---------------------------------------------------------------- takes in worker processes
@@ -1094,21 +1082,24 @@ def _first_take(api, args, log, fresh, tracks, rows):
     return ob, scene, span
 
 
-def bake_here(api, args, ob, scene, k, track, name, log, build, fresh, span) -> dict:
-    """One take in this process; its summary row (a failure is one line on stderr)."""
+def bake_here(api, args, ob, scene, k, track, name, log, build, fresh, span, many=True) -> dict:
+    """One take in this process, saved (--out, or --out-dir's file for it); its summary row. With many takes
+    a failure is one line on stderr and the row says so; with one it is raised."""
     t0 = time.perf_counter()
-    row = {"k": k, "take": name}
-    log("take", f"{k + 1}/{len(args.tracks)}: {track}")
+    row = {"k": k, "take": name or os.path.splitext(os.path.basename(track))[0]}
+    if many:
+        log("take", f"{k + 1}/{len(args.tracks)}: {track}")
     try:
         frames, markers, warnings = bake_take(api, args, ob, scene, track, name, log, build, fresh, span)
+        row.update(take=ob.facelbs.take, frames=frames, markers=markers, warnings=warnings, result="ok")
+        out = os.path.join(args.out_dir, f"{ob.facelbs.take}.blend") if args.out_dir else args.out
+        if out:
+            save_blend(args, scene, out, log)
     except (UsageError, api.FaceLBSError) as err:
-        print(f"{PROG}: error: take {name}: {track}: {_one_line(err)}", file=sys.stderr, flush=True)
+        if not many:
+            raise
+        row["result"] = take_failed(row["take"], track, err)
         drop_failed_take(api, ob, name)
-        row.update(seconds=time.perf_counter() - t0, result=f"failed: {_one_line(err)}")
-        return row
-    row.update(take=ob.facelbs.take, frames=frames, markers=markers, warnings=warnings, result="ok")
-    if args.out:
-        save_blend(args, scene, args.out, log)
     row["seconds"] = time.perf_counter() - t0
     return row
 
@@ -1148,8 +1139,7 @@ def run_takes_parallel(api, args, log, fresh, argv) -> int:
         track, name, out, t_start = started.pop(k)
         row = {"k": k, "take": name, "seconds": time.perf_counter() - t_start}
         if reason:
-            print(f"{PROG}: error: take {name}: {track}: {_one_line(reason)}", file=sys.stderr, flush=True)
-            row["result"] = f"failed: {_one_line(reason)}"
+            row["result"] = take_failed(name, track, reason)
         elif args.out_dir:
             row.update(warnings=warnings, result="ok")
             log("take", f"{name}: {out}")

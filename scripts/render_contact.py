@@ -142,13 +142,7 @@ def save_sheet(scene, rows, path):
 def add_ict_keys(ob) -> int:
     """ICT-FaceKit's expression targets as the face's own shape keys, at rest (value 0)."""
     z = np.load(ICT_KEYS)
-    rest = pipeline.rest_positions(ob)
-    ob.shape_key_add(name="Basis", from_mix=False)
-    for name, d in zip(z["names"], z["deltas"]):
-        kb = ob.shape_key_add(name=str(name), from_mix=False)
-        kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
-        kb.value = 0.0
-    return len(z["names"])
+    return len(pipeline.add_keys(ob, z["names"], z["deltas"]))
 
 
 def make_row(ob, scene, row):

@@ -12,7 +12,7 @@ from ..core.errors import FaceLBSError
 from ..core.retarget.neutral import neutral_range
 from ..core.take.options import ImportOptions
 from ..core.take.plan import bake_keys, bake_offsets
-from ..core.take.reduce import key_tolerance, reduce_keys, reduction_note
+from ..core.take.reduce import key_tolerance, reduce_scaled, reduction_note
 from . import anim, vgroups
 from .faceobjects import (
     AXES,
@@ -211,7 +211,7 @@ def _other_bags(s, take) -> list:
     return [bag for bag in (take_channelbag(t.action) for t in s.takes if t.name != take) if bag is not None]
 
 
-def _shared_scale(name, sc, scales, others) -> tuple:
+def shared_scale(name, sc, scales, others) -> tuple:
     """(the key's common scale, curves re-normalised): the largest motion of any take on this key.
     Raising it divides the other takes' curves by the same factor, so what they evaluate to stays."""
     path = key_path(name)
@@ -250,14 +250,10 @@ def key_curves(ob, wanted, dF, frames, scale_of, size):
         return {}, None
     vals = np.stack([dF[:, j, a] / scale_of[n] for n, (j, a, _g) in wanted.items()], axis=1)
     s = ob.facelbs
-    tol = key_tolerance(s.reduce_keys, s.key_tolerance, size)
-    if tol is None:
-        return {n: (frames, vals[:, i]) for i, n in enumerate(names)}, None
     # A value error e moves a vertex of weight w by w * e * scale along the key's axis.
-    red = reduce_keys(frames, vals, tol / np.array([scale_of[n] for n in names]), rest=True)
-    out = {n: (frames[red.kept[:, i]], red.values[red.kept[:, i], i]) for i, n in enumerate(names)}
-    red.error *= np.array([scale_of[n] for n in names])  # in the face's units from here on
-    return out, red
+    curves, red = reduce_scaled(frames, vals, key_tolerance(s.reduce_keys, s.key_tolerance, size),
+                                [scale_of[n] for n in names])  # fmt: skip
+    return dict(zip(names, curves)), red
 
 
 def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> tuple:
@@ -272,7 +268,7 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
     prog.step()
     n_rescaled = 0
     for name, (j, a, _g) in wanted.items():
-        scales[name], n = _shared_scale(name, float(scale[j, a]), scales, others)
+        scales[name], n = shared_scale(name, float(scale[j, a]), scales, others)
         n_rescaled += n
     size = bbox_diagonal(basis)
     curves, red = key_curves(ob, wanted, dF, frames, scales, size)
@@ -493,7 +489,7 @@ def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
     new_scale, n_rescaled = {}, 0
     for name, (j, a, _g) in look.items():
         if names[j] in markers:
-            new_scale[name], n = _shared_scale(name, float(scale[j, a]), scales, others)
+            new_scale[name], n = shared_scale(name, float(scale[j, a]), scales, others)
             n_rescaled += n
         else:
             new_scale[name] = scales[name]

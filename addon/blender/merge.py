@@ -11,6 +11,7 @@ import bpy
 import numpy as np
 
 from ..core.errors import FaceLBSError
+from .bake import shared_scale
 from .faceobjects import KEY_PREFIX, ROLE, ROLE_KEY_ACTION, SCALES_PROP, TAKE_PROP, Result, check_face, key_path
 from .takes import assign_take, find_take, remove_take, scale_fcurve, take_channelbag
 
@@ -47,14 +48,8 @@ def _join_keys(ob, key, other, bag, others) -> int:
         if not name.startswith(KEY_PREFIX) or fc is None or name not in theirs:
             continue
         s1 = float(theirs[name])
-        s0 = float(scales.get(name, 0.0))
-        sc = max(s0, s1)
-        if s0 and sc != s0:
-            for o in others:
-                ofc = o.fcurves.find(key_path(name), index=0)
-                if ofc is not None:
-                    scale_fcurve(ofc, s0 / sc)
-                    renormed += 1
+        sc, n_renormed = shared_scale(name, s1, scales, others)  # as a bake of this take here
+        renormed += n_renormed
         if sc != s1:
             scale_fcurve(fc, s1 / sc)
         # The points as this take's bake wrote them, at the shared scale (a later bake writes its own).

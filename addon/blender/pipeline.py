@@ -50,7 +50,7 @@ from .faceobjects import (
 )
 from .importer import import_track, import_track_data
 from .merge import merge_take
-from .shapes import candidate_keys, solve_shapes, visible_keys
+from .shapes import add_keys, candidate_keys, solve_shapes, visible_keys
 from .takes import active_take, find_take, remove_take, set_take
 
 __all__ = [
@@ -66,6 +66,7 @@ __all__ = [
     "USER_TRACK",
     "Result",
     "active_take",
+    "add_keys",
     "bake",
     "bake_frames",
     "build_clusters",

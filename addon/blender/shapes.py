@@ -44,6 +44,21 @@ def candidate_keys(ob) -> list:
     return [kb.name for kb in key.key_blocks if kb != ref and not kb.name.startswith(KEY_PREFIX)]
 
 
+def add_keys(ob, names, deltas) -> list:
+    """The face's own shape keys from their offsets (K, n, 3) to its rest positions (an expression set kept
+    as arrays, as ICT-FaceKit's), each at rest (value 0); a Basis first if the face has none."""
+    rest = rest_positions(ob)
+    if ob.data.shape_keys is None:
+        ob.shape_key_add(name="Basis", from_mix=False)
+    made = []
+    for name, d in zip(names, deltas):
+        kb = ob.shape_key_add(name=str(name), from_mix=False)
+        kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
+        kb.value = 0.0  # a new key's value is 1 in Blender 5
+        made.append(kb.name)
+    return made
+
+
 def key_offsets(ob, names, vertices, basis) -> tuple:
     """((K, M, 3) each named key's offset from the reference key (basis: its positions) at the given
     vertices (face-local), (K,) the largest offset of each key over the whole mesh)."""
@@ -60,24 +75,13 @@ def key_offsets(ob, names, vertices, basis) -> tuple:
     return out, reach
 
 
-def key_deltas(ob, names, vertices, basis) -> np.ndarray:
-    """(K, M, 3) each named key's offset from the reference key at the given vertices."""
-    return key_offsets(ob, names, vertices, basis)[0]
-
-
 def weight_curves(ob, frames, weights, reach, size) -> tuple:
     """([(frames, values)] per column of weights (F, K), the reduction or None): reduced
     (ob.facelbs.reduce_keys) so that no vertex moves by more than the tolerance off its sampled place; a
     weight error e moves the vertex of a key's largest offset (reach) by e * reach."""
     s = ob.facelbs
     tol = keyreduce.key_tolerance(s.reduce_keys, s.key_tolerance, size)
-    if tol is None or not weights.shape[1]:
-        return [(frames, weights[:, i]) for i in range(weights.shape[1])], None
-    reach = np.maximum(reach, 1e-12 * size)
-    red = keyreduce.reduce_keys(frames, weights, tol / reach, rest=True)
-    curves = [(frames[red.kept[:, i]], red.values[red.kept[:, i], i]) for i in range(weights.shape[1])]
-    red.error *= reach  # in the face's units from here on
-    return curves, red
+    return keyreduce.reduce_scaled(frames, weights, tol, np.maximum(reach, 1e-12 * size))
 
 
 _seen_cache: dict = {}
@@ -95,7 +99,7 @@ def visible_keys(ob) -> tuple:
     if _seen_cache.get("sig") != sig:
         rest = rest_positions(ob)
         verts = nearest_vertices(rest, local_positions(ob, [fps[m] for m in markers]))
-        used, left, _pairs = eligible(key_deltas(ob, have, verts, rest), have, bbox_diagonal(rest))
+        used, left, _pairs = eligible(key_offsets(ob, have, verts, rest)[0], have, bbox_diagonal(rest))
         _seen_cache.clear()
         _seen_cache.update(sig=sig, out=([n for n, u in zip(have, used) if u], list(left)))
     return _seen_cache["out"]

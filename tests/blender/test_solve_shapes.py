@@ -30,11 +30,8 @@ def ict_rig(scene, shared_data):
     rest = pipeline.rest_positions(ob)
     names = [str(n) for n in z["names"]]
     D = z["deltas"].astype(np.float64)
-    ob.shape_key_add(name="Basis", from_mix=False)
-    for name, d in zip(names, D):
-        kb = ob.shape_key_add(name=name, from_mix=False)
-        kb.points.foreach_set("co", (rest + d).astype(np.float32).ravel())
-        kb.value = 0.0  # a rig at rest (a new key's value is 1 in Blender 5)
+    assert pipeline.add_keys(ob, names, D) == names  # a rig at rest
+    assert all(ob.data.shape_keys.key_blocks[n].value == 0.0 for n in names)
     return ob, names, D, rest
 
 

@@ -189,6 +189,21 @@ def key_tolerance(reduce, percent, size) -> float | None:
     return float(percent) / 100.0 * float(size)
 
 
+def reduce_scaled(x, y, tol, scale) -> tuple:
+    """([(frames, values)] per column of curves y (F, C) at frames x, the Reduced or None): with tol (the
+    face's units, None: every sample kept) and scale (C,) what one unit of each curve moves a vertex by at
+    most, so no vertex moves by more than tol off its sampled place; rests exactly 0. The Reduced's error
+    is in the face's units."""
+    y = np.asarray(y, dtype=np.float64)
+    if tol is None or not y.shape[1]:
+        return [(x, y[:, i]) for i in range(y.shape[1])], None
+    scale = np.asarray(scale, dtype=np.float64)
+    red = reduce_keys(x, y, tol / scale, rest=True)
+    curves = [(x[red.kept[:, i]], red.values[red.kept[:, i], i]) for i in range(y.shape[1])]
+    red.error *= scale
+    return curves, red
+
+
 def reduction_note(what, red, size) -> str:
     """'marker keys: 9.6 % of 184,377 samples kept, largest change 0.05 % of the face size' ('' for none)."""
     if red is None or red.n_samples == 0:
