@@ -13,7 +13,7 @@ from ..core.retarget.neutral import neutral_range
 from ..core.take.options import ImportOptions
 from ..core.take.plan import bake_keys, bake_offsets
 from ..core.take.reduce import key_tolerance, reduce_scaled, reduction_note
-from . import anim, vgroups
+from . import anim, jaw
 from .faceobjects import (
     AXES,
     FCURVE_GROUP,
@@ -241,10 +241,11 @@ def _key_column(basis, a, w, sc) -> np.ndarray:
     return basis[:, a] + w * np.float32(sc)
 
 
-def key_curves(ob, wanted, dF, frames, scale_of, size):
+def key_curves(ob, wanted, dF, frames, scale_of, size, reach=None):
     """name -> (frames, values) of each wanted key's value curve as the bake keys it: dF / scale,
     reduced (ob.facelbs.reduce_keys) so that no key moves a vertex by more than the tolerance (of
-    the face's size ``size``) off it along its axis, rests exactly 0; and the reduction (None when off)."""
+    the face's size ``size``) off it along its axis, rests exactly 0; and the reduction (None when off).
+    reach: name -> what the tolerance is divided by for that key (the jaw's; 1 when not given)."""
     names = list(wanted)
     if not names:
         return {}, None
@@ -252,17 +253,17 @@ def key_curves(ob, wanted, dF, frames, scale_of, size):
     s = ob.facelbs
     # A value error e moves a vertex of weight w by w * e * scale along the key's axis.
     curves, red = reduce_scaled(frames, vals, key_tolerance(s.reduce_keys, s.key_tolerance, size),
-                                [scale_of[n] for n in names])  # fmt: skip
+                                [scale_of[n] * (reach or {}).get(n, 1.0) for n in names])  # fmt: skip
     return dict(zip(names, curves)), red
 
 
-def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -> tuple:
+def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, reach) -> tuple:
     """The shape keys (data and value curves) of ``wanted``; (the number of other takes' curves
     rescaled, the curves' key reduction or None, the summary's line on it)."""
     ref = key.reference_key
     gnames = sorted({g for (_j, _a, g) in wanted.values()})
     col = {g: i for i, g in enumerate(gnames)}
-    W = vgroups.read_groups(ob, gnames) if gnames else None
+    W = jaw.group_weights(ob, gnames) if gnames else None
     basis = rest_positions(ob).astype(np.float32)
     co = basis.copy()
     prog.step()
@@ -271,7 +272,7 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog) -
         scales[name], n = shared_scale(name, float(scale[j, a]), scales, others)
         n_rescaled += n
     size = bbox_diagonal(basis)
-    curves, red = key_curves(ob, wanted, dF, frames, scales, size)
+    curves, red = key_curves(ob, wanted, dF, frames, scales, size, reach)
     for name, (_j, a, g) in wanted.items():
         sc = scales[name]
         kb = key.key_blocks.get(name)
@@ -309,6 +310,14 @@ def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene
     return msg
 
 
+def _offsets_dF(offsets, shape, held) -> np.ndarray:
+    """What another solve leaves over (solve_shapes' residual) as the bake's dF: the same frames and
+    markers, held gaps at rest."""
+    if np.shape(offsets) != shape:
+        raise FaceLBSError(f"offsets must be {shape} (frames, markers, 3), not {np.shape(offsets)}")
+    return np.where(held[:, :, None], 0.0, np.nan_to_num(np.asarray(offsets, dtype=np.float64)))
+
+
 def bake(
     ob, *, scene=None, context=None, groups=None, markers=None, reduce_keys=None, key_tolerance=None, offsets=None
 ) -> Result:
@@ -329,7 +338,7 @@ def bake(
     s = check_track(ob)
     set_key_options(s, reduce_keys, key_tolerance)
     scene = scene if scene is not None else bpy.context.scene
-    if groups and not markers and offsets is None:
+    if groups and not markers and offsets is None and jaw.JAW_GROUP not in groups:
         part = _rebake_weights(ob, s, set(groups))
         if part is not None:
             return Result(*part)
@@ -340,15 +349,17 @@ def bake(
             "build clusters first (FaceLBS panel, step 3)"
         )
     if offsets is not None:
-        if np.shape(offsets) != dF.shape:
-            raise FaceLBSError(f"offsets must be {dF.shape} (frames, markers, 3), not {np.shape(offsets)}")
-        # What another solve leaves over (solve_shapes' residual): the same frames and markers, held gaps at rest.
-        dF = np.where(held[:, :, None], 0.0, np.nan_to_num(np.asarray(offsets, dtype=np.float64)))
+        dF = _offsets_dF(offsets, dF.shape, held)
         groups = markers = None
+        reach = {}
+    else:  # the jaw rides on the markers' motion, not on what a solve leaves over
+        n_markers = len(names)
+        names, dF, plan, reach = jaw.extend(ob, names, dF, plan)
+        groups, markers = jaw.touched(ob, names[:n_markers], groups, markers)
     keys, scale = bake_keys(dF, plan)
     wanted = {key_name(names[j], a): (j, a, g) for j, a, g in keys}
     if groups is not None or markers is not None:
-        part = _rebake(ob, s, names, wanted, dF, scale, frames, set(groups or ()), set(markers or ()))
+        part = _rebake(ob, s, names, wanted, dF, scale, frames, set(groups or ()), set(markers or ()), reach)
         if part is not None:
             return Result(part[0], warnings, {**part[1], "dF": dF, "frames": frames, "held": held, "gains": gains})
     key = _face_key(ob)
@@ -366,7 +377,7 @@ def bake(
     rest_unkeyed(key, sorted(solved))
     with Progress(len(wanted) + 2, context) as prog:
         _drop_stale(ob, key, wanted, others, scales)
-        n_rescaled, red, reduced = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog)
+        n_rescaled, red, reduced = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, reach)
         key[SCALES_PROP] = scales
         prog.step()
     ob.data.update()
@@ -376,6 +387,9 @@ def bake(
     item.n_markers = len(names)
     s.take_index = list(s.takes).index(item)
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
+    n_jaw = sum(1 for n in wanted if n in reach)
+    if n_jaw:
+        msg += f"; {n_jaw} of them move the parts on the jaw rigidly, fitted to {s.jaw_markers}"
     if n_solved:
         msg += f"; the take's {n_solved} solved shape-key curves replaced by this bake"
     if reduced:
@@ -426,7 +440,7 @@ def _write_points(ob, key, redo, scale_of, basis) -> list:
     """Rewrite the points of the keys redo {name: (j, a, group)} whose data differ from the bake's now
     (scale_of: name -> the key's scale; basis: the rest positions, float32); the names written."""
     gnames = sorted({g for (_j, _a, g) in redo.values()})
-    W = vgroups.read_groups(ob, gnames) if gnames else None
+    W = jaw.group_weights(ob, gnames) if gnames else None
     buf = np.empty(basis.size, dtype=np.float32)
     written = []
     for name, (_j, a, g) in redo.items():
@@ -476,7 +490,7 @@ def _curve_is(fc, frames, values) -> bool:
     return np.array_equal(co[0::2], frames.astype(np.float32)) and np.array_equal(co[1::2], values.astype(np.float32))
 
 
-def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
+def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers, reach):
     """The partial bake (see bake): (message, info), or None when the take needs the whole bake."""
     found = _baked_as_planned(ob, s, wanted)
     if found is None:
@@ -498,7 +512,7 @@ def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers):
     basis = rest_positions(ob).astype(np.float32)
     written = set(_write_points(ob, key, redo, new_scale, basis))
     act_name = s.takes[find_take(ob, take)].action.name
-    curves, _red = key_curves(ob, look, dF, frames, new_scale, bbox_diagonal(basis))
+    curves, _red = key_curves(ob, look, dF, frames, new_scale, bbox_diagonal(basis), reach)
     for name in look:
         at, values = curves[name]
         if not _curve_is(bag.fcurves.find(key_path(name), index=0), at, values):

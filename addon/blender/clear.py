@@ -23,6 +23,7 @@ from .faceobjects import (
     remove_empties,
 )
 from .head import remove_head_motion
+from .jaw import JAW_GROUP
 from .takes import remove_take_action, restore_user_action
 
 
@@ -56,7 +57,7 @@ def clear(ob, *, scene=None) -> Result:
             n_keys += 1
         if s.made_basis and len(key.key_blocks) == 1:
             ob.shape_key_remove(key.key_blocks[0])
-    n_groups = vgroups.remove_groups(ob, all_group_names(names))
+    n_groups = vgroups.remove_groups(ob, all_group_names(names) + [JAW_GROUP])
     objs = list(marker_empties(ob).values()) + list(feature_points(ob).values())
     n_empties = len(objs)
     remove_empties(objs)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..core.deform import jaw as corejaw
 from ..core.deform import parts as headparts
 from ..core.deform import weights
 from ..core.errors import FaceLBSError
@@ -15,6 +16,7 @@ from .faceobjects import (
     all_group_names,
     check_face,
     check_track,
+    face_up,
     feature_points,
     local_positions,
     marker_names,
@@ -22,6 +24,7 @@ from .faceobjects import (
     place,
     rest_positions,
 )
+from .jaw import write_jaw_group
 from .progress import Progress
 
 
@@ -99,13 +102,17 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
     pos = local_positions(ob, [fps[m] for m in use])
     with Progress(len(use) + 1, context) as prog:
         edges, tris = mesh_connectivity(ob)
+        parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, pos))
+        bound = falloff == "SMOOTH" and mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
+        # Rigid parts never bend, and the parts on the skin take its weights: neither is clustered.
+        clustered = headparts.clustered(len(rest), parts, mask, bound)
         surface = method == "GEODESIC" or falloff == "SMOOTH"
-        cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=mask,
+        cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=clustered,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
-        parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, cw.centroid_index))
-        bound = cw.full is not None and mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
         if bound:  # lashes and shells follow the skin where they sit (seam-free weights only)
             cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts)
+        n_jaw = write_jaw_group(ob, parts)
+        s.jaw_markers = ", ".join(use[i] for i in corejaw.jaw_markers(use, pos, face_up(ob))) if n_jaw else ""
         prog.step()
         # Only this take's names: a user's group that merely starts with FP. stays.
         vgroups.remove_groups(ob, all_group_names(names))
@@ -129,6 +136,8 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
     )
     if len(parts) > 1:
         msg += f"; parts: {headparts.parts_report(parts)}" + ("; the parts on the skin bound to it" if bound else "")
+    if n_jaw:
+        msg += f"; the jaw's {n_jaw} parts follow {s.jaw_markers}"
     return Result(msg, warnings, {"clusters": cw, "markers": use, "parts": parts})
 
 
@@ -151,11 +160,12 @@ def keep_part_kinds(ob, parts) -> list:
     return parts
 
 
-def head_parts(ob, rest, edges, tris, feature_vertices) -> list:
-    """The face's mesh islands as skin, parts on the skin and rigid parts (core.deform.parts), their names
-    from the materials; [] for a point cloud."""
+def head_parts(ob, rest, edges, tris, feature_points) -> list:
+    """The face's mesh islands as skin, parts on the skin, rigid parts and rigid parts on the jaw
+    (core.deform.parts, jaw), their names from the materials; [] for a point cloud."""
     if edges is None or tris is None:
         return []
+    feature_vertices = weights.nearest_vertices(rest, feature_points)
     me = ob.data
     mi = np.empty(len(me.loop_triangles), dtype=np.int32)
     me.loop_triangles.foreach_get("material_index", mi)
@@ -163,4 +173,5 @@ def head_parts(ob, rest, edges, tris, feature_vertices) -> list:
     names = np.empty(len(rest), dtype=object)
     names[:] = ""
     names[tris.ravel()] = np.asarray(slots, dtype=object)[np.clip(np.repeat(mi, 3), 0, len(slots) - 1)]
-    return headparts.classify_parts(rest, edges, tris, feature_vertices, names=names if any(slots) else None)
+    parts = headparts.classify_parts(rest, edges, tris, feature_vertices, names=names if any(slots) else None)
+    return corejaw.split_jaw(parts, rest, feature_points, face_up(ob)) if len(parts) > 1 else parts

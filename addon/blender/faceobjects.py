@@ -14,6 +14,7 @@ from mathutils import Matrix, Vector
 from ..core.deform import weights
 from ..core.errors import FaceLBSError
 from ..core.retarget import chain
+from ..core.retarget.orient import axis_frame
 
 ROLE = "facelbs_role"  # custom prop on objects/actions the add-on made
 MARKER_PROP = "facelbs_marker"  # custom prop on empties: the marker name
@@ -253,3 +254,11 @@ def mesh_frames(ob, mesh_up="AUTO") -> list:
     with the object's world rotation)."""
     rot = np.array(ob.matrix_world.to_quaternion().to_matrix(), dtype=np.float64)
     return chain.mesh_frames(rot, mesh_up)
+
+
+def face_up(ob) -> np.ndarray:
+    """(3,) the face's up direction in its mesh coordinates: as the alignment found it, else the first
+    guess of mesh_frames (the frame that shows it upright in Blender's front view)."""
+    s = ob.facelbs
+    up, front = (s.face_up, s.face_front) if s.face_up else mesh_frames(ob)[0]
+    return axis_frame(up, front or None)[:, 1]

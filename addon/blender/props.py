@@ -104,7 +104,8 @@ class FACELBS_PG_take(bpy.types.PropertyGroup):
 PART_KINDS = (
     ("SKIN", "Skin", "Moves with the clusters and weights"),
     ("ON_SKIN", "On Skin", "Follows the skin where it sits (lashes, brow cards, tear and occlusion shells)"),
-    ("RIGID", "Rigid", "Never bends (eyeballs, teeth, gums, tongue)"),
+    ("RIGID", "Rigid", "Never bends and stays with the head (eyeballs, upper teeth)"),
+    ("JAW", "Rigid, Jaw", "Never bends and rides on the jaw, fitted to the chin and jaw markers (lower teeth, tongue)"),
 )
 
 
@@ -167,6 +168,13 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
         description="Frames with too few stable markers seen: head transform interpolated or held",
     )
     stabilize_summary: StringProperty(name="Stabilization")
+    jaw_markers: StringProperty(
+        name="Jaw Markers",
+        description="The markers whose rigid motion the parts on the jaw follow, comma-separated (Build Clusters "
+        "picks the ones named chin or jaw, else the lowest on the face)",
+    )
+    face_up: StringProperty(name="Face Up", description="The face's up axis in its mesh coordinates, as aligned")
+    face_front: StringProperty(name="Face Front", description="The axis the face looks along in its mesh coordinates")
     aligned: BoolProperty(name="Aligned", default=False)
     align_summary: StringProperty(name="Alignment")
     align_orientation: StringProperty(

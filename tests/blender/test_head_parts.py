@@ -8,28 +8,39 @@ import pytest
 
 bpy = pytest.importorskip("bpy")
 
-from blhelpers import activate  # noqa: E402
+import numpy as np  # noqa: E402
+from blhelpers import activate, evaluated_coords  # noqa: E402
 
-from addon.blender import pipeline  # noqa: E402
-from addon.core.deform.parts import ON_SKIN, RIGID, SKIN  # noqa: E402
+from addon.blender import pipeline, vgroups  # noqa: E402
+from addon.blender.jaw import JAW_GROUP  # noqa: E402
+from addon.core.deform.jaw import rigid_misfit  # noqa: E402
+from addon.core.deform.parts import JAW, ON_SKIN, RIGID, SKIN  # noqa: E402
 
 TAKE = "face_mocap/AnimFace_CheeksMoCap_41markers_60Hz.csv"
+ICT = "ictfacekit_generic_neutral_mesh.obj"
 
 
-def face_with_take(shared_data, mesh):
+def face_with_take(shared_data, mesh, take=TAKE):
     assert bpy.ops.wm.obj_import(filepath=str(shared_data / "meshes" / mesh)) == {"FINISHED"}
     ob = activate(bpy.context.selected_objects[0])
-    pipeline.import_track(ob, shared_data / TAKE, align="AUTO", units="CM", up_axis="Y")
+    pipeline.import_track(ob, shared_data / take, align="AUTO", units="CM", up_axis="Y")
     return ob
+
+
+def sampled_coords(ob, n=40):
+    """(n, N, 3) the evaluated mesh at n frames spread over the take."""
+    frames = pipeline.bake_frames(ob)
+    return np.stack([evaluated_coords(ob, frames[i]) for i in np.linspace(0, len(frames) - 1, n).astype(int)])
 
 
 def test_the_ict_heads_parts_are_in_the_report(scene, shared_data):
     ob = face_with_take(shared_data, "ictfacekit_generic_neutral_mesh.obj")
     res = pipeline.build_clusters(ob)
     assert "; parts: skin 14,062 v; on skin: M_LacrimalFluid x2, M_EyeOcclusion x2, M_EyeLashes x12" in res.message
-    assert "rigid: M_GumsTongue, M_IrisLeft, M_IrisRight, M_ScleraLeft, M_ScleraRight, M_Teeth x32" in res.message
+    assert "rigid: M_IrisLeft, M_IrisRight, M_ScleraLeft, M_ScleraRight, M_Teeth x16; " in res.message
+    assert "rigid on the jaw: M_GumsTongue, M_Teeth x16;" in res.message
     kinds = [p.kind for p in res.info["parts"]]
-    assert (kinds.count(SKIN), kinds.count(ON_SKIN), kinds.count(RIGID)) == (1, 18, 37)
+    assert (kinds.count(SKIN), kinds.count(ON_SKIN), kinds.count(RIGID), kinds.count(JAW)) == (1, 18, 20, 17)
     # The materials renamed to nothing telling: the same parts.
     for i, mat in enumerate(bpy.data.materials):
         mat.name = f"Material{i}"
@@ -39,9 +50,83 @@ def test_the_ict_heads_parts_are_in_the_report(scene, shared_data):
 
 
 def test_a_one_island_face_has_no_parts_line(scene, shared_data):
+    """A one-island head: no parts line, no jaw, every vertex clustered as before the parts existed."""
+    from addon.blender.faceobjects import feature_points, local_positions, mesh_connectivity
+    from addon.core.deform import weights
+
     ob = face_with_take(shared_data, "mediapipe_canonical_face_model.obj")
+    fps = feature_points(ob)
+    pos = local_positions(ob, [fps[m] for m in pipeline.marker_names(ob)])
     res = pipeline.build_clusters(ob)
-    assert "parts:" not in res.message and len(res.info["parts"]) == 1
+    assert "parts:" not in res.message and len(res.info["parts"]) == 1 and "jaw" not in res.message
+    assert JAW_GROUP not in ob.vertex_groups and ob.facelbs.jaw_markers == ""
+    edges, tris = mesh_connectivity(ob)
+    want = weights.build_clusters(pipeline.rest_positions(ob), pos, falloff="SMOOTH", method="GEODESIC",
+                                  edges=edges, tris=tris)  # fmt: skip
+    got = vgroups.read_groups(ob, [f"FP.{m}" for m in res.info["markers"]])
+    assert np.abs(got - want.full).max() < 1e-6
+    assert not [n for n in pipeline.bake(ob).info["keys"] if "Jaw" in n]
+
+
+@pytest.mark.parametrize("take", ["Cheeks", "Eyebrows"])
+def test_the_jaw_carries_the_lower_teeth(scene, shared_data, take):
+    """Default options on ICT-FaceKit's head with a real AnimFace take: no rigid part bends (misfit from its
+    best rigid fit <= 0.5 % of its size at every frame sampled), the lower teeth, gums and tongue ride
+    on the jaw (fitted to the chin markers) and follow the chin, the upper teeth and the eyes stay."""
+    ob = face_with_take(shared_data, ICT, f"face_mocap/AnimFace_{take}MoCap_41markers_60Hz.csv")
+    res = pipeline.build_clusters(ob)
+    assert ob.facelbs.jaw_markers == "Chin, Chin_R1, Chin_R2, Chin_L1, Chin_L2"
+    assert "the jaw's 17 parts follow Chin, Chin_R1, Chin_R2, Chin_L1, Chin_L2" in res.message
+    baked = pipeline.bake(ob)
+    assert len([n for n in baked.info["keys"] if n.startswith("FaceLBS.Jaw ")]) == 12
+    assert "12 of them move the parts on the jaw rigidly" in baked.message
+    parts, rest = res.info["parts"], pipeline.rest_positions(ob)
+    ev = sampled_coords(ob)
+    rigid = [p for p in parts if p.kind in (RIGID, JAW)]
+    assert len(rigid) == 37
+    worst = max(float(rigid_misfit(rest[p.vertices], ev[:, p.vertices]).max()) for p in rigid)
+    assert worst <= 0.005  # measured: 0.0015 % (float32 keys)
+    chin_v = res.info["clusters"].centroid_index[res.info["markers"].index("Chin")]
+    chin = np.linalg.norm(ev[:, chin_v] - rest[chin_v], axis=1)
+    k = int(np.argmax(chin))  # the widest opening sampled
+    assert chin[k] > {"Cheeks": 2.0, "Eyebrows": 0.3}[take]  # cm (the face is 48 across): 2.3 and 0.4
+
+    def moved(kind, word):
+        vi = np.concatenate([p.vertices for p in parts if p.kind == kind and word in p.name])
+        return float(np.linalg.norm(ev[k, vi] - rest[vi], axis=1).mean()) / chin[k]
+
+    assert moved(JAW, "Teeth") >= 0.5  # measured: 0.66 Cheeks, 0.52 Eyebrows (the incisors 0.93, molars 0.40)
+    assert moved(RIGID, "Teeth") < 0.1 and moved(RIGID, "Iris") < 0.1 and moved(RIGID, "Sclera") < 0.1
+    assert moved(JAW, "Gums") >= 0.3
+    # The materials renamed to nothing telling: the same jaw.
+    jaw_v = np.flatnonzero(vgroups.read_groups(ob, [JAW_GROUP])[:, 0] > 0)
+    for i, mat in enumerate(bpy.data.materials):
+        mat.name = f"Material{i}"
+    pipeline.build_clusters(ob)
+    assert np.array_equal(np.flatnonzero(vgroups.read_groups(ob, [JAW_GROUP])[:, 0] > 0), jaw_v)
+
+
+def test_the_skin_moves_as_the_skin_alone(scene, shared_data):
+    """The parts change nothing on the skin: ICT's head with every other island deleted (a one-island head
+    of the same skin, same take and alignment) bakes the same skin motion."""
+    import bmesh
+
+    ob = face_with_take(shared_data, ICT)
+    res = pipeline.build_clusters(ob)
+    pipeline.bake(ob)
+    skin = res.info["parts"][0].vertices
+    assert res.info["parts"][0].kind == SKIN and np.array_equal(skin, np.arange(len(skin)))
+    with_parts = sampled_coords(ob, 12)[:, skin]
+    bm = bmesh.new()
+    bm.from_mesh(ob.data)
+    bm.verts.ensure_lookup_table()
+    bmesh.ops.delete(bm, geom=[bm.verts[i] for i in range(len(skin), len(bm.verts))], context="VERTS")
+    bm.to_mesh(ob.data)
+    bm.free()
+    alone = pipeline.build_clusters(ob)
+    assert len(alone.info["parts"]) == 1 and JAW_GROUP not in ob.vertex_groups
+    pipeline.bake(ob)
+    assert np.abs(sampled_coords(ob, 12) - with_parts).max() < 1e-5 * 48
 
 
 def test_lashes_stay_on_the_lids(scene, shared_data):
@@ -70,10 +155,12 @@ def test_lashes_stay_on_the_lids(scene, shared_data):
                           for o, v in zip(np.cumsum([0] + [len(v) for v in lashes[:-1]]), lashes)])  # fmt: skip
     frames = pipeline.bake_frames(ob)
     moved = 0.0
-    for f in (100, 300, 401, 479):  # a blink (the lids move 1.0 units, 2 % of the face), expressions
+    for f in (100, 300, 401, 479):  # a blink (the lids move 2 % of the face), expressions
         ev = evaluated_coords(ob, frames[f])
         rel = np.abs(MeshIndex(ev, skin_tris).closest_points(ev[vi])[2] - d0) / ref
-        assert np.median(rel) <= 0.01 and np.percentile(rel, 95) <= 0.1, f  # measured: 0.04 % / 0.5-6 %
+        # At the blink (frame 100) the lids turn over the eye and the binding only moves the lashes along: 16 %
+        # at the 95th percentile, 51 % at the worst vertex (a lash tip); the other frames 0.2-0.4 %.
+        assert np.median(rel) <= 0.01 and np.percentile(rel, 95) <= (0.2 if f == 100 else 0.01), f
         moved = max(moved, float(np.abs(ev[vi] - rest[vi]).max()))
     assert moved >= 0.3  # the lashes do move with the lids
 

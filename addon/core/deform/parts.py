@@ -15,7 +15,8 @@ from scipy.sparse.csgraph import connected_components
 
 from .meshgeom import MeshIndex
 
-SKIN, ON_SKIN, RIGID = "SKIN", "ON_SKIN", "RIGID"
+SKIN, ON_SKIN, RIGID, JAW = "SKIN", "ON_SKIN", "RIGID", "JAW"  # RIGID: still with the head; JAW: rides on it
+MOVES_RIGIDLY = (RIGID, JAW)
 # Share of an island's vertices on an open edge: at most CLOSED a volume (ICT-FaceKit: teeth, irises and
 # scleras 0, gums and tongue 0.05), at least OPEN a sheet (lashes 0.40, occlusion 0.30, tear 0.40).
 CLOSED, OPEN = 0.1, 0.2
@@ -102,7 +103,7 @@ def classify_parts(verts, edges, tris, feature_vertices, names=None) -> list:
             kind = ON_SKIN if far <= NEAR else RIGID
             why = f"an open sheet ({100 * share:.0f} % open), {100 * far:.1f} % of the face size from the skin"
         parts.append(Part(name, kind, vi, share, why))
-    order = {SKIN: 0, ON_SKIN: 1, RIGID: 2}
+    order = {SKIN: 0, ON_SKIN: 1, RIGID: 2, JAW: 3}
     parts.sort(key=lambda p: (order[p.kind], -len(p.vertices)))
     return parts
 
@@ -115,10 +116,11 @@ def _island_name(names, vi) -> str:
 
 
 def parts_report(parts) -> str:
-    """'skin 14,062 v; on skin: M_EyeLashes x12, ...; rigid: M_Teeth x32, ...': the parts by kind and name
+    """'skin 14,062 v; on skin: M_EyeLashes x12, ...; rigid: M_Teeth x16, ...; rigid on the jaw: ...': the
+    parts by kind and name
     (the ones without a name counted as 'unnamed')."""
     out = [f"skin {sum(len(p.vertices) for p in parts if p.kind == SKIN):,} v"]
-    for kind, label in ((ON_SKIN, "on skin"), (RIGID, "rigid")):
+    for kind, label in ((ON_SKIN, "on skin"), (RIGID, "rigid"), (JAW, "rigid on the jaw")):
         names = [p.name if not _GENERIC.fullmatch(p.name) else "unnamed" for p in parts if p.kind == kind]
         if names:
             counted = {n: names.count(n) for n in dict.fromkeys(names)}
@@ -140,13 +142,53 @@ def barycentric(p, a, b, c) -> np.ndarray:
     return out / out.sum(axis=1, keepdims=True)
 
 
-def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
-    """Weights (n, m) with every vertex of the parts on the skin taking the skin's weights at its closest
-    skin point (barycentric over that triangle): it follows the skin there and keeps its offset from it,
-    like Blender's Surface Deform, to first order. The skin's own rows are unchanged."""
+def clustered(n_verts, parts, mask=None, bound=False) -> np.ndarray | None:
+    """(n_verts,) bool: the vertices the clusters are built over, the mask (None: all) less the rigid parts
+    and, when they are bound to the skin, the parts on it; None when that is every vertex."""
+    out = np.ones(n_verts, bool) if mask is None else np.array(mask, dtype=bool)
+    for p in parts:
+        if p.kind in MOVES_RIGIDLY or (bound and p.kind == ON_SKIN):
+            out[p.vertices] = False
+    return None if mask is None and out.all() else out
+
+
+@dataclass
+class Binding:
+    """Where each vertex of the parts on the skin sits on it: vertices (K,), the corners of its closest skin
+    triangle (K, 3), its barycentric coordinates there (K, 3), the gradients of the triangle's three
+    barycentric coordinates (K, 3, 3: corner, xyz), the triangle's unit normal (K, 3) and the vertex's
+    offset from its closest point (K, 3)."""
+
+    vertices: np.ndarray
+    corners: np.ndarray
+    bary: np.ndarray
+    grad: np.ndarray
+    normal: np.ndarray
+    offset: np.ndarray
+
+    def weights(self, w) -> np.ndarray:
+        """(K, ...) the skin's weights w (N, ...) at the closest points."""
+        return np.einsum("kc,kc...->k...", self.bary, np.asarray(w)[self.corners])
+
+    def turn(self, w, axis) -> np.ndarray:
+        """(K, 3) what a key of weights w (N,) along ``axis`` moves the bound vertices by beyond w at their
+        closest points, per unit: the offset turning and stretching with the skin to first order. With
+        g the gradient of w over the triangle, n its normal, d = t + h n the offset, a unit move along
+        the axis moves the skin by w e, its tangent vectors by e (g . t) and its normal by -g (n . e),
+        so the vertex gets (g . t) e - h n_axis g more."""
+        g = np.einsum("kc,kcx->kx", np.asarray(w, dtype=np.float64)[self.corners], self.grad)
+        h = (self.offset * self.normal).sum(axis=1)
+        tangent = self.offset - h[:, None] * self.normal
+        out = -(h * self.normal[:, axis])[:, None] * g
+        out[:, axis] += (g * tangent).sum(axis=1)
+        return out
+
+
+def bind(verts, tris, parts) -> Binding | None:
+    """The Binding of the parts on the skin to the skin's triangles (None: no part on the skin, or no skin)."""
     on = [p for p in parts if p.kind == ON_SKIN]
     if not on:
-        return weights
+        return None
     verts = np.asarray(verts, dtype=np.float64)
     tris = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
     skin = np.zeros(len(verts), bool)
@@ -155,11 +197,31 @@ def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
             skin[p.vertices] = True
     skin_tris = tris[skin[tris].all(axis=1)]
     if not len(skin_tris):
-        return weights
+        return None
     vi = np.concatenate([p.vertices for p in on])
     closest, tri, _d = MeshIndex(verts, skin_tris).closest_points(verts[vi])
     corners = skin_tris[tri]
-    bary = barycentric(closest, *(verts[corners[:, k]] for k in range(3)))
+    a, b, c = (verts[corners[:, k]] for k in range(3))
+    bary = barycentric(closest, a, b, c)
+    cr = np.cross(b - a, c - a)
+    area2 = np.linalg.norm(cr, axis=1)
+    ok = area2 > 1e-30
+    normal = np.where(ok[:, None], cr / np.where(ok, area2, 1.0)[:, None], 0.0)
+    # The gradient of corner k's barycentric coordinate: n x (the opposite edge) over twice the area.
+    edges = np.stack([c - b, a - c, b - a], axis=1)
+    grad = np.cross(normal[:, None, :], edges) / np.where(ok, area2, 1.0)[:, None, None]
+    grad[~ok] = 0.0
+    return Binding(vi, corners, bary, grad, normal, verts[vi] - closest)
+
+
+def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
+    """Weights (n, m) with every vertex of the parts on the skin taking the skin's weights at its closest
+    skin point (barycentric over that triangle): it follows the skin there and keeps its offset from it,
+    like Blender's Surface Deform, to first order (Binding.turn adds the turn of the offset, in the keys).
+    The skin's own rows are unchanged."""
+    binding = bind(verts, tris, parts)
+    if binding is None:
+        return weights
     out = np.array(weights, dtype=np.float64, copy=True)
-    out[vi] = np.einsum("kc,kcm->km", bary, out[corners])
+    out[binding.vertices] = binding.weights(out)
     return out
