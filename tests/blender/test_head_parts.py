@@ -158,8 +158,9 @@ def test_lashes_stay_on_the_lids(scene, shared_data):
     for f in (100, 300, 401, 479):  # a blink (the lids move 2 % of the face), expressions
         ev = evaluated_coords(ob, frames[f])
         rel = np.abs(MeshIndex(ev, skin_tris).closest_points(ev[vi])[2] - d0) / ref
-        # At the blink (frame 100) the lids turn over the eye and the binding only moves the lashes along: 16 %
-        # at the 95th percentile, 51 % at the worst vertex (a lash tip); the other frames 0.2-0.4 %.
+        # At the blink (frame 100) the lid's margin folds (its triangles turn 16 degrees median, up to 76): 16 %
+        # at the 95th percentile, 51 % at the worst vertex, and as much with each lash vertex turned exactly
+        # with its triangle. The other frames: 0.2-0.4 %.
         assert np.median(rel) <= 0.01 and np.percentile(rel, 95) <= (0.2 if f == 100 else 0.01), f
         moved = max(moved, float(np.abs(ev[vi] - rest[vi]).max()))
     assert moved >= 0.3  # the lashes do move with the lids
