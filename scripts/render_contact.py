@@ -3,6 +3,7 @@
     .venv/bin/python scripts/render_contact.py [--out docs/animface_contact.png] [--cells 4] [--size 320]
                                                [--head-motion] [--falloff PAPER_AXIS,SMOOTH]
     .venv/bin/python scripts/render_contact.py --face ict [--take Cheeks] [--rows GEODESIC:SMOOTH,SHAPES]
+    .venv/bin/python scripts/render_contact.py --face ict --mouth --rows EUCLIDEAN:PAPER_AXIS:SKIN,GEODESIC:SMOOTH
 
 Imports Blender's OBJ of the MediaPipe canonical face (../shared/data/meshes), puts the AnimFace
 'Cheeks' capture on it with the add-on's defaults for a 3D take (align AUTO, head stabilization;
@@ -14,7 +15,9 @@ falloff on each cell. --head-motion also keys the removed head motion (the face 
 
 --face ict: ICT-FaceKit's head with its 47 expression targets as shape keys instead, framed on the markers;
 a row SHAPES is the take solved onto those keys (solve_shapes), SHAPES+LBS with the residual baked on top,
-any other row a bake with that falloff (METHOD:FALLOFF picks the cluster method too).
+any other row a bake with that falloff (METHOD:FALLOFF picks the cluster method too; METHOD:FALLOFF:SKIN
+takes every part of the head as skin, as FaceLBS did before it knew a head's parts). --mouth frames the
+mouth and chin at the moments the chin moves most.
 """
 
 from __future__ import annotations
@@ -43,9 +46,12 @@ ICT = DATA / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
 ICT_KEYS = DATA / "meshes" / "ictfacekit_expressions47.npz"
 
 
-def pick_frames(ob, n_cells):
-    """The neutral sample and the take's most expressive samples, at least a (cells + 1)-th of it apart."""
+def pick_frames(ob, n_cells, only=None):
+    """The neutral sample and the take's most expressive samples (of the markers whose names contain
+    ``only``, if given), at least a (cells + 1)-th of the take apart."""
     pos = pipeline.sample_markers(ob)
+    if only:
+        pos = pos[:, [j for j, m in enumerate(pipeline.marker_names(ob)) if only.lower() in m.lower()]]
     motion = np.nanmax(np.linalg.norm(pos - pos[ob.facelbs.neutral_frame], axis=2), axis=1)
     picks = [ob.facelbs.neutral_frame]
     gap = len(pos) / (n_cells + 1)  # different moments of the take, not one pose twice
@@ -62,14 +68,17 @@ def world_points(ob, local):
     return local @ m[:3, :3].T + m[:3, 3]
 
 
-def setup_view(scene, ob, size, on_markers=False):
+def setup_view(scene, ob, size, on_markers=False, names=None):
     """An orthographic camera in front of the face (world -Y), a label in its corner, Workbench; framed
-    on the whole mesh, or on the feature points (a head with its back and inner parts)."""
+    on the whole mesh, or on the feature points (a head with its back and inner parts; names: only the
+    ones whose names contain one of these)."""
     bpy.context.view_layer.update()
     pts = world_points(ob, pipeline.rest_positions(ob))
     lo, hi = pts.min(axis=0), pts.max(axis=0)
     if on_markers:
-        fp = np.array([o.matrix_world.translation for o in pipeline.feature_points(ob).values()])
+        fps = pipeline.feature_points(ob)
+        fps = {m: o for m, o in fps.items() if not names or any(n in m.lower() for n in names)}
+        fp = np.array([o.matrix_world.translation for o in fps.values()])
         mid, half = 0.5 * (fp.min(axis=0) + fp.max(axis=0)), 0.5 * (fp.max(axis=0) - fp.min(axis=0))
         lo[[0, 2]], hi[[0, 2]] = (mid - 1.15 * half)[[0, 2]], (mid + 1.15 * half)[[0, 2]]
     centre = 0.5 * (lo + hi)
@@ -132,6 +141,8 @@ def render_row(scene, ob, samples, label, size, tag):
 
 def save_sheet(scene, rows, path):
     sheet = np.concatenate(rows[::-1], axis=0)  # image rows run bottom-up: first row on top
+    if scene.render.image_settings.color_mode == "RGB":
+        sheet = np.round(sheet * 40.0) / 40.0  # 41 levels a channel: a third of the PNG, the same picture
     out = bpy.data.images.new("contact", sheet.shape[1], sheet.shape[0])
     out.pixels.foreach_set(sheet.ravel())
     # Through the scene's settings: 8-bit grey at full compression keeps the sheet small for the README.
@@ -146,15 +157,46 @@ def add_ict_keys(ob) -> int:
 
 
 def make_row(ob, scene, row):
-    """Animate the face as one row asks: a bake with a falloff (METHOD:FALLOFF), or SHAPES[+LBS]."""
+    """Animate the face as one row asks: a bake with a falloff (METHOD:FALLOFF; METHOD:FALLOFF:SKIN with
+    every part of the head taken as skin, as before FaceLBS knew parts), or SHAPES[+LBS]."""
     if row.startswith("SHAPES"):
         res = pipeline.solve_shapes(ob, residual="LBS" if row.endswith("+LBS") else "NONE", scene=scene)
         for w in res.warnings:
             print("warning:", w)
         return res.message
-    method, _, falloff = row.rpartition(":")
-    print(pipeline.build_clusters(ob, method=method or "EUCLIDEAN", falloff=falloff).message)
+    method, falloff, *rest = row.split(":") if ":" in row else ("EUCLIDEAN", row)
+    print(pipeline.build_clusters(ob, method=method, falloff=falloff).message)
+    for part in ob.facelbs.parts:
+        part.kind = "SKIN" if rest == ["SKIN"] else part.found
+    if len(ob.facelbs.parts):
+        print(pipeline.build_clusters(ob, method=method, falloff=falloff).message)
     return pipeline.bake(ob, scene=scene).message
+
+
+# Colours of the parts for --mouth (a colour attribute, Workbench's vertex colours): teeth and eyes ivory,
+# gums and tongue red, the rest skin.
+KIND_COLOURS = {"SKIN": (0.8, 0.62, 0.52), "ON_SKIN": (0.3, 0.22, 0.2), "RIGID": (0.95, 0.93, 0.85),
+                "JAW": (0.95, 0.93, 0.85)}  # fmt: skip
+GUMS = (0.75, 0.3, 0.3)
+
+
+def colour_parts(ob, scene) -> None:
+    """The head's parts as Build Clusters finds them, in colour (the sheet then in RGB)."""
+    parts = pipeline.build_clusters(ob).info["parts"]
+    col = np.zeros((len(ob.data.vertices), 4), dtype=np.float32)
+    col[:, 3] = 1.0
+    for p in parts:
+        big = p.kind == "JAW" and len(p.vertices) > 1000  # the gums and tongue: one island, the largest
+        col[p.vertices, :3] = GUMS if big else KIND_COLOURS[p.kind]
+    attr = ob.data.color_attributes.new("parts", "FLOAT_COLOR", "POINT")
+    attr.data.foreach_set("color", col.ravel())
+    ob.data.color_attributes.active_color = attr
+    scene.display.shading.color_type = "VERTEX"
+    scene.render.image_settings.color_mode = "RGB"
+
+
+def row_label(row) -> str:
+    return row.replace("SHAPES", "shape keys").replace(":SKIN", ", all skin").replace(":", " ")
 
 
 def main(argv=None) -> int:
@@ -173,6 +215,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--face", choices=("mediapipe", "ict"), default="mediapipe")
     ap.add_argument("--take", choices=("Cheeks", "Eyebrows"), default="Cheeks")
+    ap.add_argument("--mouth", action="store_true", help="framed on the mouth and chin, at the jaw's widest")
     args = ap.parse_args(argv)
     take, mesh = Path(str(TAKE).format(args.take)), ICT if args.face == "ict" else MESH
     rows = args.rows or ("GEODESIC:SMOOTH,SHAPES" if args.face == "ict" else "PAPER_AXIS,SMOOTH")
@@ -198,7 +241,7 @@ def main(argv=None) -> int:
         print(res.message)
         for w in res.warnings:
             print("warning:", w)
-        samples, motion = pick_frames(ob, args.cells)
+        samples, motion = pick_frames(ob, args.cells, "chin" if args.mouth else None)
         size = ob.facelbs.align_face_size
         print(
             "cells: "
@@ -206,11 +249,13 @@ def main(argv=None) -> int:
                 f"sample {k} (largest marker motion {100 * motion[k] / size:.1f}% of the face)" for k in samples
             )
         )
-        label = setup_view(scene, ob, args.size, on_markers=args.face == "ict")
+        label = setup_view(scene, ob, args.size, args.face == "ict", ("mouth", "chin") if args.mouth else None)
+        if args.mouth:
+            colour_parts(ob, scene)
         sheet = []
         for row in [r.strip().upper() for r in rows.split(",") if r.strip()]:
             print(make_row(ob, scene, row))
-            sheet.append(render_row(scene, ob, samples, label, args.size, row.replace("SHAPES", "shape keys")))
+            sheet.append(render_row(scene, ob, samples, label, args.size, row_label(row)))
         save_sheet(scene, sheet, out)
         print(f"contact sheet {out} ({out.stat().st_size // 1024} KB)")
     finally:

@@ -42,7 +42,7 @@ def extend(ob, names, dF, plan) -> tuple:
         return names, dF, plan, {}
     fps = feature_points(ob)
     rest_fp = local_positions(ob, [fps[names[j]] for j in idx])
-    rot, t = corejaw.jaw_motion(rest_fp, rest_fp[None] + dF[:, idx])
+    rot, t = corejaw.jaw_motion(rest_fp, rest_fp[None] + dF[:, idx], corejaw.PRIOR)
     off = corejaw.jaw_offsets(rot, t, corejaw.jaw_centre(rest_positions(ob), member))
     m = len(names)
     extra = [(m + b, a, g) for b, g in enumerate(_PSEUDO) for a in range(3)]

@@ -40,7 +40,8 @@ class FACELBS_UL_takes(bpy.types.UIList):
 
 
 class FACELBS_UL_parts(bpy.types.UIList):
-    """The face's mesh islands: skin, on the skin, rigid; change a kind and build the clusters again."""
+    """The face's mesh islands: skin, on the skin, rigid with the head or the jaw; change a kind and build the
+    clusters again."""
 
     def draw_item(self, context, layout, data, item, icon, active_data, active_propname, index=0, flt_flag=0):
         row = layout.row(align=True)
@@ -146,6 +147,8 @@ class FACELBS_PT_main(bpy.types.Panel):
             if len(s.parts):
                 box.label(text=f"{len(s.parts)} parts: change a kind, then Build Clusters again")
                 box.template_list("FACELBS_UL_parts", "", s, "parts", s, "part_index", rows=3)
+                if any(p.kind == "JAW" for p in s.parts):
+                    box.prop(s, "jaw_markers", text="Jaw")
         else:
             box.label(text="No clusters built")
 

@@ -9,7 +9,6 @@ import re
 
 import numpy as np
 
-from ..transforms import weighted_umeyama
 from .parts import JAW, RIGID
 
 # Marker names that say the jaw; without them, the feature points in the lowest LOW_SHARE of the feature
@@ -22,6 +21,11 @@ MOUTH_SHARE = 0.5
 # (with the head) from the lower one (with the jaw).
 GAP = 0.01
 # The four channels' names as the bake keys them: the rotation's columns, then the move of the centre.
+# The bake's pull of the jaw's rotation towards none: the chin markers' rigid fit alone turns with the chin's
+# soft tissue (on the AnimFace takes 17 degrees at the 95th percentile, about a pivot 3.5 cm behind the chin
+# where the hinge is 8-10 cm back) and swings the tongue and gums at 1.4-1.5x the chin's move; at 1 they
+# move 0.7x, and the lower teeth 0.55x.
+PRIOR = 1.0
 CHANNELS = ("Jaw rot X", "Jaw rot Y", "Jaw rot Z", "Jaw move")
 
 
@@ -65,17 +69,25 @@ def split_jaw(parts, verts, feature_points, up) -> list:
     return parts
 
 
-def jaw_motion(rest, moved) -> tuple:
+def jaw_motion(rest, moved, prior=0.0) -> tuple:
     """(R (F, 3, 3), t (F, 3)): the least-squares rigid motion per frame taking the jaw's feature points
-    rest (K, 3) to moved (F, K, 3). Fewer than three points: no rotation, the mean move."""
+    rest (K, 3) to moved (F, K, 3), its rotation drawn towards none by ``prior`` (the weight of no turn
+    against the points' own spread: 0 the plain fit, None no rotation at all). Fewer than three points:
+    the mean move."""
     rest = np.asarray(rest, dtype=np.float64)
     moved = np.asarray(moved, dtype=np.float64)
     n_frames, k = moved.shape[:2]
-    if k < 3:
+    if k < 3 or prior is None:
         rot = np.broadcast_to(np.eye(3), (n_frames, 3, 3)).copy()
         return rot, (moved - rest[None]).mean(axis=1) if k else np.zeros((n_frames, 3))
-    rot, cs, cd, _tr, _vs, _vd = weighted_umeyama(rest, moved, np.full((n_frames, k), 1.0 / k))
-    return rot, cd - np.einsum("fab,fb->fa", rot, cs)
+    cs, cd = rest.mean(axis=0), moved.mean(axis=1)
+    a = rest - cs
+    h = np.einsum("ka,fkb->fab", a, moved - cd[:, None]) / k + prior * (a * a).sum() / k * np.eye(3)
+    u, _sig, vt = np.linalg.svd(h)
+    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)  # a proper rotation, never a reflection
+    dd = np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)
+    rot = np.swapaxes(vt, -1, -2) @ (dd[..., :, None] * np.swapaxes(u, -1, -2))
+    return rot, cd - rot @ cs
 
 
 def jaw_offsets(rot, t, centre) -> np.ndarray:
