@@ -171,6 +171,9 @@ def test_an_interrupted_batch_keeps_the_takes_it_finished(day, tmp_path):
     import signal
 
     folder, mesh = day
+    # Takes enough after the first that the signal lands before the batch ends on a busy machine too.
+    for i in range(8):
+        (folder / f"{BROWS}_{i}.csv").symlink_to((folder / f"{BROWS}.csv").resolve())
     out = tmp_path / "all.blend"
     proc = subprocess.Popen([sys.executable, str(CLI), "--mesh", str(mesh), "--track", str(folder), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT))  # fmt: skip
