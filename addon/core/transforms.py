@@ -16,6 +16,7 @@ __all__ = [
     "fit_similarity_2d",
     "fit_similarity_2d_batch",
     "rotation_2d",
+    "best_rotation",
     "weighted_umeyama",
 ]
 
@@ -188,6 +189,18 @@ def fit_similarity_2d(src, dst, weights=None, *, y_down=False) -> Sim2D:
     return replace(sim, residuals=res)
 
 
+def best_rotation(h) -> tuple:
+    """(R (..., 3, 3), tr (...,)): the proper rotation maximising trace(R h) for cross-covariances h
+    (..., 3, 3) (the Kabsch step), and that trace (the singular values' sum, the last one signed like the
+    reflection fix)."""
+    u, sig, vt = np.linalg.svd(h)
+    # R = V D U^T with D = diag(1, 1, det(V U^T)): the best PROPER rotation, never a reflection.
+    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
+    dd = np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)
+    rot = np.swapaxes(vt, -1, -2) @ (dd[..., :, None] * np.swapaxes(u, -1, -2))
+    return rot, (sig * dd).sum(axis=-1)
+
+
 def weighted_umeyama(src, dst, wn) -> tuple:
     """The shared core of the weighted Umeyama fits dst ~ s R src + t (stabilize and align).
 
@@ -202,13 +215,7 @@ def weighted_umeyama(src, dst, wn) -> tuple:
     cd = np.einsum("fk,fka->fa", wn, dst)
     a = src - cs[:, None]
     b = dst - cd[:, None]
-    h = np.einsum("fk,fka,fkb->fab", wn, a, b)
-    u, sig, vt = np.linalg.svd(h)
-    # R = V D U^T with D = diag(1, 1, det(V U^T)): the best PROPER rotation, never a reflection.
-    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)
-    dd = np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)
-    rot = np.swapaxes(vt, -1, -2) @ (dd[..., :, None] * np.swapaxes(u, -1, -2))
-    tr = (sig * dd).sum(axis=-1)
+    rot, tr = best_rotation(np.einsum("fk,fka,fkb->fab", wn, a, b))
     var_src = np.einsum("fk,fka,fka->f", wn, a, a)
     var_dst = np.einsum("fk,fka,fka->f", wn, b, b)
     return rot, cs, cd, tr, var_src, var_dst

@@ -175,8 +175,10 @@ def test_an_interrupted_batch_keeps_the_takes_it_finished(day, tmp_path):
     for i in range(8):
         (folder / f"{BROWS}_{i}.csv").symlink_to((folder / f"{BROWS}.csv").resolve())
     out = tmp_path / "all.blend"
+    # Ctrl-C as from a terminal: a child inherits an ignored SIGINT, and the test process's may be (Blender).
     proc = subprocess.Popen([sys.executable, str(CLI), "--mesh", str(mesh), "--track", str(folder), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT))  # fmt: skip
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # fmt: skip
     try:
         for line in proc.stdout:
             if line.startswith("[facelbs] save: "):

@@ -9,6 +9,7 @@ import re
 
 import numpy as np
 
+from ..transforms import best_rotation
 from .parts import JAW, RIGID
 
 # Marker names that say the jaw; without them, the feature points in the lowest LOW_SHARE of the feature
@@ -83,10 +84,7 @@ def jaw_motion(rest, moved, prior=0.0) -> tuple:
     cs, cd = rest.mean(axis=0), moved.mean(axis=1)
     a = rest - cs
     h = np.einsum("ka,fkb->fab", a, moved - cd[:, None]) / k + prior * (a * a).sum() / k * np.eye(3)
-    u, _sig, vt = np.linalg.svd(h)
-    d = np.where(np.linalg.det(u @ vt) < 0, -1.0, 1.0)  # a proper rotation, never a reflection
-    dd = np.stack([np.ones_like(d), np.ones_like(d), d], axis=-1)
-    rot = np.swapaxes(vt, -1, -2) @ (dd[..., :, None] * np.swapaxes(u, -1, -2))
+    rot, _tr = best_rotation(h)
     return rot, cd - rot @ cs
 
 
