@@ -160,6 +160,21 @@ def keep_part_kinds(ob, parts) -> list:
     return parts
 
 
+def _group_names(ob, names) -> bool:
+    """Where a material says nothing, a vertex group of the user's that does (Teeth, Eyelashes ...) names the
+    vertices it holds (weight over 0.5), in place in names; True if any did."""
+    groups = [g.name for g in ob.vertex_groups
+              if headparts.name_hint(g.name) and not g.name.startswith(("FP.", "FaceLBS."))]  # fmt: skip
+    if not groups:
+        return False
+    w = vgroups.read_groups(ob, groups)
+    uniq, inv = np.unique(names.astype(str), return_inverse=True)
+    quiet = np.array([not headparts.name_hint(u) for u in uniq], dtype=bool)[inv]
+    take = quiet & (w.max(axis=1) > 0.5)
+    names[take] = np.asarray(groups, dtype=object)[np.argmax(w[take], axis=1)]
+    return bool(take.any())
+
+
 def head_parts(ob, rest, edges, tris, feature_points) -> list:
     """The face's mesh islands as skin, parts on the skin, rigid parts and rigid parts on the jaw
     (core.deform.parts, jaw), their names from the materials; [] for a point cloud."""
@@ -173,5 +188,6 @@ def head_parts(ob, rest, edges, tris, feature_points) -> list:
     names = np.empty(len(rest), dtype=object)
     names[:] = ""
     names[tris.ravel()] = np.asarray(slots, dtype=object)[np.clip(np.repeat(mi, 3), 0, len(slots) - 1)]
-    parts = headparts.classify_parts(rest, edges, tris, feature_vertices, names=names if any(slots) else None)
+    named = _group_names(ob, names)
+    parts = headparts.classify_parts(rest, edges, tris, feature_vertices, names=names if any(slots) or named else None)
     return corejaw.split_jaw(parts, rest, feature_points, face_up(ob)) if len(parts) > 1 else parts

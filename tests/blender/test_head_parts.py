@@ -224,3 +224,19 @@ def test_the_jaw_follows_an_edited_chin_and_clear_takes_it(scene, shared_data):
         not [k for k in ob.data.shape_keys.key_blocks if k.name.startswith("FaceLBS.")] if ob.data.shape_keys else True
     )
     assert "shape keys" in res.message
+
+
+def test_a_users_vertex_group_names_a_part(scene, shared_data):
+    """With no telling material names, a vertex group of the user's that says what a part is names it in the
+    report; the kinds are the geometry's all the same."""
+    ob = face_with_take(shared_data, ICT)
+    first = pipeline.build_clusters(ob)
+    lashes = np.concatenate([p.vertices for p in first.info["parts"] if p.name == "M_EyeLashes"])
+    for i, mat in enumerate(bpy.data.materials):
+        mat.name = f"Material{i}"
+    g = ob.vertex_groups.new(name="Eyelashes")
+    g.add([int(v) for v in lashes], 1.0, "REPLACE")
+    res = pipeline.build_clusters(ob)
+    assert "Eyelashes x12" in res.message.split("on skin: ")[1].split(";")[0]
+    assert [p.kind for p in res.info["parts"]] == [p.kind for p in first.info["parts"]]
+    assert "Eyelashes" in ob.vertex_groups  # the user's group stays

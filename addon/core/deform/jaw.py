@@ -21,6 +21,8 @@ MOUTH_SHARE = 0.5
 # A gap in height between the mouth's parts at least this share of the face size splits the upper row
 # (with the head) from the lower one (with the jaw).
 GAP = 0.01
+# Without such a gap, a mouth part named so stays with the head (the upper row alone, say).
+_UPPER_NAMES = re.compile(r"upper|top|maxill", re.IGNORECASE)
 # The four channels' names as the bake keys them: the rotation's columns, then the move of the centre.
 # The bake's pull of the jaw's rotation towards none: the chin markers' rigid fit alone turns with the chin's
 # soft tissue (on the AnimFace takes 17 degrees at the 95th percentile, about a pivot 3.5 cm behind the chin
@@ -45,7 +47,8 @@ def jaw_markers(names, feature_points, up) -> np.ndarray:
 def split_jaw(parts, verts, feature_points, up) -> list:
     """The parts with the rigid ones of the lower row of the mouth made JAW: of the rigid parts lower than
     half the feature points' height (the mouth's, not the eyes), the ones below the widest gap between
-    their heights, or all of them when no gap is as wide as GAP of the face size."""
+    their heights, or all of them when no gap is as wide as GAP of the face size (but the ones named upper,
+    top or maxilla)."""
     verts = np.asarray(verts, dtype=np.float64)
     up = np.asarray(up, dtype=np.float64)
     h = np.asarray(feature_points, dtype=np.float64) @ up
@@ -65,6 +68,8 @@ def split_jaw(parts, verts, feature_points, up) -> list:
         if gaps[k] >= GAP * size:
             cut = k + 1
     for height, p in mouth[:cut]:
+        if cut == len(mouth) and _UPPER_NAMES.search(p.name):
+            continue
         p.kind = JAW
         p.why += f"; in the mouth's lower row ({height:.3g} along up), rides on the jaw"
     return parts

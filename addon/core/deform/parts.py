@@ -59,7 +59,8 @@ def open_vertices(n_verts, tris) -> np.ndarray:
     return out
 
 
-def _hint(name) -> str:
+def name_hint(name) -> str:
+    """ON_SKIN or RIGID if a material or group name says so (lash, brow, tear ...; teeth, tongue, eye ...), else ''."""
     if _ON_SKIN_NAMES.search(name):
         return ON_SKIN
     return RIGID if _RIGID_NAMES.search(name) else ""
@@ -91,7 +92,7 @@ def classify_parts(verts, edges, tris, feature_vertices, names=None) -> list:
         if skin[i]:
             parts.append(Part(name, SKIN, vi, share, f"{int(counts[i])} feature points"))
             continue
-        hint = _hint(name) if names is not None else ""
+        hint = name_hint(name) if names is not None else ""
         if share <= CLOSED:
             kind, why = RIGID, f"a closed volume ({100 * share:.0f} % open)"
         elif share < OPEN and hint:

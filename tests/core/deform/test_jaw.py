@@ -105,6 +105,12 @@ def test_a_mouth_of_one_row_rides_on_the_jaw_whole():
     verts[tongue.vertices, 1] += -4.1 - verts[tongue.vertices, 1].mean()
     got = {p.name: p.kind for p in jaw.split_jaw(parts, verts, fp, [0, 1, 0])}
     assert got["low 1"] == got["low 2"] == got["tongue"] == JAW and got["eye L"] == RIGID
+    # The upper row alone, named so: it stays with the head.
+    verts, parts, fp = head()
+    parts = [p for p in parts if not p.name.startswith("low") and p.name != "tongue"]
+    parts[3].name, parts[4].name = "UpperTeeth_1", "part 5"
+    got = {p.name: p.kind for p in jaw.split_jaw(parts, verts, fp, [0, 1, 0])}
+    assert got == {"skin": SKIN, "eye L": RIGID, "eye R": RIGID, "UpperTeeth_1": RIGID, "part 5": JAW}
 
 
 def test_the_markers_of_the_jaw():
