@@ -424,6 +424,7 @@ def bench_clusters_smooth(ctx):
 from bench_takes import (  # noqa: E402
     bench_batch_jobs,
     bench_playback,
+    bench_production_head,
     bench_reduce_animface,
     bench_solve_shapes,
     bench_take_size,
@@ -439,6 +440,7 @@ BENCHMARKS = [
     bench_rebake,
     bench_clusters_smooth,
     bench_reduce_animface,
+    bench_production_head,
     bench_take_size,
     bench_playback,
     bench_solve_shapes,

@@ -72,6 +72,46 @@ def bench_reduce_animface(ctx):
     return rows
 
 
+def bench_production_head(ctx):
+    """Build Clusters with the parts and the jaw, and the bake, on ICT-FaceKit's head with a real take."""
+    mesh = SHARED / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
+    if not mesh.exists():
+        say("production_head: ../shared/data not found, skipped")
+        return []
+    scene = bpy.context.scene
+    fps = scene.render.fps
+    scene.render.fps = 60
+    bpy.ops.wm.obj_import(filepath=str(mesh))
+    ob = bpy.context.selected_objects[0]
+    try:
+        path = SHARED / "face_mocap" / f"AnimFace_{ANIMFACE[0]}MoCap_41markers_60Hz.csv"
+        pipeline.import_track(ob, path, align="AUTO", units="CM", up_axis="Y")
+        res = None
+
+        def build():
+            nonlocal res
+            res = pipeline.build_clusters(ob)
+
+        t_build = best_of(ctx.repeat, build)
+        n_parts = len(res.info["parts"])
+        baked = None
+
+        def bake():
+            nonlocal baked
+            baked = pipeline.bake(ob)
+
+        t_bake = best_of(ctx.repeat, bake)
+        n_keys = len(baked.info["keys"])
+        n = len(ob.data.vertices)
+        return [
+            Row(f"Build Clusters, ICT head ({n:,} v, {n_parts} parts, jaw, GEODESIC SMOOTH)", t_build, 2.0),
+            Row(f"Bake with the jaw, ICT head ({ob.facelbs.n_frames} samples, {n_keys} keys)", t_bake, 1.0),
+        ]
+    finally:
+        scene.render.fps = fps
+        remove_object(ob)
+
+
 def _take_face(n):
     """A bench face of about n vertices (the take comes with _import_and_bake)."""
     return face_grid(n)[0]
