@@ -103,14 +103,16 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
     with Progress(len(use) + 1, context) as prog:
         edges, tris = mesh_connectivity(ob)
         parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, pos))
-        bound = falloff == "SMOOTH" and mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
+        bound = mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
         # Rigid parts never bend, and the parts on the skin take its weights: neither is clustered.
         clustered = headparts.clustered(len(rest), parts, mask, bound)
         surface = method == "GEODESIC" or falloff == "SMOOTH"
         cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=clustered,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
-        if bound:  # lashes and shells follow the skin where they sit (seam-free weights only)
+        if bound and cw.full is not None:  # lashes and shells follow the skin where they sit
             cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts)
+        elif bound:
+            cw.labels, cw.weights = headparts.bind_hard(cw.labels, cw.weights, rest, tris, parts)
         n_jaw = write_jaw_group(ob, parts)
         s.jaw_markers = ", ".join(use[i] for i in corejaw.jaw_markers(use, pos, face_up(ob))) if n_jaw else ""
         prog.step()

@@ -240,3 +240,29 @@ def test_a_users_vertex_group_names_a_part(scene, shared_data):
     assert "Eyelashes x12" in res.message.split("on skin: ")[1].split(";")[0]
     assert [p.kind for p in res.info["parts"]] == [p.kind for p in first.info["parts"]]
     assert "Eyelashes" in ob.vertex_groups  # the user's group stays
+
+
+@pytest.mark.parametrize("method, falloff", [("GEODESIC", "LINEAR"), ("EUCLIDEAN", "PAPER_AXIS")])
+def test_hard_clusters_bind_the_lashes_too(scene, shared_data, method, falloff):
+    """With one cluster a vertex the lashes take the cluster and weights of the lid vertex nearest their
+    closest point: they move with the lids (GEODESIC left them still before; EUCLIDEAN gave them clusters
+    of their own)."""
+    from addon.blender.faceobjects import mesh_triangles
+    from addon.core.deform.meshgeom import MeshIndex
+
+    ob = face_with_take(shared_data, ICT)
+    res = pipeline.build_clusters(ob, method=method, falloff=falloff)
+    assert "the parts on the skin bound to it" in res.message
+    parts, rest = res.info["parts"], pipeline.rest_positions(ob)
+    lash_v = np.concatenate([p.vertices for p in parts if p.name == "M_EyeLashes"])
+    assert np.all(res.info["clusters"].labels[lash_v] >= 0)
+    pipeline.bake(ob)
+    tris = mesh_triangles(ob)
+    skin = np.zeros(len(rest), bool)
+    skin[parts[0].vertices] = True
+    skin_tris = tris[skin[tris].all(axis=1)]
+    d0 = MeshIndex(rest, skin_tris).closest_points(rest[lash_v])[2]
+    ev = evaluated_coords(ob, pipeline.bake_frames(ob)[300])
+    assert np.abs(ev[lash_v] - rest[lash_v]).max() >= 0.1
+    rel = np.abs(MeshIndex(ev, skin_tris).closest_points(ev[lash_v])[2] - d0) / np.percentile(d0, 90)
+    assert np.median(rel) <= 0.01 and np.percentile(rel, 95) <= 0.05  # measured: 0.01 % / 1.8-1.9 %

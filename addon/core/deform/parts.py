@@ -226,3 +226,16 @@ def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
     out = np.array(weights, dtype=np.float64, copy=True)
     out[binding.vertices] = binding.weights(out)
     return out
+
+
+def bind_hard(labels, weights, verts, tris, parts) -> tuple:
+    """(labels, weights) of hard clusters (one cluster a vertex: PAPER_AXIS, LINEAR) with every vertex of
+    the parts on the skin taking the cluster and weights of the corner of its closest skin triangle
+    nearest to it; the skin's own rows unchanged."""
+    binding = bind(verts, tris, parts)
+    if binding is None:
+        return labels, weights
+    src = binding.corners[np.arange(len(binding.vertices)), np.argmax(binding.bary, axis=1)]
+    labels, weights = np.array(labels, copy=True), np.array(weights, copy=True)
+    labels[binding.vertices], weights[binding.vertices] = labels[src], weights[src]
+    return labels, weights
