@@ -34,7 +34,7 @@ def test_the_four_channels_mix_to_the_rigid_motion_exactly():
     assert np.array_equal(moved[:, 150:], np.broadcast_to(verts[150:], (3, 50, 3)))  # not on the jaw
     assert jaw.rigid_misfit(verts[:150], moved[:, :150]).max() < 1e-12
     # Six first-order keys (a move and an infinitesimal rotation) bend the part by about angle^2 / 2 of its
-    # radius: at the 26 degree opening 6 % of its size, where the 0.5 % goal allows none.
+    # radius: at the 26 degree opening 3 % of its size, where the 0.5 % goal allows none.
     axis = np.array([1, 0.2, 0.1]) / np.linalg.norm([1, 0.2, 0.1])
     first = verts[:150] + 0.45 * np.cross(axis, verts[:150] - centre) + off[2, 3]
     assert 0.03 < jaw.rigid_misfit(verts[:150], first[None])[0] < 0.1
