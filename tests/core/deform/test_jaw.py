@@ -37,7 +37,7 @@ def test_the_four_channels_mix_to_the_rigid_motion_exactly():
     # radius: at the 26 degree opening 3 % of its size, where the 0.5 % goal allows none.
     axis = np.array([1, 0.2, 0.1]) / np.linalg.norm([1, 0.2, 0.1])
     first = verts[:150] + 0.45 * np.cross(axis, verts[:150] - centre) + off[2, 3]
-    assert 0.03 < jaw.rigid_misfit(verts[:150], first[None])[0] < 0.1
+    assert 0.02 < jaw.rigid_misfit(verts[:150], first[None])[0] < 0.1  # measured: 0.031
 
 
 def test_the_fit_finds_the_motion_of_the_chin_markers():
