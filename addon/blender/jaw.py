@@ -34,7 +34,8 @@ def extend(ob, names, dF, plan) -> tuple:
     """(names, dF, plan, reach) with the jaw's channels added when the face has jaw parts and markers:
     names + CHANNELS, dF (F, M + 4, 3) with the fitted motion, plan + their (j, axis, pseudo group), and
     reach {key name: the factor the key reduction's tolerance is divided by}. Unchanged otherwise."""
-    idx = jaw_marker_indices(ob, names)
+    # A marker whose empty is gone has no motion to fit (NaN): the jaw follows the others.
+    idx = [j for j in jaw_marker_indices(ob, names) if np.isfinite(dF[:, j]).all()]
     if not idx or JAW_GROUP not in ob.vertex_groups:
         return names, dF, plan, {}
     member = _member(ob)
