@@ -10,7 +10,7 @@ import numpy as np
 from ..core.capture.names import parse_marker_list
 from ..core.deform import jaw as corejaw
 from . import vgroups
-from .faceobjects import feature_points, key_name, local_positions, rest_positions
+from .faceobjects import feature_points, key_name, local_positions, marker_empties, rest_positions
 
 JAW_GROUP = "FaceLBS.Jaw"
 # What the bake's keys read for the channels in place of a vertex group: the jaw group times (v - c).
@@ -20,10 +20,10 @@ REACH = 1e3
 
 
 def jaw_marker_indices(ob, names) -> list:
-    """Indices into names of the markers that measure the jaw (and have a feature point)."""
+    """Indices into names of the markers that measure the jaw (and have a feature point and a marker empty)."""
     picked = parse_marker_list(ob.facelbs.jaw_markers) or []
-    fps = feature_points(ob)
-    return [names.index(m) for m in picked if m in names and m in fps]
+    have = set(feature_points(ob)) & set(marker_empties(ob))
+    return [names.index(m) for m in picked if m in names and m in have]
 
 
 def _member(ob) -> np.ndarray:
@@ -34,7 +34,6 @@ def extend(ob, names, dF, plan) -> tuple:
     """(names, dF, plan, reach) with the jaw's channels added when the face has jaw parts and markers:
     names + CHANNELS, dF (F, M + 4, 3) with the fitted motion, plan + their (j, axis, pseudo group), and
     reach {key name: the factor the key reduction's tolerance is divided by}. Unchanged otherwise."""
-    # A marker whose empty is gone has no motion to fit (NaN): the jaw follows the others.
     idx = [j for j in jaw_marker_indices(ob, names) if np.isfinite(dF[:, j]).all()]
     if not idx or JAW_GROUP not in ob.vertex_groups:
         return names, dF, plan, {}

@@ -218,6 +218,13 @@ def test_the_jaw_follows_an_edited_chin_and_clear_takes_it(scene, shared_data):
     assert "fitted to Chin;" in one.message
     assert sorted(n for n in one.info["keys"] if "Jaw" in n) == ["FaceLBS.Jaw move.X", "FaceLBS.Jaw move.Y",
                                                                  "FaceLBS.Jaw move.Z"]  # fmt: skip
+    # A jaw marker's empty deleted: the jaw follows the others (no NaN in the keys).
+    ob.facelbs.jaw_markers = "Chin, Chin_R1, Chin_L1"
+    bpy.data.objects.remove(pipeline.marker_empties(ob)["Chin"])
+    gone = pipeline.bake(ob)
+    assert any("'Chin' has no marker empty" in w for w in gone.warnings)
+    assert len([n for n in gone.info["keys"] if "Jaw" in n]) == 3  # two markers: a move, no turn
+    assert np.isfinite(sampled_coords(ob, 3)).all()
     res = pipeline.clear(ob)
     assert JAW_GROUP not in ob.vertex_groups
     assert (
