@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import bpy
@@ -27,24 +28,41 @@ PLAYBACK_FRAMES = 48  # frames evaluated per playback figure, spread over the ta
 ROOT_BONE = "FaceLBS.root"
 
 
-def bench_reduce_animface(ctx):
-    """Samples kept by reduce_keys (default tolerance) on the real AnimFace takes, markers and shape keys."""
-    mesh = SHARED / "meshes" / "mediapipe_canonical_face_model.obj"
+@contextmanager
+def shared_face(mesh_name, row):
+    """The shared data's mesh imported into a scene at 60 fps (the AnimFace takes' rate), removed after;
+    None (and a line) without ../shared/data."""
+    mesh = SHARED / "meshes" / mesh_name
     if not mesh.exists():
-        say("reduce_animface: ../shared/data not found, skipped")
-        return []
-    rows = []
+        say(f"{row}: ../shared/data not found, skipped")
+        yield None
+        return
     scene = bpy.context.scene
     fps = scene.render.fps
     scene.render.fps = 60
     bpy.ops.wm.obj_import(filepath=str(mesh))
     ob = bpy.context.selected_objects[0]
-    size = bbox_diagonal(pipeline.rest_positions(ob))
     try:
+        yield ob
+    finally:
+        scene.render.fps = fps
+        remove_object(ob)
+
+
+def animface(take):
+    return SHARED / "face_mocap" / f"AnimFace_{take}MoCap_41markers_60Hz.csv"
+
+
+def bench_reduce_animface(ctx):
+    """Samples kept by reduce_keys (default tolerance) on the real AnimFace takes, markers and shape keys."""
+    rows = []
+    with shared_face("mediapipe_canonical_face_model.obj", "reduce_animface") as ob:
+        if ob is None:
+            return []
+        size = bbox_diagonal(pipeline.rest_positions(ob))
         for take in ANIMFACE:
-            path = SHARED / "face_mocap" / f"AnimFace_{take}MoCap_41markers_60Hz.csv"
             t0 = time.perf_counter()
-            res = pipeline.import_track(ob, path, align="AUTO", units="CM", up_axis="Y")
+            res = pipeline.import_track(ob, animface(take), align="AUTO", units="CM", up_axis="Y")
             t_import = time.perf_counter() - t0
             mk = res.info["reduced"]
             pipeline.build_clusters(ob, method="EUCLIDEAN", falloff="PAPER_AXIS")
@@ -66,50 +84,23 @@ def bench_reduce_animface(ctx):
                     )
                 )
             pipeline.clear(ob)
-    finally:
-        scene.render.fps = fps
-        remove_object(ob)
     return rows
 
 
 def bench_production_head(ctx):
     """Build Clusters with the parts and the jaw, and the bake, on ICT-FaceKit's head with a real take."""
-    mesh = SHARED / "meshes" / "ictfacekit_generic_neutral_mesh.obj"
-    if not mesh.exists():
-        say("production_head: ../shared/data not found, skipped")
-        return []
-    scene = bpy.context.scene
-    fps = scene.render.fps
-    scene.render.fps = 60
-    bpy.ops.wm.obj_import(filepath=str(mesh))
-    ob = bpy.context.selected_objects[0]
-    try:
-        path = SHARED / "face_mocap" / f"AnimFace_{ANIMFACE[0]}MoCap_41markers_60Hz.csv"
-        pipeline.import_track(ob, path, align="AUTO", units="CM", up_axis="Y")
-        res = None
-
-        def build():
-            nonlocal res
-            res = pipeline.build_clusters(ob)
-
-        t_build = best_of(ctx.repeat, build)
-        n_parts = len(res.info["parts"])
-        baked = None
-
-        def bake():
-            nonlocal baked
-            baked = pipeline.bake(ob)
-
-        t_bake = best_of(ctx.repeat, bake)
-        n_keys = len(baked.info["keys"])
-        n = len(ob.data.vertices)
+    with shared_face("ictfacekit_generic_neutral_mesh.obj", "production_head") as ob:
+        if ob is None:
+            return []
+        pipeline.import_track(ob, animface(ANIMFACE[0]), align="AUTO", units="CM", up_axis="Y")
+        out = {}
+        t_build = best_of(ctx.repeat, lambda: out.update(res=pipeline.build_clusters(ob)))
+        t_bake = best_of(ctx.repeat, lambda: out.update(baked=pipeline.bake(ob)))
+        n, n_parts, n_keys = len(ob.data.vertices), len(out["res"].info["parts"]), len(out["baked"].info["keys"])
         return [
             Row(f"Build Clusters, ICT head ({n:,} v, {n_parts} parts, jaw, GEODESIC SMOOTH)", t_build, 2.0),
             Row(f"Bake with the jaw, ICT head ({ob.facelbs.n_frames} samples, {n_keys} keys)", t_bake, 1.0),
         ]
-    finally:
-        scene.render.fps = fps
-        remove_object(ob)
 
 
 def _take_face(n):

@@ -165,11 +165,11 @@ def make_row(ob, scene, row):
             print("warning:", w)
         return res.message
     method, falloff, *rest = row.split(":") if ":" in row else ("EUCLIDEAN", row)
-    print(pipeline.build_clusters(ob, method=method, falloff=falloff).message)
-    for part in ob.facelbs.parts:
+    if rest == ["SKIN"] and not len(ob.facelbs.parts):
+        pipeline.build_clusters(ob, method=method, falloff=falloff)  # the parts list, to set their kinds
+    for part in ob.facelbs.parts:  # the kinds Build Clusters keeps (the list of an earlier build)
         part.kind = "SKIN" if rest == ["SKIN"] else part.found
-    if len(ob.facelbs.parts):
-        print(pipeline.build_clusters(ob, method=method, falloff=falloff).message)
+    print(pipeline.build_clusters(ob, method=method, falloff=falloff).message)
     return pipeline.bake(ob, scene=scene).message
 
 

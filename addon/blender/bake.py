@@ -257,13 +257,13 @@ def key_curves(ob, wanted, dF, frames, scale_of, size, reach=None):
     return dict(zip(names, curves)), red
 
 
-def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, reach) -> tuple:
+def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, channels) -> tuple:
     """The shape keys (data and value curves) of ``wanted``; (the number of other takes' curves
     rescaled, the curves' key reduction or None, the summary's line on it)."""
     ref = key.reference_key
     gnames = sorted({g for (_j, _a, g) in wanted.values()})
     col = {g: i for i, g in enumerate(gnames)}
-    W = jaw.group_weights(ob, gnames) if gnames else None
+    W = jaw.group_weights(ob, gnames, channels.weights) if gnames else None
     basis = rest_positions(ob).astype(np.float32)
     co = basis.copy()
     prog.step()
@@ -272,7 +272,7 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, r
         scales[name], n = shared_scale(name, float(scale[j, a]), scales, others)
         n_rescaled += n
     size = bbox_diagonal(basis)
-    curves, red = key_curves(ob, wanted, dF, frames, scales, size, reach)
+    curves, red = key_curves(ob, wanted, dF, frames, scales, size, channels.reach)
     for name, (_j, a, g) in wanted.items():
         sc = scales[name]
         kb = key.key_blocks.get(name)
@@ -351,15 +351,13 @@ def bake(
     if offsets is not None:
         dF = _offsets_dF(offsets, dF.shape, held)
         groups = markers = None
-        reach = {}
+        channels = jaw.JawChannels()
     else:  # the jaw rides on the markers' motion, not on what a solve leaves over
-        n_markers = len(names)
-        names, dF, plan, reach = jaw.extend(ob, names, dF, plan)
-        groups, markers = jaw.touched(ob, names[:n_markers], groups, markers)
+        names, dF, plan, groups, markers, channels = jaw.extend(ob, names, dF, plan, groups, markers)
     keys, scale = bake_keys(dF, plan)
     wanted = {key_name(names[j], a): (j, a, g) for j, a, g in keys}
     if groups is not None or markers is not None:
-        part = _rebake(ob, s, names, wanted, dF, scale, frames, set(groups or ()), set(markers or ()), reach)
+        part = _rebake(ob, s, names, wanted, dF, scale, frames, set(groups or ()), set(markers or ()), channels)
         if part is not None:
             return Result(part[0], warnings, {**part[1], "dF": dF, "frames": frames, "held": held, "gains": gains})
     key = _face_key(ob)
@@ -377,7 +375,7 @@ def bake(
     rest_unkeyed(key, sorted(solved))
     with Progress(len(wanted) + 2, context) as prog:
         _drop_stale(ob, key, wanted, others, scales)
-        n_rescaled, red, reduced = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, reach)
+        n_rescaled, red, reduced = _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, channels)
         key[SCALES_PROP] = scales
         prog.step()
     ob.data.update()
@@ -387,7 +385,7 @@ def bake(
     item.n_markers = len(names)
     s.take_index = list(s.takes).index(item)
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
-    n_jaw = sum(1 for n in wanted if n in reach)
+    n_jaw = sum(1 for n in wanted if n in channels.reach)
     if n_jaw:
         msg += f"; {n_jaw} of them move the parts on the jaw rigidly, fitted to {s.jaw_markers}"
     if n_solved:
@@ -436,11 +434,12 @@ def _baked_as_planned(ob, s, wanted):
     return key, bag
 
 
-def _write_points(ob, key, redo, scale_of, basis) -> list:
+def _write_points(ob, key, redo, scale_of, basis, computed=None) -> list:
     """Rewrite the points of the keys redo {name: (j, a, group)} whose data differ from the bake's now
-    (scale_of: name -> the key's scale; basis: the rest positions, float32); the names written."""
+    (scale_of: name -> the key's scale; basis: the rest positions, float32; computed: the jaw's channels'
+    weights); the names written."""
     gnames = sorted({g for (_j, _a, g) in redo.values()})
-    W = jaw.group_weights(ob, gnames) if gnames else None
+    W = jaw.group_weights(ob, gnames, computed) if gnames else None
     buf = np.empty(basis.size, dtype=np.float32)
     written = []
     for name, (_j, a, g) in redo.items():
@@ -490,7 +489,7 @@ def _curve_is(fc, frames, values) -> bool:
     return np.array_equal(co[0::2], frames.astype(np.float32)) and np.array_equal(co[1::2], values.astype(np.float32))
 
 
-def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers, reach):
+def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers, channels):
     """The partial bake (see bake): (message, info), or None when the take needs the whole bake."""
     found = _baked_as_planned(ob, s, wanted)
     if found is None:
@@ -510,9 +509,9 @@ def _rebake(ob, s, names, wanted, dF, scale, frames, groups, markers, reach):
     # The points change with a changed group or scale; reading the groups is the costly part.
     redo = {n: v for n, v in look.items() if v[2] in groups or new_scale[n] != scales[n]}
     basis = rest_positions(ob).astype(np.float32)
-    written = set(_write_points(ob, key, redo, new_scale, basis))
+    written = set(_write_points(ob, key, redo, new_scale, basis, channels.weights))
     act_name = s.takes[find_take(ob, take)].action.name
-    curves, _red = key_curves(ob, look, dF, frames, new_scale, bbox_diagonal(basis), reach)
+    curves, _red = key_curves(ob, look, dF, frames, new_scale, bbox_diagonal(basis), channels.reach)
     for name in look:
         at, values = curves[name]
         if not _curve_is(bag.fcurves.find(key_path(name), index=0), at, values):

@@ -102,7 +102,8 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
     pos = local_positions(ob, [fps[m] for m in use])
     with Progress(len(use) + 1, context) as prog:
         edges, tris = mesh_connectivity(ob)
-        parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, pos))
+        up = face_up(ob)
+        parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, pos, up))
         bound = mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
         # Rigid parts never bend, and the parts on the skin take its weights: neither is clustered.
         clustered = headparts.clustered(len(rest), parts, mask, bound)
@@ -114,7 +115,7 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         elif bound:
             cw.labels, cw.weights = headparts.bind_hard(cw.labels, cw.weights, rest, tris, parts)
         n_jaw = write_jaw_group(ob, parts)
-        s.jaw_markers = ", ".join(use[i] for i in corejaw.jaw_markers(use, pos, face_up(ob))) if n_jaw else ""
+        s.jaw_markers = ", ".join(use[i] for i in corejaw.jaw_markers(use, pos, up)) if n_jaw else ""
         prog.step()
         # Only this take's names: a user's group that merely starts with FP. stays.
         vgroups.remove_groups(ob, all_group_names(names))
@@ -177,9 +178,9 @@ def _group_names(ob, names) -> bool:
     return bool(take.any())
 
 
-def head_parts(ob, rest, edges, tris, feature_points) -> list:
-    """The face's mesh islands as skin, parts on the skin, rigid parts and rigid parts on the jaw
-    (core.deform.parts, jaw), their names from the materials; [] for a point cloud."""
+def head_parts(ob, rest, edges, tris, feature_points, up) -> list:
+    """The face's mesh islands as skin, parts on the skin, rigid parts and rigid parts on the jaw (core.deform
+    parts, jaw; up: the face's up axis), their names from the materials and groups; [] for a point cloud."""
     if edges is None or tris is None:
         return []
     feature_vertices = weights.nearest_vertices(rest, feature_points)
@@ -192,4 +193,4 @@ def head_parts(ob, rest, edges, tris, feature_points) -> list:
     names[tris.ravel()] = np.asarray(slots, dtype=object)[np.clip(np.repeat(mi, 3), 0, len(slots) - 1)]
     named = _group_names(ob, names)
     parts = headparts.classify_parts(rest, edges, tris, feature_vertices, names=names if any(slots) or named else None)
-    return corejaw.split_jaw(parts, rest, feature_points, face_up(ob)) if len(parts) > 1 else parts
+    return corejaw.split_jaw(parts, rest, feature_points, up) if len(parts) > 1 else parts

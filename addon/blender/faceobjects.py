@@ -259,6 +259,4 @@ def mesh_frames(ob, mesh_up="AUTO") -> list:
 def face_up(ob) -> np.ndarray:
     """(3,) the face's up direction in its mesh coordinates: as the alignment found it, else the first
     guess of mesh_frames (the frame that shows it upright in Blender's front view)."""
-    s = ob.facelbs
-    up, front = (s.face_up, s.face_front) if s.face_up else mesh_frames(ob)[0]
-    return axis_frame(up, front or None)[:, 1]
+    return axis_frame(ob.facelbs.face_up or mesh_frames(ob)[0][0])[:, 1]

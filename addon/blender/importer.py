@@ -329,7 +329,7 @@ def _pct(x) -> str:
 def store_retarget(s, rt, units) -> None:
     """The retargeting report on ob.facelbs (take) and its marker items."""
     s.stabilized = s.aligned = s.local_scale = False
-    s.stable_markers = s.stabilize_summary = s.align_summary = s.align_orientation = s.face_up = s.face_front = ""
+    s.stable_markers = s.stabilize_summary = s.align_summary = s.align_orientation = s.face_up = ""
     s.stable_residual_median = s.stable_residual_max = 0.0
     s.n_flagged = 0
     s.align_scale = 1.0
@@ -369,7 +369,7 @@ def store_retarget(s, rt, units) -> None:
         s.align_residual_max = float(100 * rel.max()) if len(rel) else 0.0
         text = fit.summary()
         mu, mf = getattr(fit, "mesh_frame", ("Z", "-Y"))
-        s.face_up, s.face_front = mu, mf
+        s.face_up = mu
         if (mu, mf) != ("Z", "-Y"):
             text += f", mesh {mu} up looking along {mf}"
         s.align_summary = text

@@ -5,6 +5,8 @@ and the markers that measure it (ob.facelbs.jaw_markers) -> four more channels f
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 
 from ..core.capture.names import parse_marker_list
@@ -26,47 +28,60 @@ def jaw_marker_indices(ob, names) -> list:
     return [names.index(m) for m in picked if m in names and m in have]
 
 
-def _member(ob) -> np.ndarray:
-    return vgroups.read_groups(ob, [JAW_GROUP])[:, 0].astype(np.float64)
+@dataclass
+class JawChannels:
+    """What the jaw adds to a bake besides its dF: reach {key name: the factor the key reduction's tolerance
+    is divided by} and weights {pseudo group: (N,) float32, what its keys read in place of a group}."""
+
+    reach: dict = field(default_factory=dict)
+    weights: dict = field(default_factory=dict)
 
 
-def extend(ob, names, dF, plan) -> tuple:
-    """(names, dF, plan, reach) with the jaw's channels added when the face has jaw parts and markers:
-    names + CHANNELS, dF (F, M + 4, 3) with the fitted motion, plan + their (j, axis, pseudo group), and
-    reach {key name: the factor the key reduction's tolerance is divided by}. Unchanged otherwise."""
+def extend(ob, names, dF, plan, groups=None, markers=None) -> tuple:
+    """(names, dF, plan, groups, markers, JawChannels) with the jaw's channels added when the face has jaw
+    parts and markers: names + CHANNELS, dF (F, M + 4, 3) with the fitted motion, plan + their (j, axis,
+    pseudo group), and an incremental bake's groups / markers with the channels where what they read
+    changed (a jaw marker's curve, the FaceLBS.Jaw group; None stays None: the whole bake). Unchanged
+    otherwise (no channels)."""
     idx = [j for j in jaw_marker_indices(ob, names) if np.isfinite(dF[:, j]).all()]
     if not idx or JAW_GROUP not in ob.vertex_groups:
-        return names, dF, plan, {}
-    member = _member(ob)
+        return names, dF, plan, groups, markers, JawChannels()
+    member = vgroups.read_groups(ob, [JAW_GROUP])[:, 0].astype(np.float64)
     if not member.any():
-        return names, dF, plan, {}
+        return names, dF, plan, groups, markers, JawChannels()
     fps = feature_points(ob)
     rest_fp = local_positions(ob, [fps[names[j]] for j in idx])
     rot, t = corejaw.jaw_motion(rest_fp, rest_fp[None] + dF[:, idx], corejaw.PRIOR)
-    off = corejaw.jaw_offsets(rot, t, corejaw.jaw_centre(rest_positions(ob), member))
+    rest = rest_positions(ob)
+    centre = corejaw.jaw_centre(rest, member)
+    off = corejaw.jaw_offsets(rot, t, centre)
+    w = corejaw.jaw_weights(rest, member, centre).astype(np.float32)
+    channels = JawChannels({key_name(c, a): REACH for c in corejaw.CHANNELS for a in range(3)},
+                           {g: w[:, b] for b, g in enumerate(_PSEUDO)})  # fmt: skip
+    if markers is not None and {names[j] for j in idx} & set(markers):
+        markers = set(markers) | set(corejaw.CHANNELS)
+    if groups is not None and JAW_GROUP in groups:
+        groups = set(groups) | set(_PSEUDO)
     m = len(names)
     extra = [(m + b, a, g) for b, g in enumerate(_PSEUDO) for a in range(3)]
-    reach = {key_name(c, a): REACH for c in corejaw.CHANNELS for a in range(3)}
-    return list(names) + list(corejaw.CHANNELS), np.concatenate([dF, off], axis=1), plan + extra, reach
+    names = list(names) + list(corejaw.CHANNELS)
+    return names, np.concatenate([dF, off], axis=1), plan + extra, groups, markers, channels
 
 
 def is_pseudo(group) -> bool:
     return group in _PSEUDO
 
 
-def group_weights(ob, gnames) -> np.ndarray:
-    """(N, len(gnames)) float32: the vertex groups' weights, and for the jaw's channels their computed ones."""
+def group_weights(ob, gnames, computed=None) -> np.ndarray:
+    """(N, len(gnames)) float32: the vertex groups' weights, and for the jaw's channels the computed ones
+    (JawChannels.weights)."""
     real = [g for g in gnames if not is_pseudo(g)]
     W = np.zeros((len(ob.data.vertices), len(gnames)), dtype=np.float32)
     if real:
         W[:, [gnames.index(g) for g in real]] = vgroups.read_groups(ob, real)
-    pseudo = [g for g in gnames if is_pseudo(g)]
-    if pseudo:
-        rest = rest_positions(ob)
-        member = _member(ob)
-        jw = corejaw.jaw_weights(rest, member, corejaw.jaw_centre(rest, member))
-        for g in pseudo:
-            W[:, gnames.index(g)] = jw[:, _PSEUDO.index(g)]
+    for g in gnames:
+        if is_pseudo(g):
+            W[:, gnames.index(g)] = computed[g]
     return W
 
 
@@ -79,13 +94,3 @@ def write_jaw_group(ob, parts) -> int:
         w[np.concatenate(on)] = 1.0
         vgroups.write_groups(ob, {JAW_GROUP: w})
     return len(on)
-
-
-def touched(ob, names, groups, markers) -> tuple:
-    """(groups, markers) of an incremental bake with the jaw's channels added where what they read
-    changed: a jaw marker's curve, or the FaceLBS.Jaw group (None stays None: the whole bake)."""
-    if markers is not None and {names[j] for j in jaw_marker_indices(ob, names)} & set(markers):
-        markers = set(markers) | set(corejaw.CHANNELS)
-    if groups is not None and JAW_GROUP in groups:
-        groups = set(groups) | set(_PSEUDO)
-    return groups, markers

@@ -174,7 +174,6 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
         "picks the ones named chin or jaw, else the lowest on the face)",
     )
     face_up: StringProperty(name="Face Up", description="The face's up axis in its mesh coordinates, as aligned")
-    face_front: StringProperty(name="Face Front", description="The axis the face looks along in its mesh coordinates")
     aligned: BoolProperty(name="Aligned", default=False)
     align_summary: StringProperty(name="Alignment")
     align_orientation: StringProperty(

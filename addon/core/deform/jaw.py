@@ -78,12 +78,11 @@ def split_jaw(parts, verts, feature_points, up) -> list:
 def jaw_motion(rest, moved, prior=0.0) -> tuple:
     """(R (F, 3, 3), t (F, 3)): the least-squares rigid motion per frame taking the jaw's feature points
     rest (K, 3) to moved (F, K, 3), its rotation drawn towards none by ``prior`` (the weight of no turn
-    against the points' own spread: 0 the plain fit, None no rotation at all). Fewer than three points:
-    the mean move."""
+    against the points' own spread: 0 the plain fit). Fewer than three points: the mean move."""
     rest = np.asarray(rest, dtype=np.float64)
     moved = np.asarray(moved, dtype=np.float64)
     n_frames, k = moved.shape[:2]
-    if k < 3 or prior is None:
+    if k < 3:
         rot = np.broadcast_to(np.eye(3), (n_frames, 3, 3)).copy()
         return rot, (moved - rest[None]).mean(axis=1) if k else np.zeros((n_frames, 3))
     cs, cd = rest.mean(axis=0), moved.mean(axis=1)

@@ -156,33 +156,15 @@ def clustered(n_verts, parts, mask=None, bound=False) -> np.ndarray | None:
 @dataclass
 class Binding:
     """Where each vertex of the parts on the skin sits on it: vertices (K,), the corners of its closest skin
-    triangle (K, 3), its barycentric coordinates there (K, 3), the gradients of the triangle's three
-    barycentric coordinates (K, 3, 3: corner, xyz), the triangle's unit normal (K, 3) and the vertex's
-    offset from its closest point (K, 3)."""
+    triangle (K, 3) and its barycentric coordinates there (K, 3)."""
 
     vertices: np.ndarray
     corners: np.ndarray
     bary: np.ndarray
-    grad: np.ndarray
-    normal: np.ndarray
-    offset: np.ndarray
 
     def weights(self, w) -> np.ndarray:
         """(K, ...) the skin's weights w (N, ...) at the closest points."""
         return np.einsum("kc,kc...->k...", self.bary, np.asarray(w)[self.corners])
-
-    def turn(self, w, axis) -> np.ndarray:
-        """(K, 3) what a key of weights w (N,) along ``axis`` moves the bound vertices by beyond w at their
-        closest points, per unit: the offset turning and stretching with the skin to first order. With
-        g the gradient of w over the triangle, n its normal, d = t + h n the offset, a unit move along
-        the axis moves the skin by w e, its tangent vectors by e (g . t) and its normal by -g (n . e),
-        so the vertex gets (g . t) e - h n_axis g more."""
-        g = np.einsum("kc,kcx->kx", np.asarray(w, dtype=np.float64)[self.corners], self.grad)
-        h = (self.offset * self.normal).sum(axis=1)
-        tangent = self.offset - h[:, None] * self.normal
-        out = -(h * self.normal[:, axis])[:, None] * g
-        out[:, axis] += (g * tangent).sum(axis=1)
-        return out
 
 
 def bind(verts, tris, parts) -> Binding | None:
@@ -202,24 +184,13 @@ def bind(verts, tris, parts) -> Binding | None:
     vi = np.concatenate([p.vertices for p in on])
     closest, tri, _d = MeshIndex(verts, skin_tris).closest_points(verts[vi])
     corners = skin_tris[tri]
-    a, b, c = (verts[corners[:, k]] for k in range(3))
-    bary = barycentric(closest, a, b, c)
-    cr = np.cross(b - a, c - a)
-    area2 = np.linalg.norm(cr, axis=1)
-    ok = area2 > 1e-30
-    normal = np.where(ok[:, None], cr / np.where(ok, area2, 1.0)[:, None], 0.0)
-    # The gradient of corner k's barycentric coordinate: n x (the opposite edge) over twice the area.
-    edges = np.stack([c - b, a - c, b - a], axis=1)
-    grad = np.cross(normal[:, None, :], edges) / np.where(ok, area2, 1.0)[:, None, None]
-    grad[~ok] = 0.0
-    return Binding(vi, corners, bary, grad, normal, verts[vi] - closest)
+    return Binding(vi, corners, barycentric(closest, *(verts[corners[:, k]] for k in range(3))))
 
 
 def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
     """Weights (n, m) with every vertex of the parts on the skin taking the skin's weights at its closest
     skin point (barycentric over that triangle): it follows the skin there and keeps its offset from it,
-    like Blender's Surface Deform, to first order (Binding.turn adds the turn of the offset, in the keys).
-    The skin's own rows are unchanged."""
+    like Blender's Surface Deform, to first order. The skin's own rows are unchanged."""
     binding = bind(verts, tris, parts)
     if binding is None:
         return weights
