@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     ap.add_argument("--method", default=None, help="clustering method: GEODESIC (default) or EUCLIDEAN (the paper's)")
     ap.add_argument(
-        "--falloff", default=None, help="cluster weights: SMOOTH (default), LINEAR or PAPER_AXIS (the paper's)"
+        "--falloff", default=None, help="cluster weights: SMOOTH (default), SHEPARD, LINEAR or PAPER_AXIS (the paper's)"
     )
     ap.add_argument("--mask-group", default="", metavar="GROUP", help="only this vertex group's vertices are clustered")
     ap.add_argument("--take-name", metavar="NAME", help="name of the take (and its action FaceLBS.NAME)")

@@ -2,6 +2,14 @@
 
     .venv/bin/python scripts/quality.py NEUTRAL.obj TARGET.obj [--region 0-9408]
         (--markers 4841,12,... | --fps 33 [--fps-range 0-9408] [--front +Z --front-cos 0.5])
+    .venv/bin/python scripts/quality.py head [--data ../shared/data] [--method M --falloff F] [--no-takes]
+
+`head`: the product end to end on a production head (needs bpy; see quality_head.py): ICT-FaceKit's head,
+the real AnimFace 41-marker layout where the default AUTO align puts it, each of the 47 expression targets
+as a held pose baked with the defaults (rel, bend), and the real takes' moving frames against the
+nearest blend of expressions. The README's "Production heads" table comes from it.
+
+The rest of this page is the first form's:
 
 NEUTRAL and TARGET are meshes of the same topology (TARGET: a ground-truth
 expression). Markers sit on neutral vertices; their displacement to TARGET is
@@ -32,8 +40,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (ROOT, ROOT / "scripts"):
+    if str(_p) not in sys.path:
+        sys.path.insert(0, str(_p))
 
 from addon.core.deform import lbs, surface_weights, weights  # noqa: E402
 from addon.core.errors import FaceLBSError  # noqa: E402
@@ -202,6 +211,11 @@ def format_rows(rows):
 
 
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["head"]:
+        import quality_head  # bpy: only for the production head
+
+        return quality_head.main(argv[1:])
     ap = argparse.ArgumentParser(description="FaceLBS deformation quality against a ground-truth expression")
     ap.add_argument("neutral")
     ap.add_argument("target")

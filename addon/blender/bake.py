@@ -387,7 +387,8 @@ def bake(
     msg = _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene)
     n_jaw = sum(1 for n in wanted if n in channels.reach)
     if n_jaw:
-        msg += f"; {n_jaw} of them move the parts on the jaw rigidly, fitted to {s.jaw_markers}"
+        msg += f"; {n_jaw} of them move the parts on the jaw rigidly and the skin by its share, fitted to "
+        msg += s.jaw_markers
     if n_solved:
         msg += f"; the take's {n_solved} solved shape-key curves replaced by this bake"
     if reduced:
@@ -396,6 +397,11 @@ def bake(
             "action": act, "key_scales": {k: scales[k] for k in wanted}, "partial": False,
             "reduced": red}  # fmt: skip
     return Result(msg, warnings, info)
+
+
+def take_is_baked(ob) -> bool:
+    """True if the take playing now is the track's, baked (a partial bake can bring it up to date)."""
+    return _take_bag(ob, ob.facelbs) is not None
 
 
 def take_is_solved(ob) -> bool:

@@ -3,6 +3,8 @@ clusters (or GEODESIC / SMOOTH weights) written as vertex groups FP.<marker>[.X/
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from ..core.deform import jaw as corejaw
@@ -24,7 +26,7 @@ from .faceobjects import (
     place,
     rest_positions,
 )
-from .jaw import write_jaw_group
+from .jaw import JAW_GROUP, write_jaw_group
 from .progress import Progress
 
 
@@ -78,9 +80,10 @@ def set_snapping(scene, settings, enable) -> None:
 METHOD, FALLOFF = "GEODESIC", "SMOOTH"
 
 
-def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context=None) -> Result:
+def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", replace_painted=False, context=None) -> Result:
     """Clusters around the feature points' current positions, as vertex groups (default: GEODESIC, SMOOTH;
-    the paper's: method='EUCLIDEAN', falloff='PAPER_AXIS')."""
+    the paper's: method='EUCLIDEAN', falloff='PAPER_AXIS'). A group the user painted since Build Clusters
+    wrote it is kept as it is unless replace_painted."""
     check_face(ob)
     s = check_track(ob)
     names = marker_names(ob)
@@ -107,24 +110,32 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         bound = mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
         # Rigid parts never bend, and the parts on the skin take its weights: neither is clustered.
         clustered = headparts.clustered(len(rest), parts, mask, bound)
-        surface = method == "GEODESIC" or falloff == "SMOOTH"
+        surface = method == "GEODESIC" or falloff in weights.SURFACE_FALLOFFS
         cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=clustered,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
         if bound and cw.full is not None:  # lashes and shells follow the skin where they sit
             cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts)
         elif bound:
             cw.labels, cw.weights = headparts.bind_hard(cw.labels, cw.weights, rest, tris, parts)
-        n_jaw = write_jaw_group(ob, parts)
-        s.jaw_markers = ", ".join(use[i] for i in corejaw.jaw_markers(use, pos, up)) if n_jaw else ""
+        jaw_idx = corejaw.jaw_markers(use, pos, up)
+        share = jaw_share(cw, rest, tris, parts, jaw_idx, up, bound)
+        wanted = [g for m in use for g in weights.group_names(m, falloff)] + [JAW_GROUP]
+        kept = set() if replace_painted else painted_groups(ob, wanted)
+        n_jaw = write_jaw_group(ob, parts, share, keep=JAW_GROUP in kept)
+        s.jaw_markers = ", ".join(use[i] for i in jaw_idx) if n_jaw else ""
         prog.step()
         # Only this take's names: a user's group that merely starts with FP. stays.
-        vgroups.remove_groups(ob, all_group_names(names))
-        n_groups = 0
+        vgroups.remove_groups(ob, [g for g in all_group_names(names) if g not in kept])
+        written = {}
         for j, m in enumerate(use):
-            gnames = weights.group_names(m, falloff)
-            vgroups.write_groups(ob, {g: cw.group_values(j, c) for c, g in enumerate(gnames)})
-            n_groups += len(gnames)
+            new = {g: cw.group_values(j, c) for c, g in enumerate(weights.group_names(m, falloff)) if g not in kept}
+            vgroups.write_groups(ob, new)
+            written.update(new)
             prog.step()
+        if n_jaw and JAW_GROUP not in kept:
+            written[JAW_GROUP] = vgroups.read_groups(ob, [JAW_GROUP])[:, 0]
+        remember_written(ob, written, kept)
+        n_groups = len(wanted) - 1
     for j, m in enumerate(use):
         place(ob, fps[m], rest[cw.centroid_index[j]])
 
@@ -141,25 +152,72 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", context
         msg += f"; parts: {headparts.parts_report(parts)}" + ("; the parts on the skin bound to it" if bound else "")
     if n_jaw:
         msg += f"; the jaw's {n_jaw} parts follow {s.jaw_markers}"
+        if share is not None and JAW_GROUP not in kept:
+            msg += f", and the skin by its share ({int((share > 0).sum()):,} vertices)"
+    if kept:
+        msg += (f"; kept {len(kept)} groups you painted ({', '.join(sorted(kept)[:4])}"
+                f"{', ...' if len(kept) > 4 else ''}): Replace Painted rebuilds them")  # fmt: skip
     return Result(msg, warnings, {"clusters": cw, "markers": use, "parts": parts})
 
 
-def keep_part_kinds(ob, parts) -> list:
-    """The parts with the kind the user gave any of them (ob.facelbs.parts, matched by first vertex and
-    size) kept, and that list rewritten from them."""
+def _fingerprint(w) -> list:
+    """Two numbers that change with any change of a group's weights (as stored: float32 in [0, 1])."""
+    w = np.clip(np.asarray(w, dtype=np.float32), 0.0, 1.0).astype(np.float64)
+    return [float(w.sum()), float(w @ np.sin(np.arange(len(w), dtype=np.float64)))]
+
+
+def remember_written(ob, written, kept=()) -> None:
+    """Record what Build Clusters wrote into each group ({name: (N,) weights}); the kept groups' records stay."""
     s = ob.facelbs
-    chosen = {(p.first_vertex, p.n_vertices): p.kind for p in s.parts if p.kind != p.found}
+    old = json.loads(s.written_groups) if s.written_groups else {}
+    s.written_groups = json.dumps({**{g: old[g] for g in kept if g in old},
+                                   **{g: _fingerprint(w) for g, w in written.items()}})  # fmt: skip
+
+
+def painted_groups(ob, names) -> set:
+    """The groups among names that differ from what Build Clusters last wrote into them: the user's strokes
+    (a group it has no record of, as in a file from before the records, counts as its own)."""
+    old = json.loads(ob.facelbs.written_groups) if ob.facelbs.written_groups else {}
+    have = [g for g in names if g in old and g in ob.vertex_groups]
+    if not have:
+        return set()
+    w = vgroups.read_groups(ob, have)
+    return {g for i, g in enumerate(have) if not np.allclose(_fingerprint(w[:, i]), old[g], rtol=1e-9, atol=1e-9)}
+
+
+def jaw_share(cw, rest, tris, parts, jaw_idx, up, bound) -> np.ndarray | None:
+    """(N,) the skin's share of the jaw (core.deform.jaw.skin_share; the parts on the skin take the skin's
+    share where they sit), or None: no parts on the jaw, or weights that are not SMOOTH's."""
+    if cw.field is None or not any(p.kind == corejaw.JAW for p in parts):
+        return None
+    share = corejaw.skin_share(cw.field, rest[cw.centroid_index], jaw_idx, up)
+    return headparts.bind_to_skin(share[:, None], rest, tris, parts)[:, 0] if bound else share
+
+
+def apply_part_kinds(ob, parts) -> list:
+    """The parts with the kind the user gave any of them (ob.facelbs.parts, matched by first vertex and
+    size); each part's kind as found is kept in its ``found``."""
+    chosen = {(p.first_vertex, p.n_vertices): p.kind for p in ob.facelbs.parts if p.kind != p.found}
+    for part in parts:
+        part.found = part.kind
+        key = (int(part.vertices[0]), len(part.vertices))
+        if key in chosen:
+            part.kind, part.why = chosen[key], f"set by you ({part.found.lower()} by its geometry)"
+    return parts
+
+
+def keep_part_kinds(ob, parts) -> list:
+    """The parts with the kind the user gave any of them kept (apply_part_kinds), and the list of parts
+    (ob.facelbs.parts) rewritten from them."""
+    s = ob.facelbs
+    parts = apply_part_kinds(ob, parts)
     s.parts.clear()
     if len(parts) < 2:
         return parts
     for part in parts:
-        found = part.kind
-        key = (int(part.vertices[0]), len(part.vertices))
-        if key in chosen:
-            part.kind, part.why = chosen[key], f"set by you ({found.lower()} by its geometry)"
         item = s.parts.add()
-        item.name, item.found, item.kind = part.name, found, part.kind
-        item.first_vertex, item.n_vertices = key
+        item.name, item.found, item.kind = part.name, part.found, part.kind
+        item.first_vertex, item.n_vertices = int(part.vertices[0]), len(part.vertices)
     return parts
 
 

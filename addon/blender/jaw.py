@@ -1,7 +1,9 @@
-"""The jaw in the bake: the parts that ride on it (vertex group FaceLBS.Jaw, written by Build Clusters)
-and the markers that measure it (ob.facelbs.jaw_markers) -> four more channels for the bake's keys,
-"FaceLBS.Jaw rot X.<axis>" ... "FaceLBS.Jaw move.<axis>", whose mix is the jaw's rigid motion exactly
-(core.deform.jaw). Their weights are computed from the rest positions, not read from a group."""
+"""The jaw in the bake: the parts that ride on it and the skin's share of it (vertex group FaceLBS.Jaw,
+written by Build Clusters: 1 on the parts, the share on the skin) and the markers that measure it
+(ob.facelbs.jaw_markers) -> four more channels for the bake's keys, "FaceLBS.Jaw rot X.<axis>" ...
+"FaceLBS.Jaw move.<axis>", whose mix is the jaw's rigid motion times the group's weight (core.deform.jaw),
+and the markers' motion less their share of it. The channels' weights are computed from the rest
+positions and the group, not read from a group of their own."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import numpy as np
 
 from ..core.capture.names import parse_marker_list
 from ..core.deform import jaw as corejaw
+from ..core.deform import weights
 from . import vgroups
 from .faceobjects import feature_points, key_name, local_positions, marker_empties, rest_positions
 
@@ -39,8 +42,9 @@ class JawChannels:
 
 def extend(ob, names, dF, plan, groups=None, markers=None) -> tuple:
     """(names, dF, plan, groups, markers, JawChannels) with the jaw's channels added when the face has jaw
-    parts and markers: names + CHANNELS, dF (F, M + 4, 3) with the fitted motion, plan + their (j, axis,
-    pseudo group), and an incremental bake's groups / markers with the channels where what they read
+    parts and markers: names + CHANNELS, dF (F, M + 4, 3): the markers' motion less their share of the
+    jaw's (their feature points' weight in FaceLBS.Jaw), then the fitted motion; plan + the channels' (j,
+    axis, pseudo group), and an incremental bake's groups / markers with what changes when what they read
     changed (a jaw marker's curve, the FaceLBS.Jaw group; None stays None: the whole bake). Unchanged
     otherwise (no channels)."""
     idx = [j for j in jaw_marker_indices(ob, names) if np.isfinite(dF[:, j]).all()]
@@ -58,10 +62,19 @@ def extend(ob, names, dF, plan, groups=None, markers=None) -> tuple:
     w = corejaw.jaw_weights(rest, member, centre).astype(np.float32)
     channels = JawChannels({key_name(c, a): REACH for c in corejaw.CHANNELS for a in range(3)},
                            {g: w[:, b] for b, g in enumerate(_PSEUDO)})  # fmt: skip
+    # The skin moves by its share of the jaw: the markers' weights carry what is left of their motion.
+    have = [j for j, n in enumerate(names) if n in fps]
+    fpv = weights.nearest_vertices(rest, local_positions(ob, [fps[names[j]] for j in have]))
+    shares = np.zeros(len(names))
+    shares[have] = member[fpv]
+    points = np.zeros((len(names), 3))
+    points[have] = rest[fpv]
+    dF = corejaw.residual_offsets(dF, off, points, shares, centre)
     if markers is not None and {names[j] for j in idx} & set(markers):
-        markers = set(markers) | set(corejaw.CHANNELS)
+        markers = set(markers) | set(corejaw.CHANNELS) | {n for n, sh in zip(names, shares) if sh > 0}
     if groups is not None and JAW_GROUP in groups:
         groups = set(groups) | set(_PSEUDO)
+        markers = set(markers or ()) | set(names)  # a share painted at a feature point changes its marker's curve
     m = len(names)
     extra = [(m + b, a, g) for b, g in enumerate(_PSEUDO) for a in range(3)]
     names = list(names) + list(corejaw.CHANNELS)
@@ -85,12 +98,15 @@ def group_weights(ob, gnames, computed=None) -> np.ndarray:
     return W
 
 
-def write_jaw_group(ob, parts) -> int:
-    """The FaceLBS.Jaw group: weight 1 on the parts that ride on the jaw (none: the group goes); their count."""
+def write_jaw_group(ob, parts, skin=None, keep=False) -> int:
+    """The FaceLBS.Jaw group: weight 1 on the parts that ride on the jaw and the skin's share (N,) of it if
+    given (no jaw parts: the group goes; keep: the group stays as it is); the number of jaw parts."""
     on = [p.vertices for p in parts if p.kind == corejaw.JAW]
+    if keep and on:
+        return len(on)
     vgroups.remove_groups(ob, [JAW_GROUP])
     if on:
-        w = np.zeros(len(ob.data.vertices))
+        w = np.zeros(len(ob.data.vertices)) if skin is None else np.array(skin, dtype=np.float64)
         w[np.concatenate(on)] = 1.0
         vgroups.write_groups(ob, {JAW_GROUP: w})
     return len(on)

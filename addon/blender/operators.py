@@ -9,6 +9,7 @@ from ..core.errors import FaceLBSError
 from . import options_ui, pipeline
 from .clusters import FALLOFF, METHOD
 from .props import FALLOFF_ITEMS, METHOD_ITEMS
+from .smoothing import RINGS, marker_groups
 
 
 def _track_glob() -> str:
@@ -132,6 +133,11 @@ class FACELBS_OT_build_clusters(FaceOperator, bpy.types.Operator):
     mask_group: StringProperty(
         name="Mask Group", description="Only vertices in this vertex group are clustered (empty: all)"
     )
+    replace_painted: BoolProperty(
+        name="Replace Painted",
+        default=False,
+        description="Rebuild the groups you painted too (off: a group you painted since it was built stays)",
+    )
 
     def draw(self, context):
         layout = self.layout
@@ -142,11 +148,43 @@ class FACELBS_OT_build_clusters(FaceOperator, bpy.types.Operator):
             layout.prop_search(self, "mask_group", ob, "vertex_groups")
         else:
             layout.prop(self, "mask_group")
+        layout.prop(self, "replace_painted")
 
     def run(self, context, ob):
-        return pipeline.build_clusters(
-            ob, method=self.method, falloff=self.falloff, mask_group=self.mask_group, context=context
-        )
+        return pipeline.build_clusters(ob, method=self.method, falloff=self.falloff, mask_group=self.mask_group,
+                                       replace_painted=self.replace_painted, context=context)  # fmt: skip
+
+
+class FACELBS_OT_smooth_weights(FaceOperator, bpy.types.Operator):
+    """Smooth the FP groups you painted as Build Clusters smooths its own: the feature points kept, weights in
+    [0, 1] summing to at most 1, nothing across the lip gap or onto another part; the take re-baked"""
+
+    bl_idname = "facelbs.smooth_weights"
+    bl_label = "Smooth Weights"
+
+    which: EnumProperty(
+        name="Groups",
+        items=(
+            ("ACTIVE", "Active Group", "The active vertex group (a marker's FP group)"),
+            ("ALL", "All Groups", "Every FP group of the track's markers"),
+        ),
+        default="ACTIVE",
+    )
+    rings: FloatProperty(
+        name="Reach", default=RINGS, min=0.25, soft_max=8.0, description="How far the smoothing reaches, in edge rings"
+    )
+
+    def run(self, context, ob):
+        groups = None
+        if self.which == "ACTIVE":
+            g = ob.vertex_groups.active
+            if g is None or g.name not in marker_groups(ob):
+                raise FaceLBSError(
+                    "the active vertex group is not a marker's FP group: pick one (Object Data > Vertex Groups) "
+                    "or smooth all groups"
+                )
+            groups = [g.name]
+        return pipeline.smooth_weights(ob, groups=groups, rings=self.rings)
 
 
 class FACELBS_OT_bake(FaceOperator, bpy.types.Operator):
@@ -245,6 +283,7 @@ CLASSES = (
     FACELBS_OT_import_track,
     FACELBS_OT_snap_feature_points,
     FACELBS_OT_build_clusters,
+    FACELBS_OT_smooth_weights,
     FACELBS_OT_bake,
     FACELBS_OT_solve_shapes,
     FACELBS_OT_set_take,

@@ -144,6 +144,9 @@ class FACELBS_PT_main(bpy.types.Panel):
         if s.n_groups:
             mask = f", mask {s.built_mask_group}" if s.built_mask_group else ""
             box.label(text=f"{s.built_falloff or s.cluster_falloff}, {s.n_groups} groups{mask}")
+            row = box.row(align=True)
+            row.operator("facelbs.smooth_weights", text="Smooth Active", icon="MOD_SMOOTH").which = "ACTIVE"
+            row.operator("facelbs.smooth_weights", text="All", icon="MOD_SMOOTH").which = "ALL"
             if len(s.parts):
                 box.label(text=f"{len(s.parts)} parts: change a kind, then Build Clusters again")
                 box.template_list("FACELBS_UL_parts", "", s, "parts", s, "part_index", rows=3)

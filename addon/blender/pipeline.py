@@ -4,7 +4,8 @@ through here. Each step is a room of its own; this module is their one documente
 - import_track(ob, path, options=None, **options) / import_track_data(ob, track, ...): marker empties
   (keyed location) + feature-point empties; gaps left after clean-up stored per marker (importer)
 - snap_feature_points / build_clusters: vertex groups FP.<marker>[.X/.Y/.Z] (clusters); has_clusters: built for
-  every marker of the track
+  every marker of the track; smooth_weights: the groups the user painted smoothed as the clusters' own
+  (smoothing)
 - bake: shape keys FaceLBS.<marker>.<axis> + their value curves in the take's own action
   FaceLBS.<take> on the Key (bake, takes)
 - solve_shapes: the take onto the face's own shape keys (weights keyed in the take's action), the
@@ -51,6 +52,7 @@ from .faceobjects import (
 from .importer import import_track, import_track_data
 from .merge import merge_take
 from .shapes import add_keys, candidate_keys, solve_shapes, visible_keys
+from .smoothing import smooth_weights
 from .takes import active_take, find_take, remove_take, set_take
 
 __all__ = [
@@ -95,6 +97,7 @@ __all__ = [
     "scene_rate_for",
     "set_snapping",
     "set_take",
+    "smooth_weights",
     "snap_feature_points",
     "solve_shapes",
     "visible_keys",

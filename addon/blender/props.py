@@ -26,7 +26,13 @@ FALLOFF_ITEMS = (
     (
         "SMOOTH",
         "Smooth",
-        "Seam-free weights over the surface, 1 at the marker's own feature point: one group FP.<marker>",
+        "Seam-free weights over the surface, smooth down to a vertex, 1 at the marker's own feature point; "
+        "on a head with a jaw, the skin's share of it: one group FP.<marker>",
+    ),
+    (
+        "SHEPARD",
+        "Shepard",
+        "Smooth's weights before their diffusion (FaceLBS's first seam-free weights): one group FP.<marker>",
     ),
 )
 METHOD_ITEMS = (
@@ -240,6 +246,9 @@ class FACELBS_PG_settings(bpy.types.PropertyGroup):
     built_falloff: StringProperty(name="Built Falloff")
     built_mask_group: StringProperty(name="Built Mask")
     n_groups: IntProperty(name="Groups", min=0)
+    # What Build Clusters wrote into each group (JSON: a fingerprint per group): one that no longer matches
+    # was painted, and the next Build Clusters keeps it unless told to replace painted groups.
+    written_groups: StringProperty(options={"HIDDEN"})
 
     # Bake (step 4)
     n_keys: IntProperty(name="Shape Keys", min=0)

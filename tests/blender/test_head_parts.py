@@ -79,7 +79,7 @@ def test_the_jaw_carries_the_lower_teeth(scene, shared_data, take):
     assert "the jaw's 17 parts follow Chin, Chin_R1, Chin_R2, Chin_L1, Chin_L2" in res.message
     baked = pipeline.bake(ob)
     assert len([n for n in baked.info["keys"] if n.startswith("FaceLBS.Jaw ")]) == 12
-    assert "12 of them move the parts on the jaw rigidly" in baked.message
+    assert "12 of them move the parts on the jaw rigidly and the skin by its share" in baked.message
     parts, rest = res.info["parts"], pipeline.rest_positions(ob)
     ev = sampled_coords(ob)
     rigid = [p for p in parts if p.kind in (RIGID, JAW)]
@@ -108,8 +108,9 @@ def test_the_jaw_carries_the_lower_teeth(scene, shared_data, take):
 
 
 def test_the_skin_moves_as_the_skin_alone(scene, shared_data):
-    """The parts change nothing on the skin: ICT's head with every other island deleted (a one-island head
-    of the same skin, same take and alignment) bakes the same skin motion."""
+    """The parts change nothing on the skin but its share of the jaw: ICT's head with every other island
+    deleted (a one-island head of the same skin, same take and alignment) gets the same groups, and bakes
+    the same skin motion once the head's FaceLBS.Jaw group holds the parts alone."""
     import bmesh
 
     ob = face_with_take(shared_data, ICT)
@@ -117,7 +118,15 @@ def test_the_skin_moves_as_the_skin_alone(scene, shared_data):
     pipeline.bake(ob)
     skin = res.info["parts"][0].vertices
     assert res.info["parts"][0].kind == SKIN and np.array_equal(skin, np.arange(len(skin)))
+    groups = [f"FP.{m}" for m in res.info["markers"]]
+    w_parts = vgroups.read_groups(ob, groups)[skin]
+    share = vgroups.read_groups(ob, [JAW_GROUP])[:, 0]
+    assert 0.5 < share[skin].max() <= 1.0 and (share[skin] > 0).mean() > 0.1  # the jaw moves the skin too
+    with_share = sampled_coords(ob, 12)[:, skin]
+    vgroups.write_groups(ob, {JAW_GROUP: np.where(np.arange(len(share)) < len(skin), 0.0, share)})
+    pipeline.bake(ob)
     with_parts = sampled_coords(ob, 12)[:, skin]
+    assert np.abs(with_share - with_parts).max() > 0.1  # cm: what the share adds to an opening jaw
     bm = bmesh.new()
     bm.from_mesh(ob.data)
     bm.verts.ensure_lookup_table()
@@ -126,6 +135,7 @@ def test_the_skin_moves_as_the_skin_alone(scene, shared_data):
     bm.free()
     alone = pipeline.build_clusters(ob)
     assert len(alone.info["parts"]) == 1 and JAW_GROUP not in ob.vertex_groups
+    assert np.abs(vgroups.read_groups(ob, groups) - w_parts).max() < 1e-6
     pipeline.bake(ob)
     assert np.abs(sampled_coords(ob, 12) - with_parts).max() < 1e-5 * 48
 

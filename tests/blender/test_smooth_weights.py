@@ -113,3 +113,93 @@ def test_surface_methods_on_a_point_cloud_say_why(scene, tmp_path):
             bpy.ops.facelbs.build_clusters(method=method, falloff=falloff)
     assert not any(g.name.startswith("FP.") for g in ob.vertex_groups)  # nothing half-built
     assert bpy.ops.facelbs.build_clusters(method="EUCLIDEAN", falloff="LINEAR") == {"FINISHED"}
+
+
+def _lap_p99(w, e):
+    """p99 over vertices of |w - mean of the neighbours'| (per column, then the largest)."""
+    n = len(w)
+    total, count = np.zeros_like(w), np.zeros(n)
+    for a, b in ((0, 1), (1, 0)):
+        np.add.at(total, e[:, a], w[e[:, b]])
+        np.add.at(count, e[:, a], 1.0)
+    lap = np.abs(w - total / np.maximum(count, 1)[:, None])
+    return float(np.percentile(lap, 99, axis=0).max())
+
+
+def _edges(ob):
+    me = ob.data
+    e = np.empty(2 * len(me.edges), np.int32)
+    me.edges.foreach_get("vertices", e)
+    return e.reshape(-1, 2)
+
+
+def _painted_face(scene, tmp_path):
+    """A 30x30 grid face, 6 markers, SMOOTH clusters built and baked, one group painted over with noise."""
+    ob = make_face(scene, n=30)
+    rest = mesh_coords(ob)
+    names, pos = synthetic_track(rest, n_markers=6, n_frames=8, amplitude=0.04, seed=7)
+    _import(ob, tmp_path, names, pos)
+    assert bpy.ops.facelbs.build_clusters() == {"FINISHED"}
+    assert bpy.ops.facelbs.bake() == {"FINISHED"}
+    g = f"FP.{names[2]}"
+    w = vgroups.read_groups(ob, [g])[:, 0].astype(np.float64)
+    strokes = np.where(w > 0, np.clip(w + np.random.default_rng(1).uniform(-0.25, 0.25, len(w)), 0, 1), 0)
+    fp = pipeline.snap_feature_points(ob).info["vertices"]
+    strokes[fp] = w[fp]  # the painter left the feature points as they were
+    vgroups.write_groups(ob, {g: strokes})
+    return ob, rest, names, pos, g, strokes
+
+
+def test_build_clusters_keeps_the_groups_you_painted(scene, tmp_path):
+    ob, _rest, names, _pos, g, strokes = _painted_face(scene, tmp_path)
+    other = f"FP.{names[0]}"
+    before = vgroups.read_groups(ob, [other])[:, 0]
+    res = pipeline.build_clusters(ob)
+    assert f"kept 1 groups you painted ({g})" in res.message
+    np.testing.assert_array_equal(vgroups.read_groups(ob, [g])[:, 0], strokes.astype(np.float32))
+    np.testing.assert_array_equal(vgroups.read_groups(ob, [other])[:, 0], before)  # rebuilt as it was
+    # Still painted on the next build; Replace Painted rebuilds it.
+    assert "kept 1 groups" in pipeline.build_clusters(ob).message
+    assert bpy.ops.facelbs.build_clusters(replace_painted=True) == {"FINISHED"}
+    rebuilt = vgroups.read_groups(ob, [g])[:, 0]
+    assert not np.array_equal(rebuilt, strokes.astype(np.float32))
+    assert "kept" not in pipeline.build_clusters(ob).message
+
+
+@pytest.mark.parametrize("which", ["ACTIVE", "ALL"])
+def test_smooth_weights_smooths_your_strokes_within_the_rules(scene, tmp_path, which):
+    ob, rest, names, pos, g, strokes = _painted_face(scene, tmp_path)
+    groups = [f"FP.{m}" for m in names]
+    e = _edges(ob)
+    before = vgroups.read_groups(ob, groups).astype(np.float64)
+    ob.vertex_groups.active_index = ob.vertex_groups[g].index
+    assert bpy.ops.facelbs.smooth_weights(which=which) == {"FINISHED"}
+    assert ob.vertex_groups.active.name == g
+    after = vgroups.read_groups(ob, groups).astype(np.float64)
+    j = groups.index(g)
+    assert _lap_p99(after[:, [j]], e) < 0.5 * _lap_p99(before[:, [j]], e)
+    fp = pipeline.snap_feature_points(ob).info["vertices"]
+    np.testing.assert_allclose(after[fp], np.eye(len(names)), atol=1e-6)  # the feature points held
+    assert after.min() >= 0 and after.max() <= 1 and after.sum(axis=1).max() <= 1 + 1e-5
+    if which == "ACTIVE":  # the other groups as they were
+        np.testing.assert_array_equal(np.delete(after, j, axis=1), np.delete(before, j, axis=1))
+    # The take re-baked on the smoothed weights: exactly sum_j w_j dF_j.
+    dF = lbs.marker_offsets(pos, 0)
+    ref = rest + lbs.offsets(after[:, :, None], dF[5])
+    np.testing.assert_allclose(evaluated_coords(ob, scene.frame_start + 5), ref, atol=1e-5)
+    n = 1 if which == "ACTIVE" else len(names)  # smoothed groups are yours: the next build keeps them
+    assert f"kept {n} groups you painted" in pipeline.build_clusters(ob).message
+
+
+def test_smooth_weights_says_what_is_wrong(scene, tmp_path):
+    ob, *_ = _painted_face(scene, tmp_path)
+    ob.vertex_groups.new(name="Mine")
+    ob.vertex_groups.active_index = ob.vertex_groups["Mine"].index
+    with pytest.raises(RuntimeError, match="not a marker's FP group"):
+        bpy.ops.facelbs.smooth_weights(which="ACTIVE")
+    from addon.core.errors import FaceLBSError
+
+    with pytest.raises(FaceLBSError, match="'Mine' is not a group of a marker"):
+        pipeline.smooth_weights(ob, groups=["Mine"])
+    with pytest.raises(FaceLBSError, match="above 0 rings"):
+        pipeline.smooth_weights(ob, rings=0)

@@ -1,7 +1,13 @@
 """The jaw: which rigid parts of a head ride on it (the lower teeth, gums and tongue), which feature points
 measure it (chin and jaw), its rigid motion per frame fitted to them, and that motion as four LBS
 channels whose sum is exactly the rigid transform: v' = v + (R - I)(v - c) + (R c + t - c) is linear in
-the columns of R - I and in the move, so shape keys carry it with no bone and without bending a tooth."""
+the columns of R - I and in the move, so shape keys carry it with no bone and without bending a tooth.
+
+The skin has a share of the jaw too (skin_share, J in [0, 1]: chin and lower lip, fading over the cheeks
+below the mouth corners and down the neck), as a production rig's jaw weights: the skin moves by
+J(v) (R v + t - v) plus the markers' offsets less what the jaw already moves their feature points by
+(residual_offsets), so an opening jaw carries the chin and the lip's inner side and the markers still
+land exactly on their feature points."""
 
 from __future__ import annotations
 
@@ -11,6 +17,7 @@ import numpy as np
 
 from ..transforms import best_rotation
 from .parts import JAW, RIGID
+from .surface_weights import MarkerField, smoothstep
 
 # Marker names that say the jaw; without them, the feature points in the lowest LOW_SHARE of the feature
 # points' height measure it.
@@ -30,6 +37,13 @@ _UPPER_NAMES = re.compile(r"upper|top|maxill", re.IGNORECASE)
 # move 0.7x, and the lower teeth 0.55x.
 PRIOR = 1.0
 CHANNELS = ("Jaw rot X", "Jaw rot Y", "Jaw rot Z", "Jaw move")
+# The skin's share of the jaw at a feature point, by its height: 1 at the jaw markers' mean height and
+# below, 0 from RAMP of the feature points' height above it (about the nose's base), smooth between; the
+# mouth corners and the cheeks below them about half, as in a production rig's jaw weights.
+RAMP = 0.35
+# The share fades beyond the marker net over a run twice the weights' (full to 0.5 marker spacings from
+# the nearest marker, none beyond 2.5): the skin under the jaw line stretches over a longer run.
+SHARE_FADE = (0.5, 2.5)
 
 
 def jaw_markers(names, feature_points, up) -> np.ndarray:
@@ -125,3 +139,36 @@ def rigid_misfit(rest, moved) -> np.ndarray:
     fit = np.einsum("fab,nb->fna", rot, rest) + t[:, None]
     size = float(np.linalg.norm(np.ptp(rest, axis=0))) or 1.0
     return np.linalg.norm(moved - fit, axis=2).max(axis=1) / size
+
+
+def marker_shares(feature_points, jaw_idx, up) -> np.ndarray:
+    """(M,) the jaw's share of the skin at each feature point (RAMP: by height along up); zeros without jaw
+    markers."""
+    h = np.asarray(feature_points, dtype=np.float64) @ np.asarray(up, dtype=np.float64)
+    jaw_idx = np.asarray(jaw_idx, dtype=np.int64)
+    if not len(jaw_idx) or not len(h) or np.ptp(h) <= 0:
+        return np.zeros(len(h))
+    low = h[jaw_idx].mean()
+    return smoothstep((low + RAMP * np.ptp(h) - h) / (RAMP * np.ptp(h)))
+
+
+def skin_share(field: MarkerField, feature_points, jaw_idx, up) -> np.ndarray:
+    """(N,) the jaw's share J of each vertex the markers' weights reach (field: the SMOOTH weights'
+    MarkerField; feature_points (M, 3) at its sources): the markers' shares spread as their weights spread
+    motion, fading beyond the net over SHARE_FADE; exactly each marker's share at its feature point."""
+    return np.clip(field.interpolate(marker_shares(feature_points, jaw_idx, up), fade=SHARE_FADE)[:, 0], 0.0, 1.0)
+
+
+def motion_at(offsets, points, centre) -> np.ndarray:
+    """(F, K, 3): the rigid motion of the channels' offsets (F, 4, 3) (jaw_offsets) at points (K, 3)."""
+    d = np.asarray(points, dtype=np.float64) - np.asarray(centre, dtype=np.float64)
+    return np.einsum("kb,fba->fka", np.concatenate([d, np.ones((len(d), 1))], axis=1), offsets)
+
+
+def residual_offsets(dF, offsets, points, shares, centre) -> np.ndarray:
+    """dF (F, M, 3) less each marker's share (M,) of the jaw's motion at its feature point (points (M, 3)):
+    what the markers' weights carry once the jaw's channels move the skin by its share."""
+    shares = np.asarray(shares, dtype=np.float64)
+    if not shares.any():
+        return np.asarray(dF, dtype=np.float64)
+    return dF - shares[None, :, None] * motion_at(offsets, points, centre)

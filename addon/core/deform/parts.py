@@ -32,13 +32,15 @@ _RIGID_NAMES = re.compile(r"teeth|tooth|tongue|gum|sclera|iris|cornea|pupil|eyeb
 @dataclass
 class Part:
     """One mesh island: kind SKIN / ON_SKIN / RIGID, name (its most common material or group name, else
-    'part N'), vertices (indices), open (share of them on an open edge), why it got its kind."""
+    'part N'), vertices (indices), open (share of them on an open edge), why it got its kind, and found:
+    the kind its geometry gave ('' until a user's choice was weighed against it)."""
 
     name: str
     kind: str
     vertices: np.ndarray
     open: float
     why: str
+    found: str = ""
 
 
 def islands(n_verts, edges) -> np.ndarray:

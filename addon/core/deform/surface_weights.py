@@ -19,12 +19,24 @@ SMOOTH weights are a compactly supported, interpolating partition of unity
 
 so every w_j is continuous, in [0, 1], zero beyond R_j (local), exactly 1 at its
 own feature point, and the weights sum to g(v) <= 1: to 1 where a marker is
-within half its radius, fading to 0 outside the marker net. The parameters
-were chosen on synthetic fields (geodesic bumps, a jaw rotation) and a mirrored
-smile over many marker placements, and are the same for every mesh and target.
+within half its radius, fading to 0 outside the marker net. These are the
+SHEPARD weights (what SMOOTH was before the diffusion below).
+
+SMOOTH weights (diffused_weights) start from the same partition W_j without
+that fade, let the rest fade by the distance to the nearest marker in units of
+the markers' own spacing S (full up to S, none beyond 2 S: the inner lips and
+the sparse cheeks stay inside the net), then diffuse every column over the
+surface, (I + rho^2 L) w = w0 with L the graph Laplacian of the edges and the
+feature points held (rho = 2 edge rings). The diffusion takes out what the
+Shepard form leaves at the scale of a vertex (the zigzag of edge-path
+distances, the kink at a support's edge): the weights stay in [0, 1], sum to
+at most 1, exactly 1 / 0 at the feature points, local, and never cross a gap
+the surface has no edges over.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -34,6 +46,13 @@ NEIGHBOURS = 6  # support radius: distance to the k-th nearest other marker
 POWER = 2.0  # inverse-distance exponent: weight ~ 1 - c d^2 near the own marker
 TAU = 0.5  # full weight where some marker is within TAU of its radius
 _LIMIT_FACTOR = 2.5  # first Dijkstra limit: this times the Euclidean k-th neighbour distance
+# SMOOTH: full weight up to FADE[0] marker spacings from the nearest marker, none beyond FADE[1].
+FADE = (1.0, 2.0)
+RINGS = 2.0  # the diffusion's reach in edge rings (rho): vertex-scale noise goes, the face's shape stays
+# Below this a diffused weight is 0: a group covers its marker's neighbourhood, not the whole island.
+FLOOR = 1e-3
+REACH = 6  # rings a column may grow by in the diffusion (3 rho): its tail shrinks 0.6x a ring from near 0
+_CG_TOL = 1e-7  # relative residual of the diffusion's solve (weights are stored as float32)
 
 
 def _as_index_array(a, cols, n, what):
@@ -179,7 +198,8 @@ def marker_distances(verts, graph, sources, method="GEODESIC", neighbours=NEIGHB
 
 
 def smooth_weights(dist, radius, sources, power=POWER, tau=TAU) -> np.ndarray:
-    """(n, m) SMOOTH weights from marker distances and support radii (see the module doc)."""
+    """(n, m) SHEPARD weights from marker distances and support radii (see the module doc); tau 1: no
+    rest fade."""
     dist = np.asarray(dist, dtype=np.float64)
     radius = np.asarray(radius, dtype=np.float64)
     sources = np.asarray(sources, dtype=np.int64)
@@ -198,9 +218,9 @@ def smooth_weights(dist, radius, sources, power=POWER, tau=TAU) -> np.ndarray:
     if at.any():
         z = zero[at].astype(np.float64)
         w[at] = z / z.sum(axis=1, keepdims=True)
-    cover = 1.0 - r.min(axis=1) if m else np.zeros(n)
-    s = np.clip(cover / (1.0 - tau), 0.0, 1.0)
-    w *= (s * s * (3.0 - 2.0 * s))[:, None]
+    if tau < 1.0:  # tau 1: no rest fade (the partition alone)
+        cover = 1.0 - r.min(axis=1) if m else np.zeros(n)
+        w *= smoothstep(cover / (1.0 - tau))[:, None]
     # The feature points themselves: exactly their own marker.
     own = np.flatnonzero(keep)
     w[sources[own]] = 0.0
@@ -209,7 +229,167 @@ def smooth_weights(dist, radius, sources, power=POWER, tau=TAU) -> np.ndarray:
 
 
 def surface_weights(verts, sources, edges=None, tris=None, mask=None, method="GEODESIC") -> np.ndarray:
-    """(n, m) SMOOTH weights of markers at vertex indices ``sources`` (the whole pipeline)."""
+    """(n, m) SHEPARD weights of markers at vertex indices ``sources`` (the whole pipeline)."""
     graph = mesh_graph(verts, edges, tris, mask)
     dist, radius = marker_distances(verts, graph, sources, method=method)
     return smooth_weights(dist, radius, sources)
+
+
+def smoothstep(s) -> np.ndarray:
+    """3 s^2 - 2 s^3 of s clipped to [0, 1]: 0 and 1 with zero slope at the ends."""
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * (3.0 - 2.0 * s)
+
+
+def partition(dist, radius, sources, power=POWER) -> np.ndarray:
+    """(n, m) the Shepard weights W_j without a rest fade: they sum to 1 wherever some marker's support
+    reaches (0 beyond every support), exactly 1 / 0 at the feature points."""
+    return smooth_weights(dist, radius, sources, power=power, tau=1.0)
+
+
+def marker_spacing(dist, sources) -> float:
+    """The median over the markers of the distance to the nearest other reachable marker (inf: none)."""
+    sources = np.asarray(sources, dtype=np.int64)
+    keep = _unique_owner(sources)
+    mm = np.asarray(dist, dtype=np.float64)[sources][:, keep][keep]
+    np.fill_diagonal(mm, np.inf)
+    near = mm.min(axis=1) if mm.size else np.zeros(0)
+    near = near[np.isfinite(near)]
+    return float(np.median(near)) if len(near) else np.inf
+
+
+def rest_fade(dist, spacing, fade=FADE) -> np.ndarray:
+    """(n,) 1 within fade[0] spacings of the nearest marker, 0 beyond fade[1], smooth between (one
+    marker alone: 1 on all it reaches)."""
+    near = np.min(np.asarray(dist, dtype=np.float64), axis=1) if np.ndim(dist) == 2 and dist.shape[1] else None
+    if near is None:
+        return np.zeros(len(dist))
+    if not np.isfinite(spacing):
+        return np.isfinite(near).astype(np.float64)
+    inner, outer = fade[0] * spacing, fade[1] * spacing
+    return smoothstep((outer - near) / (outer - inner))
+
+
+def _adjacency(graph):
+    import scipy.sparse as sp
+
+    a = sp.csr_matrix(graph, copy=True)
+    a.data[:] = 1.0
+    return a
+
+
+def diffuse(values, graph, held, rings=RINGS, reach=REACH) -> np.ndarray:
+    """values (n, k) diffused over the graph's edges, (I + rings^2 L) x = values with L the graph
+    Laplacian, the rows ``held`` (vertex indices) kept as they are. Each column is solved on where it
+    is non-zero grown by ``reach`` edge rings (0 beyond: the diffusion's own tail has died out there,
+    and the column stays local); vertices without edges keep their values. All the columns' systems
+    side by side in one conjugate-gradient solve (I + rho^2 L is well conditioned: a few dozen steps)."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    x = np.array(values, dtype=np.float64, copy=True)
+    one = x.ndim == 1
+    if one:
+        x = x[:, None]
+    adj = _adjacency(graph)
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    free = deg > 0
+    free[np.asarray(held, dtype=np.int64)] = False
+    if rings <= 0 or not free.any():
+        return x[:, 0] if one else x
+    lam = float(rings) ** 2
+    grown = x != 0.0 if np.isfinite(reach) else np.ones(x.shape, dtype=bool)  # inf: the whole surface
+    for _ in range(int(reach) if np.isfinite(reach) else 0):
+        grown |= (adj @ grown.astype(np.float32)) > 0
+    grown &= free[:, None]
+    rows, cols = np.nonzero(grown.T)  # column-major: each column's unknowns together
+    if not len(rows):
+        return x[:, 0] if one else x
+    at = np.full(grown.shape, -1, dtype=np.int64)
+    at[cols, rows] = np.arange(len(rows))
+    # The held rows enter the free ones' equations as a fixed right-hand side.
+    b = x[cols, rows] + lam * (adj @ np.where(free[:, None], 0.0, x))[cols, rows]
+    a = adj[cols].tocoo()  # each unknown's neighbours: (unknown, vertex)
+    nb = at[a.col, rows[a.row]]
+    keep = nb >= 0
+    diag = 1.0 + lam * deg[cols]
+    off = sp.csr_matrix((-lam * a.data[keep], (a.row[keep], nb[keep])), shape=(len(rows), len(rows)))
+    system = off + sp.diags(diag)
+    jacobi = LinearOperator(system.shape, matvec=lambda v: v / diag, dtype=np.float64)
+    x[cols, rows], _info = cg(system, b, x0=x[cols, rows], rtol=_CG_TOL, M=jacobi, maxiter=500)
+    return x[:, 0] if one else x
+
+
+def settle(w, sources, floor=FLOOR, total=None) -> np.ndarray:
+    """Weights (n, m) made what a group may hold: in [0, 1], 0 below ``floor``, each row summing to
+    ``total`` (n,) if given (what the dropped ones held goes to the others) and to at most 1, and the
+    feature points exactly their own marker (sources: each marker's vertex)."""
+    w = np.clip(np.asarray(w, dtype=np.float64), 0.0, 1.0)
+    w[w < floor] = 0.0
+    have = w.sum(axis=1, keepdims=True)
+    want = np.minimum(have, 1.0) if total is None else np.clip(np.asarray(total, dtype=np.float64)[:, None], 0.0, 1.0)
+    w = np.divide(w * want, have, out=w, where=have > 0)
+    sources = np.asarray(sources, dtype=np.int64)
+    own = np.flatnonzero(_unique_owner(sources))
+    w[sources[own]] = 0.0
+    w[sources[own], own] = 1.0
+    return w
+
+
+@dataclass
+class MarkerField:
+    """What the SMOOTH weights are made from, kept for other fields over the same markers (the jaw's
+    share of the skin): the graph of the mesh's own edges the diffusion runs over (mesh_graph without
+    the triangles' diagonals: smooth along the edges a face is shaded over), the markers' vertices
+    (m,), their distances (n, m) and support radii (m,) (marker_distances)."""
+
+    graph: object
+    sources: np.ndarray
+    dist: np.ndarray
+    radius: np.ndarray
+
+    @property
+    def spacing(self) -> float:
+        return marker_spacing(self.dist, self.sources)
+
+    def fade(self, fade=FADE) -> np.ndarray:
+        return rest_fade(self.dist, self.spacing, fade)
+
+    def interpolate(self, values, fade=FADE, rings=RINGS) -> np.ndarray:
+        """(n, k) per-marker values (m, k) spread over the surface as the SMOOTH weights spread a marker's
+        motion (the partition, the rest fade ``fade``, the diffusion), exact at the feature points."""
+        values = np.asarray(values, dtype=np.float64).reshape(len(self.sources), -1)
+        x = (partition(self.dist, self.radius, self.sources) @ values) * self.fade(fade)[:, None]
+        x[self.sources] = values
+        return diffuse(x, self.graph, self.sources, rings)
+
+
+def diffused_weights(field: MarkerField, rings=RINGS, fade=FADE) -> np.ndarray:
+    """(n, m) SMOOTH weights (see the module doc) of a MarkerField."""
+    w0 = partition(field.dist, field.radius, field.sources) * field.fade(fade)[:, None]
+    w0 = settle(w0, field.sources, floor=0.0)
+    # Their sum diffused on its own: the rows keep it (a partition of unity inside the net stays one).
+    total = diffuse(w0.sum(axis=1), field.graph, field.sources, rings, reach=np.inf)
+    return settle(diffuse(w0, field.graph, field.sources, rings), field.sources, total=total)
+
+
+def smooth_painted(w, graph, held, own, others=None, rings=RINGS, floor=FLOOR) -> np.ndarray:
+    """Painted weights w (n, k) smoothed as SMOOTH smooths its own: diffused over the graph's edges (no
+    weight crosses a gap or leaves the graph's vertices), the feature points ``held`` (h,) kept (1 in
+    their own group, 0 in the others: own (k,) is each group's feature point, -1 none), each group
+    grown by at most REACH rings, then in [0, 1], 0 below ``floor``, and summing with ``others`` (n,), the
+    weights of the groups left as they are, to at most 1 (those win: only the smoothed ones give way)."""
+    w = np.array(w, dtype=np.float64, copy=True).reshape(len(w), -1)
+    held = np.asarray(held, dtype=np.int64)
+    own = np.asarray(own, dtype=np.int64)
+    w[held] = 0.0
+    mine = own >= 0
+    w[own[mine], np.flatnonzero(mine)] = 1.0
+    x = np.clip(diffuse(w, graph, held, rings), 0.0, 1.0)
+    x[x < floor] = 0.0
+    room = 1.0 - (np.zeros(len(x)) if others is None else np.clip(np.asarray(others, dtype=np.float64), 0.0, 1.0))
+    have = x.sum(axis=1)
+    over = have > room
+    x[over] *= (room[over] / have[over])[:, None]
+    x[held] = w[held]
+    return x

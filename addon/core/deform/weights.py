@@ -6,8 +6,9 @@ a cluster the weight on axis a is w_a = 1 - n_a / n_max,a with n_a = |v_a - c_a|
 
 Beyond the paper: method GEODESIC measures "nearest" over the mesh
 surface, so parts not connected to a feature point get no cluster; falloff
-SMOOTH gives every marker a seam-free weight over the surface
-(surface_weights.py), one dense column per marker.
+SMOOTH gives every marker a seam-free weight over the surface, smooth down to
+the scale of a vertex (surface_weights.py), one dense column per marker;
+SHEPARD is that partition without the diffusion (what SMOOTH was before it).
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import numpy as np
 
 from ..errors import FaceLBSError
 
-FALLOFFS = ("PAPER_AXIS", "LINEAR", "SMOOTH")
+FALLOFFS = ("PAPER_AXIS", "LINEAR", "SMOOTH", "SHEPARD")
+SURFACE_FALLOFFS = ("SMOOTH", "SHEPARD")  # one dense weight per marker over the surface
 METHODS = ("EUCLIDEAN", "GEODESIC")
 AXES = "XYZ"
 GROUP_PREFIX = "FP."
@@ -124,11 +126,12 @@ def linear_weights(verts, centroids, labels) -> np.ndarray:
 class ClusterWeights:
     """Result of clustering: labels and each vertex's weight in its own cluster.
 
-    weights has one column per axis (PAPER_AXIS, 3) or one column (LINEAR, SMOOTH).
+    weights has one column per axis (PAPER_AXIS, 3) or one column (LINEAR, SMOOTH, SHEPARD).
     centroid_index: the vertex each feature point snapped to (weight 1 there).
-    full: SMOOTH only, the (n, m) weight of every vertex for every marker (a
-    vertex has weight from several markers); labels is then the marker of
-    largest weight (-1 where no marker has any) and weights that largest weight.
+    full: SMOOTH and SHEPARD only, the (n, m) weight of every vertex for every
+    marker (a vertex has weight from several markers); labels is then the marker
+    of largest weight (-1 where no marker has any) and weights that largest weight.
+    field: SMOOTH only, the surface_weights.MarkerField the weights were made from.
     """
 
     labels: np.ndarray
@@ -137,6 +140,7 @@ class ClusterWeights:
     falloff: str
     full: np.ndarray | None = None
     method: str = "EUCLIDEAN"
+    field: object = None
 
     def group_values(self, j: int, c: int) -> np.ndarray:
         """Dense weights of cluster j, column c (zeros outside the cluster; SMOOTH: marker j's weights)."""
@@ -183,9 +187,9 @@ def build_clusters(
     groups (the vertex of weight 1).
 
     edges (e, 2) / tris (t, 3): the mesh connectivity (vertex indices), needed
-    by method GEODESIC and falloff SMOOTH. Distances over the surface never
-    leave ``mask``. SMOOTH with EUCLIDEAN uses straight-line distance, still
-    zero on parts not connected to the marker.
+    by method GEODESIC and falloffs SMOOTH and SHEPARD. Distances over the
+    surface never leave ``mask``. SMOOTH or SHEPARD with EUCLIDEAN use
+    straight-line distance, still zero on parts not connected to the marker.
     """
     if falloff not in FALLOFFS:
         raise FaceLBSError(f"unknown falloff {falloff!r}; expected one of {', '.join(FALLOFFS)}")
@@ -199,22 +203,26 @@ def build_clusters(
     cidx = nearest_vertices(verts, feature_points, mask)
     centroids = verts[cidx]
     m = len(cidx)
-    if falloff == "SMOOTH" or method == "GEODESIC":
-        _need_connectivity(f"{method} clustering" if falloff != "SMOOTH" else "the SMOOTH falloff", edges, tris)
+    surface = falloff in SURFACE_FALLOFFS
+    if surface or method == "GEODESIC":
+        _need_connectivity(f"the {falloff} falloff" if surface else f"{method} clustering", edges, tris)
         from . import surface_weights as sw
 
         graph = sw.mesh_graph(verts, edges, tris, mask)
-    if falloff == "SMOOTH":
+    if surface:
         dist, radius = sw.marker_distances(verts, graph, cidx, method=method)
-        full = sw.smooth_weights(dist, radius, cidx)
+        field = None
+        if falloff == "SMOOTH":  # distances run over the triangles' diagonals too; the diffusion over the edges
+            shading = sw.mesh_graph(verts, edges, None if edges is not None else tris, mask)
+            field = sw.MarkerField(shading, cidx, dist, radius)
+        full = sw.diffused_weights(field) if field is not None else sw.smooth_weights(dist, radius, cidx)
         best = np.argmax(full, axis=1)
         top = full[np.arange(len(verts)), best]
         labels = np.where(top > 0, best, -1).astype(np.int64)
         labels[cidx] = np.arange(m)
         top = full[np.arange(len(verts)), np.maximum(labels, 0)] * (labels >= 0)
-        return ClusterWeights(
-            labels=labels, weights=top[:, None], centroid_index=cidx, falloff=falloff, full=full, method=method
-        )
+        return ClusterWeights(labels=labels, weights=top[:, None], centroid_index=cidx, falloff=falloff, full=full,
+                              method=method, field=field)  # fmt: skip
     if method == "GEODESIC":
         dist, labels = sw.nearest_source(graph, cidx)
         if mask is not None:

@@ -132,3 +132,58 @@ def test_rigid_parts_are_not_clustered():
     mask[0] = False
     assert list(np.flatnonzero(clustered(10, parts, mask))) == [1, 2, 3, 4, 5, 6]
     assert clustered(5, parts[:1]) is None  # nothing to leave out: the clusters as before
+
+
+def test_the_markers_share_of_the_jaw_goes_by_height():
+    # Heights 0 (the jaw markers, lowest) ... 10: full share at the jaw markers' mean height and below,
+    # none from RAMP of the height above it, smooth between.
+    fp = np.stack([np.zeros(6), [0.0, 1.0, 2.0, 3.5, 6.0, 10.0], np.zeros(6)], axis=1)
+    share = jaw.marker_shares(fp, [0, 1], up=[0, 1, 0])
+    low, top = 0.5, 0.5 + jaw.RAMP * 10.0
+    assert share[0] == 1.0 and share[-1] == 0.0 and share[4] == 0.0
+    assert np.all(np.diff(share) <= 0) and 0 < share[3] < 1
+    s = (top - 2.0) / (top - low)
+    assert share[2] == np.clip(s * s * (3 - 2 * s), 0, 1)
+    assert not jaw.marker_shares(fp, [], up=[0, 1, 0]).any()
+
+
+def test_the_skin_share_and_the_residual_land_the_markers_exactly():
+    # A face-like sheet with a jaw: the skin moves by its share of the jaw's motion plus the markers'
+    # weights times what is left of their motion; every feature point lands exactly on its marker, and a
+    # skin whose markers all ride on the jaw rigidly moves rigidly where the share is 1.
+    from addon.core.deform import weights
+
+    k = 31
+    u = np.linspace(-1.0, 1.0, k)
+    x, y = np.meshgrid(u, u)
+    verts = np.stack([x.ravel(), y.ravel(), 0.2 * np.cos(x.ravel())], axis=1)
+    q = np.arange(k * k).reshape(k, k)
+    edges = np.concatenate([np.stack([q[:, :-1].ravel(), q[:, 1:].ravel()], 1),
+                            np.stack([q[:-1].ravel(), q[1:].ravel()], 1)])  # fmt: skip
+    mk = np.array([q[r, c] for r in (3, 9, 15, 21, 27) for c in (3, 9, 15, 21, 27)])
+    cw = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges)
+    up = np.array([0.0, 1.0, 0.0])
+    low = np.flatnonzero(verts[mk, 1] < -0.5)  # the two lowest rows measure the jaw
+    share = jaw.skin_share(cw.field, verts[mk], low, up)
+    assert share.min() >= 0 and share.max() <= 1
+    np.testing.assert_allclose(share[mk], jaw.marker_shares(verts[mk], low, up), atol=1e-12)
+    assert share[q[0, 15]] > 0.9 and share[q[30, 15]] == 0.0  # under the chin, the forehead
+    rot = np.stack([rotation([1, 0, 0], a) for a in (0.1, 0.3)])
+    t = np.array([[0.0, -0.05, 0.02], [0.0, -0.2, 0.05]])
+    centre = jaw.jaw_centre(verts, share)
+    off = jaw.jaw_offsets(rot, t, centre)
+    rigid = np.einsum("fab,nb->fna", rot, verts) + t[:, None] - verts  # the jaw's motion everywhere
+    dF = share[mk][None, :, None] * rigid[:, mk] + np.random.default_rng(2).normal(size=(2, len(mk), 3)) * 0.01
+    residual = jaw.residual_offsets(dF, off, verts[mk], share[mk], centre)
+    on_jaw = np.einsum("nk,fka->fna", jaw.jaw_weights(verts, share, centre), off)
+    moved = np.einsum("nm,fma->fna", cw.full, residual) + on_jaw
+    np.testing.assert_allclose(moved[:, mk], dF, atol=1e-12)
+    # No noise, every marker fully on the jaw: the share-1 skin moves rigidly.
+    dF1 = rigid[:, mk]
+    ones = np.ones(len(mk))
+    res1 = jaw.residual_offsets(dF1, off, verts[mk], ones, centre)
+    full = np.ones(len(verts))
+    on_jaw1 = np.einsum("nk,fka->fna", jaw.jaw_weights(verts, full, centre), off)
+    moved1 = np.einsum("nm,fma->fna", cw.full, res1) + on_jaw1
+    np.testing.assert_allclose(moved1, rigid, atol=1e-9)
+    np.testing.assert_allclose(np.abs(res1).max(), 0.0, atol=1e-12)

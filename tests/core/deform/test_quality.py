@@ -71,6 +71,9 @@ def ict():
     return neutral, target, tris, meshes
 
 
+HARD = ("PAPER_AXIS", "LINEAR")
+
+
 def by_pair(rows):
     return {(r["method"], r["falloff"]): r for r in rows}
 
@@ -78,13 +81,15 @@ def by_pair(rows):
 def test_smile_meets_the_goal(ict):
     neutral, target, tris, _ = ict
     rows = by_pair(quality.evaluate(neutral, target, tris, MARKERS, FACE_SKIN))
-    assert len(rows) == 6
+    assert len(rows) == 8
     smooth = rows[("GEODESIC", "SMOOTH")]
     assert smooth["rms"] <= 0.45 and smooth["seam"] <= 2.0
     assert 0.35 < smooth["rms"]  # a real measurement, not a degenerate one
+    # The diffusion smooths the Shepard weights without losing accuracy.
+    shepard = rows[("GEODESIC", "SHEPARD")]
+    assert smooth["seam"] < 0.8 * shepard["seam"] and smooth["rms"] < shepard["rms"] + 0.02
     for (method, falloff), r in rows.items():
-        if falloff != "SMOOTH":
-            # The hard clusters have seams and do worse.
+        if falloff in HARD:  # the hard clusters have seams and do worse
             assert r["seam"] > 3.0 and r["rms"] > smooth["rms"] + 0.02, (method, falloff)
     assert rows[("EUCLIDEAN", "SMOOTH")]["seam"] <= 2.0
 
@@ -114,7 +119,7 @@ def test_unseen_mirrored_smile(ict):
     rows = by_pair(quality.evaluate(neutral, right, tris, MARKERS, FACE_SKIN))
     smooth = rows[("GEODESIC", "SMOOTH")]
     assert smooth["rms"] <= 0.45 and smooth["seam"] <= 2.0
-    assert smooth["rms"] < min(r["rms"] for (m, f), r in rows.items() if f != "SMOOTH") - 0.05
+    assert smooth["rms"] < min(r["rms"] for (m, f), r in rows.items() if f in HARD) - 0.05
 
 
 def test_unseen_smooth_fields(ict):
@@ -136,7 +141,7 @@ def test_unseen_smooth_fields(ict):
         rows = by_pair(quality.evaluate(neutral, neutral + field, tris, MARKERS, face))
         smooth = rows[("GEODESIC", "SMOOTH")]
         assert smooth["rms"] <= bound and smooth["seam"] <= 2.0, name
-        assert smooth["rms"] < min(r["rms"] for (m, f), r in rows.items() if f != "SMOOTH") - 0.05, name
+        assert smooth["rms"] < min(r["rms"] for (m, f), r in rows.items() if f in HARD) - 0.05, name
 
 
 def test_geodesic_keeps_the_lips_apart(ict):
@@ -150,7 +155,7 @@ def test_geodesic_keeps_the_lips_apart(ict):
     geo = weights.build_clusters(neutral, neutral[mk], falloff="SMOOTH", method="GEODESIC", tris=tris)
     euc = weights.build_clusters(neutral, neutral[mk], falloff="SMOOTH", method="EUCLIDEAN", tris=tris)
     # Over the surface the lower-lip marker reaches the upper lip only around the corner.
-    assert geo.full[upper, -1] < 0.1 and euc.full[upper, -1] > 0.9
+    assert geo.full[upper, -1] < 0.1 and euc.full[upper, -1] > 0.5
     # Eyes and teeth are separate parts: no face marker moves them.
     comp = surface_weights.component_labels(surface_weights.mesh_graph(neutral, tris=tris))
     other = comp != comp[MARKERS[0]]
@@ -175,7 +180,7 @@ def test_cli_prints_every_pair(ict, capsys):
     assert rc == 0
     assert "markers: " + ",".join(map(str, MARKERS)) in out
     lines = [ln.split() for ln in out.splitlines() if ln.startswith(("EUCLIDEAN", "GEODESIC"))]
-    assert len(lines) == 6
+    assert len(lines) == 8
     got = {(ln[0], ln[1]): float(ln[2]) for ln in lines}
     assert got[("GEODESIC", "SMOOTH")] <= 0.45
 

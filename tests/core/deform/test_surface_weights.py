@@ -134,7 +134,7 @@ def test_slit_separates_lips():
     geo = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges)
     euc = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="EUCLIDEAN", edges=edges)
     # Connected only around the slit's ends: next to nothing from the other side.
-    assert geo.full[probe, 0] < 1e-3 and geo.full[probe, 1] > 0.5
+    assert geo.full[probe, 0] < 0.01 and geo.full[probe, 1] > 0.5
     assert euc.full[probe, 0] > 0.3
     hard = weights.build_clusters(verts, verts[mk], falloff="LINEAR", method="GEODESIC", edges=edges)
     assert hard.labels[probe] == 1
@@ -220,3 +220,104 @@ def test_smooth_weights_formula():
     p0, p1 = (1 - x) / x**2, x / (1 - x) ** 2
     np.testing.assert_allclose(w[1:10, 0], p0 / (p0 + p1), atol=1e-12)
     np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+
+
+def jittered_grid(k, amount=0.3, seed=0):
+    """grid(k) with every vertex moved by up to ``amount`` of a cell in the plane: edge paths zigzag."""
+    verts, edges, q = grid(k)
+    step = 1.0 / (k - 1)
+    verts = verts + np.random.default_rng(seed).uniform(-amount, amount, size=verts.shape) * step * [1, 1, 0]
+    return verts, edges, q
+
+
+def laplacian_p99(w, edges):
+    """p99 over vertices and columns of |w - mean of its neighbours|."""
+    n = len(w)
+    total, count = np.zeros_like(w), np.zeros(n)
+    for a, b in ((0, 1), (1, 0)):
+        np.add.at(total, edges[:, a], w[edges[:, b]])
+        np.add.at(count, edges[:, a], 1.0)
+    return float(np.percentile(np.abs(w - total / count[:, None]), 99))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_smooth_has_no_vertex_scale_noise(seed):
+    # Edge-path distances zigzag over an irregular mesh and the Shepard weights inherit it, with a kink at
+    # each support's edge; the diffusion takes both out and keeps the weights' shape.
+    verts, edges, q = jittered_grid(61, seed=seed)
+    mk = markers(q, [(r, c) for r in (8, 23, 38, 52) for c in (8, 23, 38, 52)])
+    smooth = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges).full
+    shepard = weights.build_clusters(verts, verts[mk], falloff="SHEPARD", method="GEODESIC", edges=edges).full
+    assert laplacian_p99(smooth, edges) < 0.5 * laplacian_p99(shepard, edges)
+    inner = q[10:51, 10:51].ravel()
+    assert np.abs(smooth[inner] - shepard[inner]).max() < 0.25  # the same weights, less noise
+    assert smooth.min() >= 0.0 and smooth.max() <= 1.0 and smooth.sum(axis=1).max() <= 1.0 + 1e-12
+    np.testing.assert_array_equal(smooth[mk], np.eye(len(mk)))
+    np.testing.assert_allclose(smooth[inner].sum(axis=1), 1.0, atol=1e-9)  # a partition of unity inside
+
+
+def test_rest_fade_by_marker_spacing():
+    # Full weight within one marker spacing of the nearest marker, none beyond two.
+    verts, edges, q = grid(81)
+    mk = markers(q, [(r, c) for r in (30, 40, 50) for c in (30, 40, 50)])  # spacing 10 cells
+    cw = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges)
+    total = cw.full.sum(axis=1)
+    # The net: the weights sum to 1 but for what the diffusion brings in from the fade 10 rings away.
+    assert total[q[30:51, 30:51]].min() > 0.995 and total.max() <= 1.0 + 1e-12
+    assert total[q[40, 57]] > 0.9  # 7 cells from (40, 50): inside, a little of the fade diffused in
+    assert total[q[40, 75]] == 0.0 and total[q[5, 5]] == 0.0  # 25 cells and more: at rest
+    assert 0.05 < total[q[40, 65]] < 0.95  # 15 cells: fading
+    assert cw.field.spacing == pytest.approx(10 / 80, rel=1e-6)
+
+
+def test_diffuse_solves_the_system_with_held_rows():
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    verts, edges, q = grid(15)
+    g = surface_weights.mesh_graph(verts, edges)
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(size=(len(verts), 2))
+    held = np.array([q[7, 7], q[2, 12]])
+    got = surface_weights.diffuse(x0, g, held, rings=2.0, reach=np.inf)
+    adj = (g > 0).astype(float)
+    lap = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+    a = (sp.eye(len(verts)) + 4.0 * lap).tocsr()
+    free = np.setdiff1d(np.arange(len(verts)), held)
+    want = x0.copy()
+    rhs = x0[free] - a[free][:, held] @ x0[held]
+    want[free] = spsolve(a[free][:, free].tocsc(), rhs)
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    np.testing.assert_array_equal(got[held], x0[held])
+
+
+def test_interpolate_is_exact_at_the_markers():
+    verts, edges, q = grid(41)
+    mk = markers(q, CELLS)
+    cw = weights.build_clusters(verts, verts[mk], falloff="SMOOTH", method="GEODESIC", edges=edges)
+    vals = np.linspace(0.0, 1.0, len(mk))
+    got = cw.field.interpolate(vals)[:, 0]
+    np.testing.assert_allclose(got[mk], vals, atol=1e-12)
+    assert got.min() >= -1e-9 and got.max() <= 1.0 + 1e-9
+
+
+def test_smooth_painted_keeps_the_constraints():
+    # Noisy strokes on two groups of a slit grid: smoothed, the feature points held, the other group's
+    # weight left as it is and winning where the sum would pass 1, nothing across the slit.
+    verts, edges, q = grid(41, slit=(19, 5, 35))
+    g = surface_weights.mesh_graph(verts, edges)
+    fp = np.array([q[10, 20], q[28, 20], q[10, 5]])
+    rng = np.random.default_rng(5)
+    lower = (np.arange(len(verts)) // 41 <= 19) * rng.uniform(0.3, 1.0, len(verts))  # strokes below the slit
+    painted = np.stack([lower, np.zeros(len(verts))], axis=1)
+    painted[q[28, 18:23], 1] = 0.9  # a dab above it
+    others = np.full(len(verts), 0.5)
+    out = surface_weights.smooth_painted(painted, g, held=fp, own=fp[:2], others=others)
+    assert laplacian_p99(out[:, :1], edges) < 0.5 * laplacian_p99(painted[:, :1], edges)
+    np.testing.assert_array_equal(out[fp], [[1, 0], [0, 1], [0, 0]])
+    free = np.setdiff1d(np.arange(len(verts)), fp)
+    assert out.min() >= 0 and (out[free].sum(axis=1) + others[free]).max() <= 1.0 + 1e-12
+    assert out[q[20, 20], 0] == 0.0  # just above the slit: the lower strokes do not cross it
+    far = np.ones(len(verts), bool)
+    far[q[28 - 9 : 28 + 10, 18 - 9 : 23 + 9].ravel()] = False
+    assert np.all(out[far, 1] == 0.0)  # the dab grew by at most REACH rings (and the held point's own)
