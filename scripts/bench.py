@@ -204,9 +204,9 @@ REBAKE_SIZES = (10_000, 30_000)  # beside the bench's own face
 REBAKE_GOAL = {10_000: None, 30_000: 0.010, 100_000: 0.040}  # seconds, one painted group
 
 
-def _time_rebake(ob, repeat) -> float:
+def _time_rebake(ob, repeat, axis=".X") -> float:
     """Best time of pipeline.bake(ob, groups=[one group]) right after a stroke-like change to that group."""
-    g = ob.vertex_groups[f"FP.{pipeline.marker_names(ob)[5]}.X"]
+    g = ob.vertex_groups[f"FP.{pipeline.marker_names(ob)[5]}{axis}"]
     members = list(range(0, len(ob.data.vertices), 97))[:50]
     k = [0]
 
@@ -215,7 +215,8 @@ def _time_rebake(ob, repeat) -> float:
         g.add(members, 0.2 + 0.01 * (k[0] % 50), "REPLACE")
         t0 = time.perf_counter()
         res = pipeline.bake(ob, groups=[g.name])
-        assert res.info["partial"] and res.info["keys"] == [f"FaceLBS.{g.name[3:]}"], res.message
+        want = [f"FaceLBS.{g.name[3:]}"] if axis else [f"FaceLBS.{g.name[3:]}.{a}" for a in "XYZ"]
+        assert res.info["partial"] and sorted(res.info["keys"]) == want, res.message
         return time.perf_counter() - t0
 
     return min(paint_and_rebake() for _ in range(max(3, repeat)))
@@ -293,6 +294,29 @@ def bench_rebake(ctx):
         )
     )
     return out
+
+
+def bench_defaults(ctx):
+    """Build Clusters with the defaults (GEODESIC, SMOOTH: distances, the diffusion, the groups) on a 100k
+    face in <= 3 s, and one painted group of them re-baked in <= 10 ms."""
+    ob, verts = face_grid(100_000)
+    neutral = sample.place_markers(verts, front_axis="-Y", up_axis="Z")
+    take = sample.sample_performance(neutral, rate=24.0, seconds=1000 / 24.0, seed=0)
+    pipeline.import_track(ob, Path(sample.write_csv(take, ctx.tmp / "defaults.csv")), align="NONE")
+    res = {}
+    t_build = best_of(ctx.repeat, lambda: res.update(r=pipeline.build_clusters(ob)))
+    pipeline.bake(ob)
+    t_rebake = _time_rebake(ob, ctx.repeat, axis="")
+    full = res["r"].info["clusters"].full
+    support = float((full > 0).mean(axis=0).mean())
+    pipeline.clear(ob)
+    remove_object(ob)
+    n = f"{len(verts):,} vertices, {full.shape[1]} markers"
+    return [
+        Row(f"build_clusters defaults GEODESIC SMOOTH ({n})", t_build, 3.0,
+            notes=[f"defaults: each group covers {100 * support:.0f} % of the face on average (local)"]),
+        Row(f"re-bake one painted SMOOTH group ({n}, 3 keys)", t_rebake, 0.010),
+    ]  # fmt: skip
 
 
 def bench_c3d_load(ctx):
@@ -439,6 +463,7 @@ BENCHMARKS = [
     bench_bake,
     bench_rebake,
     bench_clusters_smooth,
+    bench_defaults,
     bench_reduce_animface,
     bench_production_head,
     bench_take_size,

@@ -98,7 +98,7 @@ def bench_production_head(ctx):
         t_bake = best_of(ctx.repeat, lambda: out.update(baked=pipeline.bake(ob)))
         n, n_parts, n_keys = len(ob.data.vertices), len(out["res"].info["parts"]), len(out["baked"].info["keys"])
         return [
-            Row(f"Build Clusters, ICT head ({n:,} v, {n_parts} parts, jaw, GEODESIC SMOOTH)", t_build, 2.0),
+            Row(f"Build Clusters, ICT head ({n:,} v, {n_parts} parts, jaw, GEODESIC SMOOTH)", t_build, 1.0),
             Row(f"Bake with the jaw, ICT head ({ob.facelbs.n_frames} samples, {n_keys} keys)", t_bake, 1.0),
         ]
 

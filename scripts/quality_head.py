@@ -134,9 +134,10 @@ def load_expressions(data=DATA) -> tuple:
         return [str(n) for n in z["names"]], z["deltas"].astype(np.float64)
 
 
-def expressions(names, vertices, data=DATA, build=None, which=None) -> list:
+def expressions(names, vertices, data=DATA, build=None, which=None, fields=None) -> list:
     """[{name, rel, bend}] of each seen expression (or of those named in ``which``), baked as held poses of
-    one track with the defaults (build: Build Clusters options instead)."""
+    one track with the defaults (build: Build Clusters options instead); fields: a dict that gets each
+    one's (baked, true) displacement (N, 3) by name."""
     enames, deltas = load_expressions(data)
     ob = open_head(data)
     rest = pipeline.rest_positions(ob)
@@ -156,6 +157,8 @@ def expressions(names, vertices, data=DATA, build=None, which=None) -> list:
         got = evaluated(ob, frames[1 + k * HOLD + HOLD // 2]) - rest
         true = deltas[i]
         rows.append({"name": enames[i], "rel": rel_error(got, true, verts), "bend": bend(got, true, verts, edges)})
+        if fields is not None:
+            fields[enames[i]] = (got, true)
     return rows
 
 

@@ -39,14 +39,14 @@ def test_few_expressions_bend_no_more_than_the_real_ones(layout):
     data, names, vertices = layout
     rows = {r["name"]: r for r in quality_head.expressions(names, vertices, data, which=FEW)}
     assert set(rows) == set(FEW)
-    # Measured with the defaults: bend 0.26-0.87, rel 0.23 (jawLeft) - 0.59 (mouthClose).
+    # Measured with the defaults: bend 0.47-0.78, rel 0.22 (jawLeft) - 0.59 (mouthClose).
     for name, r in rows.items():
         assert r["bend"] <= 1.0, name
     goals = {"jawLeft": 0.3, "jawForward": 0.45, "mouthSmile_L": 0.45, "browDown_L": 0.45,
              "cheekRaiser_L": 0.55, "mouthClose": 0.65}  # fmt: skip
     for name, most in goals.items():
         assert 0.1 < rows[name]["rel"] <= most, name
-    # The same with the seam-free weights before their diffusion: the jaw creases (bend 2-3).
+    # The same with the seam-free weights before their diffusion: the jaw creases (bend 2.4, 3.0).
     old = {r["name"]: r for r in quality_head.expressions(names, vertices, data, build={"falloff": "SHEPARD"},
                                                           which=("jawLeft", "jawForward"))}  # fmt: skip
     assert min(r["bend"] for r in old.values()) > 2.0
@@ -58,7 +58,7 @@ def test_a_real_take_bends_like_a_natural_face(layout):
     rows = quality_head.take_frames("Cheeks", data)
     assert len(rows) >= 30  # its moving frames, every 10th sample
     bends = np.array([r["bend"] for r in rows])
-    assert bends.max() <= 1.5 and 0.02 < np.median(bends)  # measured: median 0.14, max 0.41
+    assert bends.max() <= 1.5 and 0.02 < np.median(bends)  # measured: median 0.21, max 0.52
 
 
 def test_the_metrics_from_first_principles():

@@ -26,12 +26,12 @@ SMOOTH weights (diffused_weights) start from the same partition W_j without
 that fade, let the rest fade by the distance to the nearest marker in units of
 the markers' own spacing S (full up to S, none beyond 2 S: the inner lips and
 the sparse cheeks stay inside the net), then diffuse every column over the
-surface, (I + rho^2 L) w = w0 with L the graph Laplacian of the edges and the
-feature points held (rho = 2 edge rings). The diffusion takes out what the
-Shepard form leaves at the scale of a vertex (the zigzag of edge-path
-distances, the kink at a support's edge): the weights stay in [0, 1], sum to
-at most 1, exactly 1 / 0 at the feature points, local, and never cross a gap
-the surface has no edges over.
+mesh's edges, (I + rho^2 L) w = w0 with L their graph Laplacian (rho = 2 edge
+rings), and make it exact at the feature points again with round bumps there
+(smooth_through). The diffusion takes out what the Shepard form leaves at the
+scale of a vertex (the zigzag of edge-path distances, the kink at a support's
+edge): the weights stay in [0, 1], sum to at most 1, are exactly 1 / 0 at the
+feature points, local, and never cross a gap the surface has no edges over.
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ RINGS = 2.0  # the diffusion's reach in edge rings (rho): vertex-scale noise goe
 # Below this a diffused weight is 0: a group covers its marker's neighbourhood, not the whole island.
 FLOOR = 1e-3
 REACH = 6  # rings a column may grow by in the diffusion (3 rho): its tail shrinks 0.6x a ring from near 0
+BUMP_RINGS = 3.0  # the reach of the bumps that make the diffused weights exact at the feature points
 _CG_TOL = 1e-7  # relative residual of the diffusion's solve (weights are stored as float32)
 
 
@@ -360,36 +361,59 @@ class MarkerField:
         motion (the partition, the rest fade ``fade``, the diffusion), exact at the feature points."""
         values = np.asarray(values, dtype=np.float64).reshape(len(self.sources), -1)
         x = (partition(self.dist, self.radius, self.sources) @ values) * self.fade(fade)[:, None]
-        x[self.sources] = values
-        return diffuse(x, self.graph, self.sources, rings)
+        keep = _unique_owner(self.sources)
+        return smooth_through(x, self.graph, self.sources[keep], values[keep], rings)
+
+
+def smooth_through(values, graph, points, targets, rings=RINGS, reach=REACH) -> np.ndarray:
+    """values (n, k) diffused over the graph (diffuse, nothing held), then made exactly ``targets`` (p, k)
+    at the vertices ``points`` (p,) by smooth bumps there: each point's impulse diffused twice, over
+    BUMP_RINGS rings. Holding the points in the diffusion instead would leave a spike at each (the
+    diffusion's own response to a point is a cone); the bumps' tops are round."""
+    points = np.asarray(points, dtype=np.int64)
+    x = diffuse(values, graph, points[:0], rings, reach)
+    one = x.ndim == 1
+    x = x.reshape(len(x), -1)
+    if not len(points):
+        return x[:, 0] if one else x
+    bumps = np.zeros((len(x), len(points)))
+    bumps[points, np.arange(len(points))] = 1.0
+    for _ in range(2):
+        bumps = diffuse(bumps, graph, points[:0], BUMP_RINGS)
+    miss = np.asarray(targets, dtype=np.float64).reshape(len(points), -1) - x[points]
+    x += bumps @ np.linalg.solve(bumps[points], miss)
+    return x[:, 0] if one else x
 
 
 def diffused_weights(field: MarkerField, rings=RINGS, fade=FADE) -> np.ndarray:
     """(n, m) SMOOTH weights (see the module doc) of a MarkerField."""
-    w0 = partition(field.dist, field.radius, field.sources) * field.fade(fade)[:, None]
-    w0 = settle(w0, field.sources, floor=0.0)
-    # Their sum diffused on its own: the rows keep it (a partition of unity inside the net stays one).
-    total = diffuse(w0.sum(axis=1), field.graph, field.sources, rings, reach=np.inf)
-    return settle(diffuse(w0, field.graph, field.sources, rings), field.sources, total=total)
+    src = field.sources
+    w0 = settle(partition(field.dist, field.radius, src) * field.fade(fade)[:, None], src, floor=0.0)
+    keep = _unique_owner(src)
+    own = np.zeros((len(src), len(src)))
+    own[np.flatnonzero(keep), np.flatnonzero(keep)] = 1.0
+    w = smooth_through(w0, field.graph, src[keep], own[keep], rings)
+    # Their sum smoothed on its own, over the whole surface: the rows keep it (a partition of unity inside
+    # the net stays one, whatever each column's reach and the clipping took).
+    total = smooth_through(w0.sum(axis=1), field.graph, src[keep], np.ones(int(keep.sum())), rings, reach=np.inf)
+    return settle(w, src, total=total)
 
 
 def smooth_painted(w, graph, held, own, others=None, rings=RINGS, floor=FLOOR) -> np.ndarray:
-    """Painted weights w (n, k) smoothed as SMOOTH smooths its own: diffused over the graph's edges (no
-    weight crosses a gap or leaves the graph's vertices), the feature points ``held`` (h,) kept (1 in
-    their own group, 0 in the others: own (k,) is each group's feature point, -1 none), each group
-    grown by at most REACH rings, then in [0, 1], 0 below ``floor``, and summing with ``others`` (n,), the
-    weights of the groups left as they are, to at most 1 (those win: only the smoothed ones give way)."""
+    """Painted weights w (n, k) smoothed as SMOOTH smooths its own (smooth_through: no weight crosses a gap
+    or leaves the graph's vertices): the feature points ``held`` (h,) exactly 1 in their own group and 0
+    in the others (own (k,): each group's feature point, -1 none), each group grown by a few rings at
+    most, then in [0, 1], 0 below ``floor``, and summing with ``others`` (n,), the weights of the groups
+    left as they are, to at most 1 (those win: only the smoothed ones give way)."""
     w = np.array(w, dtype=np.float64, copy=True).reshape(len(w), -1)
     held = np.asarray(held, dtype=np.int64)
     own = np.asarray(own, dtype=np.int64)
-    w[held] = 0.0
-    mine = own >= 0
-    w[own[mine], np.flatnonzero(mine)] = 1.0
-    x = np.clip(diffuse(w, graph, held, rings), 0.0, 1.0)
+    target = (held[:, None] == own[None, :]).astype(np.float64)  # (h, k): 1 at a group's own feature point
+    x = np.clip(smooth_through(w, graph, held, target, rings), 0.0, 1.0)
     x[x < floor] = 0.0
     room = 1.0 - (np.zeros(len(x)) if others is None else np.clip(np.asarray(others, dtype=np.float64), 0.0, 1.0))
     have = x.sum(axis=1)
     over = have > room
     x[over] *= (room[over] / have[over])[:, None]
-    x[held] = w[held]
+    x[held] = target
     return x
