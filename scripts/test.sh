@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Lint and format check (ruff, pyproject.toml), then the whole test suite against Blender 5.0
-# (.venv, bpy 5.0.1) and Blender 4.5 LTS (.venv45, bpy 4.5.15), creating the venvs first if
-# needed (scripts/setup_venv.sh).
+# (.venv, bpy 5.0.1) and Blender 4.5 LTS (.venv45, bpy 4.5.15) side by side, creating the venvs
+# first if needed (scripts/setup_venv.sh, both at once).
 # Extra arguments go to pytest:  bash scripts/test.sh -k install -x
 # Exits non-zero unless both runs pass; "no tests collected" (pytest exit 5) fails too.
 set -uo pipefail
@@ -12,30 +12,69 @@ cd "$ROOT"
 TARGETS=(".venv 5.0.1" ".venv45 4.5.15")
 failures=()
 start=$SECONDS
+LOGS=$(mktemp -d)
+trap 'rm -rf "$LOGS"' EXIT
+
+# The venvs side by side (pip downloads and installs, each into its own venv).
+for target in "${TARGETS[@]}"; do
+    read -r venv bpy_version <<< "$target"
+    { bash scripts/setup_venv.sh "$venv" "$bpy_version"; echo $? > "$LOGS/setup_rc$venv"; } > "$LOGS/setup$venv.log" 2>&1 &
+done
+wait
+ready=()
+for target in "${TARGETS[@]}"; do
+    read -r venv bpy_version <<< "$target"
+    if [ "$(cat "$LOGS/setup_rc$venv" 2>/dev/null)" = 0 ]; then
+        ready+=("$target")
+    else
+        cat "$LOGS/setup$venv.log"
+        failures+=("Blender $bpy_version: venv setup failed")
+    fi
+done
 
 # ruff comes with the first venv; seconds, and a style slip fails the run like a test.
-if bash scripts/setup_venv.sh .venv 5.0.1; then
+if [ -x .venv/bin/ruff ]; then
     echo "ruff: lint and format check"
     if ! { .venv/bin/ruff check addon scripts tests && .venv/bin/ruff format --check addon scripts tests; }; then
         failures+=("ruff: lint or format (fix with: .venv/bin/ruff check --fix . && .venv/bin/ruff format .)")
     fi
 fi
 
-for target in "${TARGETS[@]}"; do
-    read -r venv bpy_version <<< "$target"
+# Both Blender versions at once, one pytest each (the machine's two cores); each log is shown when both
+# are done. FACELBS_SERIAL=1 runs them one after the other, output as it comes.
+run_suite() {
+    local venv=$1 bpy_version=$2
     echo
     echo "=================================================================="
     echo "  FaceLBS tests: Blender $bpy_version (bpy in $venv)"
     echo "=================================================================="
-    if ! bash scripts/setup_venv.sh "$venv" "$bpy_version"; then
-        failures+=("Blender $bpy_version: venv setup failed")
-        continue
+    local t0=$SECONDS
+    "$venv/bin/python" -m pytest tests -q "${@:3}"
+    local rc=$?
+    [ $rc -eq 0 ] && echo "--> Blender $bpy_version: passed ($((SECONDS - t0)) s)"
+    return $rc
+}
+declare -A pids
+for target in "${ready[@]}"; do
+    read -r venv bpy_version <<< "$target"
+    if [ "${FACELBS_SERIAL:-0}" = 1 ]; then
+        run_suite "$venv" "$bpy_version" "$@"
+        echo $? > "$LOGS/rc$venv"
+    else
+        echo "running the tests on Blender $bpy_version ($venv) ..."
+        { run_suite "$venv" "$bpy_version" "$@"; echo $? > "$LOGS/rc$venv"; } > "$LOGS/test$venv.log" 2>&1 &
+        pids[$venv]=$!
     fi
-    t0=$SECONDS
-    "$venv/bin/python" -m pytest tests -q "$@"
-    rc=$?
+done
+for target in "${ready[@]}"; do
+    read -r venv bpy_version <<< "$target"
+    if [ -n "${pids[$venv]:-}" ]; then
+        wait "${pids[$venv]}"
+        cat "$LOGS/test$venv.log"
+    fi
+    rc=$(cat "$LOGS/rc$venv" 2>/dev/null || echo 1)
     case $rc in
-        0) echo "--> Blender $bpy_version: passed ($((SECONDS - t0)) s)";;
+        0) ;;
         5) failures+=("Blender $bpy_version: no tests collected (pytest exit 5)");;
         *) failures+=("Blender $bpy_version: pytest exit $rc");;
     esac

@@ -3,6 +3,7 @@ clusters (or GEODESIC / SMOOTH weights) written as vertex groups FP.<marker>[.X/
 
 from __future__ import annotations
 
+import functools
 import json
 
 import numpy as np
@@ -113,12 +114,13 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", replace
         surface = method == "GEODESIC" or falloff in weights.SURFACE_FALLOFFS
         cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=clustered,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
-        if bound and cw.full is not None:  # lashes and shells follow the skin where they sit
-            cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts)
-        elif bound:
+        binding = headparts.bind(rest, tris, parts) if bound else None
+        if binding is not None and cw.full is not None:  # lashes and shells follow the skin where they sit
+            cw.full = headparts.bind_to_skin(cw.full, rest, tris, parts, binding)
+        elif binding is not None:
             cw.labels, cw.weights = headparts.bind_hard(cw.labels, cw.weights, rest, tris, parts)
         jaw_idx = corejaw.jaw_markers(use, pos, up)
-        share = jaw_share(cw, rest, tris, parts, jaw_idx, up, bound)
+        share = jaw_share(cw, rest, tris, parts, jaw_idx, up, binding)
         wanted = [g for m in use for g in weights.group_names(m, falloff)] + [JAW_GROUP]
         kept = set() if replace_painted else painted_groups(ob, wanted)
         n_jaw = write_jaw_group(ob, parts, share, keep=JAW_GROUP in kept)
@@ -160,10 +162,15 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", replace
     return Result(msg, warnings, {"clusters": cw, "markers": use, "parts": parts})
 
 
+@functools.lru_cache(maxsize=4)
+def _pattern(n) -> np.ndarray:
+    return np.sin(np.arange(n, dtype=np.float64))
+
+
 def _fingerprint(w) -> list:
     """Two numbers that change with any change of a group's weights (as stored: float32 in [0, 1])."""
     w = np.clip(np.asarray(w, dtype=np.float32), 0.0, 1.0).astype(np.float64)
-    return [float(w.sum()), float(w @ np.sin(np.arange(len(w), dtype=np.float64)))]
+    return [float(w.sum()), float(w @ _pattern(len(w)))]
 
 
 def remember_written(ob, written, kept=()) -> None:
@@ -185,13 +192,16 @@ def painted_groups(ob, names) -> set:
     return {g for i, g in enumerate(have) if not np.allclose(_fingerprint(w[:, i]), old[g], rtol=1e-9, atol=1e-9)}
 
 
-def jaw_share(cw, rest, tris, parts, jaw_idx, up, bound) -> np.ndarray | None:
-    """(N,) the skin's share of the jaw (core.deform.jaw.skin_share; the parts on the skin take the skin's
-    share where they sit), or None: no parts on the jaw, or weights that are not SMOOTH's."""
+def jaw_share(cw, rest, tris, parts, jaw_idx, up, binding=None) -> np.ndarray | None:
+    """(N,) the skin's share of the jaw (core.deform.jaw.skin_share; the parts on the skin, bound by
+    ``binding``, take the skin's share where they sit), or None: no parts on the jaw, or weights that are
+    not SMOOTH's."""
     if cw.field is None or not any(p.kind == corejaw.JAW for p in parts):
         return None
     share = corejaw.skin_share(cw.field, rest[cw.centroid_index], jaw_idx, up)
-    return headparts.bind_to_skin(share[:, None], rest, tris, parts)[:, 0] if bound else share
+    if binding is None:
+        return share
+    return headparts.bind_to_skin(share[:, None], rest, tris, parts, binding)[:, 0]
 
 
 def apply_part_kinds(ob, parts) -> list:

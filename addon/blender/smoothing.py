@@ -75,6 +75,7 @@ def smooth_weights(ob, *, groups=None, rings=RINGS) -> Result:
     if not rings > 0:
         raise FaceLBSError(f"the smoothing reach must be above 0 rings, not {rings}")
     rest, tris, parts, graph, bound, fpv = _surface(ob, marker_names(ob))
+    binding = headparts.bind(rest, tris, parts) if bound else None
     held = np.array(sorted(set(fpv.values())), dtype=np.int64)
     out = {}
     for fam in _FAMILIES:
@@ -86,8 +87,8 @@ def smooth_weights(ob, *, groups=None, rings=RINGS) -> Result:
         sel = np.array([g in chosen for g in family])
         own_v = np.array([fpv.get(own[g][0], -1) for g in mine], dtype=np.int64)
         new = surface_weights.smooth_painted(w[:, sel], graph, held, own_v, w[:, ~sel].sum(axis=1), rings)
-        if bound:  # lashes and shells take the smoothed skin's weights where they sit
-            new = headparts.bind_to_skin(new, rest, tris, parts)
+        if binding is not None:  # lashes and shells take the smoothed skin's weights where they sit
+            new = headparts.bind_to_skin(new, rest, tris, parts, binding)
         out.update({g: new[:, i] for i, g in enumerate(mine)})
     active = ob.vertex_groups.active.name if ob.vertex_groups.active is not None else None
     vgroups.write_groups(ob, out)

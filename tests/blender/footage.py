@@ -28,6 +28,7 @@ serves every Blender version). footage() resets Blender's scene (read_factory_se
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import hashlib
 import json
@@ -925,10 +926,14 @@ def footage(variant) -> Footage:
     """The rendered footage of ``variant`` (one of VARIANTS), from the cache or rendered now."""
     if variant not in VARIANTS:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
-    got = _load(variant)
-    if got is None:
-        _make(variant)
+    CACHE.mkdir(parents=True, exist_ok=True)
+    # Both Blender versions' suites may run at once (scripts/test.sh): one renders, the other waits.
+    with open(CACHE / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
         got = _load(variant)
+        if got is None:
+            _make(variant)
+            got = _load(variant)
     return got
 
 

@@ -67,7 +67,7 @@ def test_the_bake_is_hook_modifiers_with_the_same_weights(baked_head):
             e.matrix_world = Matrix.Translation(tuple(d))
         hooks = evaluated_coords(copy, frames[k])
         worst = max(worst, float(np.abs(evaluated_coords(ob, frames[k]) - hooks).max()))
-    assert worst < 1e-4  # cm, on a face 48 across: float32 keys (measured 2e-6)
+    assert worst < 1e-4  # cm, on a face 48 across: float32 keys (measured 7e-6)
 
 
 def test_the_markers_land_on_their_feature_points(baked_head):

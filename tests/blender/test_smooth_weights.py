@@ -173,8 +173,10 @@ def test_smooth_weights_smooths_your_strokes_within_the_rules(scene, tmp_path, w
     e = _edges(ob)
     before = vgroups.read_groups(ob, groups).astype(np.float64)
     ob.vertex_groups.active_index = ob.vertex_groups[g].index
+    if which == "ACTIVE":  # where a painter is when they smooth their strokes
+        assert bpy.ops.object.mode_set(mode="WEIGHT_PAINT") == {"FINISHED"}
     assert bpy.ops.facelbs.smooth_weights(which=which) == {"FINISHED"}
-    assert ob.vertex_groups.active.name == g
+    assert ob.vertex_groups.active.name == g and ob.mode == ("WEIGHT_PAINT" if which == "ACTIVE" else "OBJECT")
     after = vgroups.read_groups(ob, groups).astype(np.float64)
     j = groups.index(g)
     assert _lap_p99(after[:, [j]], e) < 0.5 * _lap_p99(before[:, [j]], e)

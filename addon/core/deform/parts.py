@@ -189,11 +189,12 @@ def bind(verts, tris, parts) -> Binding | None:
     return Binding(vi, corners, barycentric(closest, *(verts[corners[:, k]] for k in range(3))))
 
 
-def bind_to_skin(weights, verts, tris, parts) -> np.ndarray:
+def bind_to_skin(weights, verts, tris, parts, binding=None) -> np.ndarray:
     """Weights (n, m) with every vertex of the parts on the skin taking the skin's weights at its closest
     skin point (barycentric over that triangle): it follows the skin there and keeps its offset from it,
-    like Blender's Surface Deform, to first order. The skin's own rows are unchanged."""
-    binding = bind(verts, tris, parts)
+    like Blender's Surface Deform, to first order. The skin's own rows are unchanged. binding: bind's, if
+    made already."""
+    binding = bind(verts, tris, parts) if binding is None else binding
     if binding is None:
         return weights
     out = np.array(weights, dtype=np.float64, copy=True)

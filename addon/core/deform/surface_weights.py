@@ -37,6 +37,7 @@ feature points, local, and never cross a gap the surface has no edges over.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -353,6 +354,16 @@ class MarkerField:
     def spacing(self) -> float:
         return marker_spacing(self.dist, self.sources)
 
+    @property
+    def owners(self) -> np.ndarray:
+        """The markers that own their vertex (two on one vertex: the last)."""
+        return _unique_owner(self.sources)
+
+    @cached_property
+    def bumps(self) -> np.ndarray:
+        """(n, owners) the round bumps at the owners' feature points (bumps), made once for every field."""
+        return bumps(self.graph, self.sources[self.owners])
+
     def fade(self, fade=FADE) -> np.ndarray:
         return rest_fade(self.dist, self.spacing, fade)
 
@@ -361,41 +372,48 @@ class MarkerField:
         motion (the partition, the rest fade ``fade``, the diffusion), exact at the feature points."""
         values = np.asarray(values, dtype=np.float64).reshape(len(self.sources), -1)
         x = (partition(self.dist, self.radius, self.sources) @ values) * self.fade(fade)[:, None]
-        keep = _unique_owner(self.sources)
-        return smooth_through(x, self.graph, self.sources[keep], values[keep], rings)
+        keep = self.owners
+        return smooth_through(x, self.graph, self.sources[keep], values[keep], rings, at=self.bumps)
 
 
-def smooth_through(values, graph, points, targets, rings=RINGS, reach=REACH) -> np.ndarray:
+def bumps(graph, points) -> np.ndarray:
+    """(n, p) a smooth bump at each of the vertices ``points``: its impulse diffused twice over BUMP_RINGS
+    rings (round-topped: a single diffusion's response to a point is a cone)."""
+    points = np.asarray(points, dtype=np.int64)
+    out = np.zeros((graph.shape[0], len(points)))
+    out[points, np.arange(len(points))] = 1.0
+    for _ in range(2):
+        out = diffuse(out, graph, points[:0], BUMP_RINGS)
+    return out
+
+
+def smooth_through(values, graph, points, targets, rings=RINGS, reach=REACH, at=None) -> np.ndarray:
     """values (n, k) diffused over the graph (diffuse, nothing held), then made exactly ``targets`` (p, k)
-    at the vertices ``points`` (p,) by smooth bumps there: each point's impulse diffused twice, over
-    BUMP_RINGS rings. Holding the points in the diffusion instead would leave a spike at each (the
-    diffusion's own response to a point is a cone); the bumps' tops are round."""
+    at the vertices ``points`` (p,) by a smooth bump at each (bumps; ``at``: those bumps, if made
+    already). Holding the points in the diffusion instead would leave a spike at each."""
     points = np.asarray(points, dtype=np.int64)
     x = diffuse(values, graph, points[:0], rings, reach)
     one = x.ndim == 1
     x = x.reshape(len(x), -1)
     if not len(points):
         return x[:, 0] if one else x
-    bumps = np.zeros((len(x), len(points)))
-    bumps[points, np.arange(len(points))] = 1.0
-    for _ in range(2):
-        bumps = diffuse(bumps, graph, points[:0], BUMP_RINGS)
+    at = bumps(graph, points) if at is None else at
     miss = np.asarray(targets, dtype=np.float64).reshape(len(points), -1) - x[points]
-    x += bumps @ np.linalg.solve(bumps[points], miss)
+    x += at @ np.linalg.solve(at[points], miss)
     return x[:, 0] if one else x
 
 
 def diffused_weights(field: MarkerField, rings=RINGS, fade=FADE) -> np.ndarray:
     """(n, m) SMOOTH weights (see the module doc) of a MarkerField."""
-    src = field.sources
+    src, keep = field.sources, field.owners
     w0 = settle(partition(field.dist, field.radius, src) * field.fade(fade)[:, None], src, floor=0.0)
-    keep = _unique_owner(src)
     own = np.zeros((len(src), len(src)))
     own[np.flatnonzero(keep), np.flatnonzero(keep)] = 1.0
-    w = smooth_through(w0, field.graph, src[keep], own[keep], rings)
+    w = smooth_through(w0, field.graph, src[keep], own[keep], rings, at=field.bumps)
     # Their sum smoothed on its own, over the whole surface: the rows keep it (a partition of unity inside
     # the net stays one, whatever each column's reach and the clipping took).
-    total = smooth_through(w0.sum(axis=1), field.graph, src[keep], np.ones(int(keep.sum())), rings, reach=np.inf)
+    total = smooth_through(w0.sum(axis=1), field.graph, src[keep], np.ones(int(keep.sum())), rings, np.inf,
+                           at=field.bumps)  # fmt: skip
     return settle(w, src, total=total)
 
 

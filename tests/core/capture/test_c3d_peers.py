@@ -6,6 +6,7 @@ and tests/core/_ezc3d_probe.py runs there on the files these tests write. Set
 FACELBS_NO_EZC3D=1 to skip those tests instead of building the venv.
 """
 
+import fcntl
 import json
 import os
 import shutil
@@ -168,7 +169,14 @@ def _clean_env():
 
 
 def _ezc3d_venv():
-    """The venv's python, made now if missing or stamped for other pins; (None, why) if that fails."""
+    """The venv's python, made now if missing or stamped for other pins; (None, why) if that fails. Both
+    Blender versions' suites may run at once (scripts/test.sh): one makes it, the other waits."""
+    with open(ROOT / ".venv-ezc3d.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _make_ezc3d_venv()
+
+
+def _make_ezc3d_venv():
     python = EZC3D_VENV / "bin" / "python"
     stamp = EZC3D_VENV / "facelbs-stamp.txt"
     if python.exists() and stamp.exists() and stamp.read_text().strip() == EZC3D_STAMP:
