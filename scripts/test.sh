@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Lint and format check (ruff, pyproject.toml), then the whole test suite against Blender 5.0
-# (.venv, bpy 5.0.1) and Blender 4.5 LTS (.venv45, bpy 4.5.15) side by side, creating the venvs
-# first if needed (scripts/setup_venv.sh, both at once).
+# (.venv, bpy 5.0.1) and the Blender side of it against Blender 4.5 LTS (.venv45, bpy 4.5.15), the
+# two side by side, creating the venvs first if needed (scripts/setup_venv.sh, both at once).
 # Extra arguments go to pytest:  bash scripts/test.sh -k install -x
 # Exits non-zero unless both runs pass; "no tests collected" (pytest exit 5) fails too.
 set -uo pipefail
@@ -10,6 +10,9 @@ ROOT=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 cd "$ROOT"
 
 TARGETS=(".venv 5.0.1" ".venv45 4.5.15")
+# What each runs: everything on 5.0; on 4.5 what touches Blender (the pure core is the same code on the
+# same pinned numpy and scipy in both venvs: once is enough).
+declare -A SUITES=([.venv]="tests" [.venv45]="tests/blender tests/farm tests/test_architecture.py")
 failures=()
 start=$SECONDS
 LOGS=$(mktemp -d)
@@ -46,10 +49,11 @@ run_suite() {
     local venv=$1 bpy_version=$2
     echo
     echo "=================================================================="
-    echo "  FaceLBS tests: Blender $bpy_version (bpy in $venv)"
+    echo "  FaceLBS tests: Blender $bpy_version (bpy in $venv): ${SUITES[$venv]}"
     echo "=================================================================="
     local t0=$SECONDS
-    "$venv/bin/python" -m pytest tests -q "${@:3}"
+    # shellcheck disable=SC2086  # the suite is a list of paths
+    "$venv/bin/python" -m pytest ${SUITES[$venv]} -q "${@:3}"
     local rc=$?
     [ $rc -eq 0 ] && echo "--> Blender $bpy_version: passed ($((SECONDS - t0)) s)"
     return $rc
@@ -73,6 +77,11 @@ for target in "${ready[@]}"; do
         cat "$LOGS/test$venv.log"
     fi
     rc=$(cat "$LOGS/rc$venv" 2>/dev/null || echo 1)
+    # A selection (-k ...) may hold nothing that touches Blender: then 4.5 has nothing to run.
+    if [ "$rc" = 5 ] && [ $# -gt 0 ] && [ "$venv" != .venv ]; then
+        echo "(Blender $bpy_version: the selection holds no Blender test)"
+        rc=0
+    fi
     case $rc in
         0) ;;
         5) failures+=("Blender $bpy_version: no tests collected (pytest exit 5)");;
