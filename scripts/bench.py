@@ -174,6 +174,22 @@ def bench_bake(ctx):
             fc.keyframe_points.foreach_set("co", kv)
 
     t_floor = best_of(ctx.repeat, floor)
+    act = ob.facelbs.takes[0].action.name
+
+    # The bulk floor: what any bake must do, in bulk: read the groups, write the keys and dense curves.
+    def bulk():
+        Wg = vgroups.read_groups(ob, gnames)
+        co = basis.astype(np.float32)
+        for name, j, a, c in plan:
+            col = co[:, a].copy()
+            co[:, a] += Wg[:, c] * np.float32(scale[j, a])
+            key.key_blocks[name].points.foreach_set("co", co.ravel())
+            co[:, a] = col
+            anim.write_fcurve(key, pipeline.key_path(name), 0, frames, dF[:, j, a] / scale[j, a],
+                              group="FaceLBS", default_action_name=act)  # fmt: skip
+
+    t_bulk = best_of(ctx.repeat, bulk)
+    pipeline.bake(ob)  # the take as the bake makes it again (the floor wrote dense curves)
 
     naive, n_co, nf = _naive_bake(ctx, plan, dF, scale, W, basis, frames)
     n_keys = len(keys)
@@ -197,7 +213,14 @@ def bench_bake(ctx):
                 "no group reading, no key or curve creation"
             ],
         ),
-    ]
+        Row(
+            f"bake, reduction on, against its bulk floor ({t_bulk:.3f} s; goal 1.5x)",
+            t,
+            1.5 * t_bulk,
+            notes=[f"bulk floor: the groups read, {n_keys} keys and their dense curves written in bulk; the bake "
+                   f"is {t / t_bulk:.2f}x it"],
+        ),
+    ]  # fmt: skip
 
 
 REBAKE_SIZES = (10_000, 30_000)  # beside the bench's own face

@@ -89,6 +89,8 @@ def group_weights(ob, gnames, computed=None) -> np.ndarray:
     """(N, len(gnames)) float32: the vertex groups' weights, and for the jaw's channels the computed ones
     (JawChannels.weights)."""
     real = [g for g in gnames if not is_pseudo(g)]
+    if len(real) == len(gnames):  # no jaw channels: the groups as read (no copy of the whole array)
+        return vgroups.read_groups(ob, real)
     W = np.zeros((len(ob.data.vertices), len(gnames)), dtype=np.float32)
     if real:
         W[:, [gnames.index(g) for g in real]] = vgroups.read_groups(ob, real)

@@ -40,13 +40,25 @@ class Reduced:
 
 
 def _largest_error(x, y, work, kept) -> np.ndarray:
-    """(C,) the largest |polyline through the kept samples of work - y| over each column's samples."""
-    out = np.zeros(y.shape[1])
-    for c in range(y.shape[1]):
-        k, ok = kept[:, c], np.isfinite(y[:, c])
-        if k.any():
-            out[c] = np.abs(np.interp(x[ok], x[k], work[k, c]) - y[ok, c]).max()
-    return out
+    """(C,) the largest |polyline through the kept samples of work - y| over each column's samples, all
+    columns at once: each sample between the kept ones before and after it (held past the ends)."""
+    F, C = y.shape
+    if not F:
+        return np.zeros(C)
+    rows = np.arange(F)[:, None]
+    before = np.maximum.accumulate(np.where(kept, rows, -1), axis=0)
+    after = np.minimum.accumulate(np.where(kept, rows, F)[::-1], axis=0)[::-1]
+    cols = np.arange(C)[None, :]
+    b = np.where(before < 0, after, before)
+    a = np.where(after >= F, b, after)
+    b = np.where(b >= F, 0, b)
+    a = np.where(a >= F, 0, a)
+    xb, xa = x[b], x[a]
+    span = xa - xb
+    t = np.divide(x[:, None] - xb, span, out=np.zeros((F, C)), where=span > 0)
+    curve = work[b, cols] + t * (work[a, cols] - work[b, cols])
+    err = np.where(np.isfinite(y) & kept.any(axis=0)[None, :], np.abs(curve - np.nan_to_num(y)), 0.0)
+    return err.max(axis=0)
 
 
 def _ends(present) -> np.ndarray:
