@@ -12,6 +12,7 @@ from ..core.deform import jaw as corejaw
 from ..core.deform import parts as headparts
 from ..core.deform import weights
 from ..core.errors import FaceLBSError
+from ..core.take.plan import named
 from . import vgroups
 from .faceobjects import (
     SNAP_ELEMENTS,
@@ -146,6 +147,7 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", replace
     s.cluster_mask_group = s.built_mask_group = mask_group
     s.n_groups = n_groups
     sizes = np.bincount(cw.labels[cw.labels >= 0], minlength=len(use))
+    warnings += lonely_markers(cw, use, sizes)
     msg = (
         f"Built {len(use)} clusters ({falloff}, {n_groups} groups) over "
         f"{int((cw.labels >= 0).sum())} vertices; smallest {int(sizes.min())}, largest {int(sizes.max())}"
@@ -190,6 +192,30 @@ def painted_groups(ob, names) -> set:
         return set()
     w = vgroups.read_groups(ob, have)
     return {g for i, g in enumerate(have) if not np.allclose(_fingerprint(w[:, i]), old[g], rtol=1e-9, atol=1e-9)}
+
+
+FEW = 2  # a marker whose weights reach its own vertex alone moves a spike, not a part of the face
+
+
+def lonely_markers(cw, names, sizes) -> list:
+    """Warnings for the markers that own no vertex (their feature point on another marker's vertex) or
+    only a few (sizes: each cluster's vertices; the weights' reach where there are weights over the
+    surface)."""
+    reach = (cw.full > 0).sum(axis=0) if cw.full is not None else sizes
+    cidx = np.asarray(cw.centroid_index)
+    out = []
+    none = [j for j in range(len(names)) if reach[j] == 0]
+    if none:
+        owner = {int(v): names[j] for j, v in enumerate(cidx)}  # the last marker on a vertex owns it
+        shared = [f"{names[j]} (on {owner[int(cidx[j])]}'s vertex)" if owner[int(cidx[j])] != names[j]
+                  else names[j] for j in none]  # fmt: skip
+        out.append(f"{len(none)} markers own no vertex and move nothing: {named(shared)}; move their feature "
+                   "points apart (step 2) or leave them out (Markers)")  # fmt: skip
+    few = [names[j] for j in range(len(names)) if 0 < reach[j] < FEW]
+    if few:
+        out.append(f"{len(few)} markers move their own vertex alone, a spike rather than a part of the face: "
+                   f"{named(few)}; a finer mesh, seam-free weights or their feature points moved help")  # fmt: skip
+    return out
 
 
 def jaw_share(cw, rest, tris, parts, jaw_idx, up, binding=None) -> np.ndarray | None:

@@ -15,6 +15,7 @@ from ..errors import FaceLBSError
 from . import align as core_align
 from . import stabilize as core_stab
 from .neutral import neutral_positions
+from .plausible import not_a_face
 from .proportions import local_scale_ratios
 
 AXES = "XYZ"
@@ -225,6 +226,9 @@ def retarget_3d(
         fps = fit.closest
     else:
         sim = core_align.Similarity.identity()
+    odd = not_a_face(names, neutral, *((fit.residuals, fit.face_size) if fit is not None else ()))
+    if odd:
+        warnings.append(odd)
     aligned = sim.apply(pos)
     neutral_l = sim.apply(neutral)
     ratios = None

@@ -122,6 +122,25 @@ def _gap_warnings(gaps, names, nf) -> list:
     return out
 
 
+STILL = 1e-6  # a marker whose samples spread less than this share of the capture's size never moves
+
+
+def still_warnings(p, names) -> list:
+    """One line naming the markers (p (F, M, 3), NaN in gaps) whose samples never move: a stuck or
+    placeholder marker moves nothing and pulls its part of the face to rest."""
+    ok = np.isfinite(p).all(axis=2)
+    if not ok.any():
+        return []
+    flat = p[ok]
+    size = float(np.linalg.norm(np.ptp(flat, axis=0)))
+    spread = (np.fmax.reduce(p, axis=0) - np.fmin.reduce(p, axis=0)).max(axis=1)  # gaps left out
+    still = [names[j] for j in np.flatnonzero((ok.sum(axis=0) > 1) & (spread <= STILL * size))]
+    if not still:
+        return []
+    return [f"{len(still)} markers never move in the take (stuck, or placeholders?): {named(still)}; they hold "
+            "their part of the face at rest: leave them out (Markers) if they are not on the face"]  # fmt: skip
+
+
 def plan_take(track: Track, local, rest, tris, options: ImportOptions, *, mesh_frames=(("Z", "-Y"),)) -> TakePlan:
     """The take on the face: local (F, M, 3) face-local positions (face_local, or a 2D lift) ->
     for 3D tracks the retargeting chain (neutral, stabilization, alignment, proportions) -> the
@@ -133,7 +152,7 @@ def plan_take(track: Track, local, rest, tris, options: ImportOptions, *, mesh_f
     rng = neutral_range(options.neutral_frame, options.neutral_frame_end, n, src)
     if len(rest) == 0:
         raise FaceLBSError("the face has no vertices")
-    warnings = list(track.warnings)
+    warnings = list(track.warnings) + still_warnings(local, names)
     rt = None
     if track.dims == 3:
         up = track.up_axis if options.up_axis == "FILE" else UP_AXES[options.up_axis]
