@@ -13,7 +13,7 @@ from ..core.retarget.neutral import neutral_range
 from ..core.take.options import ImportOptions
 from ..core.take.plan import bake_keys, bake_offsets
 from ..core.take.reduce import key_tolerance, reduce_scaled, reduction_note
-from . import anim, jaw
+from . import anim, jaw, samples
 from .faceobjects import (
     AXES,
     FCURVE_GROUP,
@@ -54,14 +54,13 @@ def bake_frames(ob) -> np.ndarray:
 
 
 def sample_markers(ob, frames=None) -> np.ndarray:
-    """(F, M, 3) face-local marker positions from the marker empties' location curves.
-
-    Reads the curves as they are now (an animator's edits count), linear
-    between keys, held past the ends; an axis with no curve holds its location.
-    NaN for markers whose empty is gone.
-    """
+    """(F, M, 3) face-local marker positions: the take's samples for each axis whose location curve is as
+    the import wrote it (samples: what the import reduced away counts for nothing), else the curve as it is
+    now (an animator's edits count), linear between keys, held past the ends; an axis with no curve holds
+    its location. NaN for markers whose empty is gone."""
     names = marker_names(ob)
-    frames = bake_frames(ob) if frames is None else np.asarray(frames, dtype=np.float64)
+    at = bake_frames(ob)
+    frames = at if frames is None else np.asarray(frames, dtype=np.float64)
     empties = marker_empties(ob)
     out = np.full((len(frames), len(names), 3), np.nan)
     for j, m in enumerate(names):
@@ -70,7 +69,10 @@ def sample_markers(ob, frames=None) -> np.ndarray:
             continue
         for a in range(3):
             cur = anim.read_fcurve(e, "location", a)
-            if cur is None or len(cur[0]) == 0:
+            own = samples.kept(e, a, cur, len(at))
+            if own is not None:
+                out[:, j, a] = own if frames is at else np.interp(frames, at, own)
+            elif cur is None or len(cur[0]) == 0:
                 out[:, j, a] = e.location[a]
             else:
                 order = np.argsort(cur[0], kind="stable")

@@ -19,7 +19,7 @@ from ..core.retarget.neutral import neutral_range
 from ..core.take.options import FILL_METHODS, FILTER_METHODS, OPTION_NAMES, UNITS, ImportOptions
 from ..core.take.plan import check_track, face_local, named, plan_take, sample_frames, scene_rate_for
 from ..core.take.reduce import key_tolerance, reduce_keys, reduction_note
-from . import anim
+from . import anim, samples
 from .faceobjects import (
     FEATURE_SIZE,
     MARKER_FCURVE_GROUP,
@@ -180,6 +180,8 @@ def _write_empties(ob, plan, frames, scene, diag, head_motion, context, tol=None
                                       group=MARKER_FCURVE_GROUP, default_action_name=e.name)  # fmt: skip
                 e.animation_data.action[ROLE] = ROLE_MARKER_ACTION
                 e.location = plan.neutral[j]
+                if tol is not None:  # reduced: the samples themselves beside the curves (the bake reads them)
+                    samples.keep(e, plan.positions[:, j])
             prog.step()
         seen = np.flatnonzero(np.isfinite(plan.feature_points).all(axis=1))
         for j in seen:

@@ -1,0 +1,52 @@
+"""The take's marker samples kept beside their reduced curves. The import keys each marker empty on fewer
+samples than it has (within the tolerance: the curves are there to see and edit); the samples themselves go
+onto the empty too (a float32 custom property, with a print of each curve as the import wrote it), and the
+bake and the solve read them for every axis whose curve is still as written, so a reduction at import
+adds nothing to what they make. An axis the animator has edited is read from its curve."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import anim
+
+SAMPLES_PROP = "facelbs_samples"  # custom prop on a marker empty: (F * 3,) float32, its samples, NaN in gaps
+PRINTS_PROP = "facelbs_curve_prints"  # custom prop on a marker empty: (3 * 4,) each axis curve's print
+_NO_CURVE = (-1.0, 0.0, 0.0, 0.0)
+
+
+def curve_print(frames, values) -> tuple:
+    """Four numbers that change with any change of a curve's keys (float32, as Blender keeps them)."""
+    f = np.asarray(frames, dtype=np.float32).astype(np.float64)
+    v = np.asarray(values, dtype=np.float32).astype(np.float64)
+    return (float(len(f)), float(f.sum()), float(v.sum()), float(v @ np.sin(np.arange(len(v)))))
+
+
+def keep(e, positions) -> None:
+    """The samples (F, 3) of the marker empty ``e`` kept on it, with its location curves as they are now."""
+    e[SAMPLES_PROP] = np.ascontiguousarray(positions, dtype=np.float32).ravel()
+    prints = []
+    for a in range(3):
+        cur = anim.read_fcurve(e, "location", a)
+        prints += list(curve_print(*cur) if cur is not None else _NO_CURVE)
+    e[PRINTS_PROP] = np.asarray(prints, dtype=np.float64)
+
+
+def kept(e, a, curve, n_frames) -> np.ndarray | None:
+    """(n_frames,) the samples of axis a of the marker empty ``e`` if it has them and that axis' curve
+    (frames, values) is still as the import wrote it, else None. Gaps are bridged as the curve bridges
+    them (linear between the samples around, held at the ends)."""
+    if SAMPLES_PROP not in e or PRINTS_PROP not in e or curve is None:
+        return None
+    flat = np.asarray(e[SAMPLES_PROP], dtype=np.float64)
+    prints = np.asarray(e[PRINTS_PROP], dtype=np.float64)
+    if flat.size != 3 * n_frames or prints.size != 12 or tuple(prints[4 * a : 4 * a + 4]) != curve_print(*curve):
+        return None
+    y = flat.reshape(n_frames, 3)[:, a]
+    ok = np.isfinite(y)
+    if not ok.any():
+        return None
+    if ok.all():
+        return y
+    k = np.arange(n_frames)
+    return np.interp(k, k[ok], y[ok])
