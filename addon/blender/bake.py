@@ -12,7 +12,7 @@ from ..core.errors import FaceLBSError
 from ..core.retarget.neutral import neutral_range
 from ..core.take.options import ImportOptions
 from ..core.take.plan import bake_keys, bake_offsets
-from ..core.take.reduce import key_tolerance, reduce_scaled, reduction_note
+from ..core.take.reduce import AXIS_SHARE, face_bound, key_tolerance, reduce_scaled, reduction_note
 from . import anim, jaw, samples
 from .faceobjects import (
     AXES,
@@ -253,8 +253,10 @@ def key_curves(ob, wanted, dF, frames, scale_of, size, reach=None):
         return {}, None
     vals = np.stack([dF[:, j, a] / scale_of[n] for n, (j, a, _g) in wanted.items()], axis=1)
     s = ob.facelbs
-    # A value error e moves a vertex of weight w by w * e * scale along the key's axis.
-    curves, red = reduce_scaled(frames, vals, key_tolerance(s.reduce_keys, s.key_tolerance, size),
+    tol = key_tolerance(s.reduce_keys, s.key_tolerance, size)
+    # A value error e moves a vertex of weight w by w * e * scale along the key's axis; an axis' weights sum
+    # to at most 1, and the three axes share the tolerance (AXIS_SHARE): no vertex moves more than it.
+    curves, red = reduce_scaled(frames, vals, None if tol is None else tol * AXIS_SHARE,
                                 [scale_of[n] * (reach or {}).get(n, 1.0) for n in names])  # fmt: skip
     return dict(zip(names, curves)), red
 
@@ -275,6 +277,11 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, c
         n_rescaled += n
     size = bbox_diagonal(basis)
     curves, red = key_curves(ob, wanted, dF, frames, scales, size, channels.reach)
+    bound = None
+    if red is not None:  # what the reduced keys can add up to on any vertex, with the weights as they are
+        plan = list(wanted.values())
+        err = red.error / np.array([channels.reach.get(n, 1.0) for n in wanted])  # per unit of weight
+        bound = face_bound(W, [col[g] for _j, _a, g in plan], [a for _j, a, _g in plan], err)
     for name, (_j, a, g) in wanted.items():
         sc = scales[name]
         kb = key.key_blocks.get(name)
@@ -292,7 +299,7 @@ def _write_keys(ob, key, act, wanted, dF, scale, frames, others, scales, prog, c
         anim.write_fcurve(key, key_path(name), 0, *curves[name], group=FCURVE_GROUP,
                           default_action_name=act.name)  # fmt: skip
         prog.step()
-    return n_rescaled, red, reduction_note("shape-key", red, size)
+    return n_rescaled, red, reduction_note("shape-key", red, size, bound)
 
 
 def _bake_message(s, act, wanted, frames, pushed, n_rescaled, held, gains, scene) -> str:

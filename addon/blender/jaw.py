@@ -60,8 +60,10 @@ def extend(ob, names, dF, plan, groups=None, markers=None) -> tuple:
     centre = corejaw.jaw_centre(rest, member)
     off = corejaw.jaw_offsets(rot, t, centre)
     w = corejaw.jaw_weights(rest, member, centre).astype(np.float32)
-    channels = JawChannels({key_name(c, a): REACH for c in corejaw.CHANNELS for a in range(3)},
-                           {g: w[:, b] for b, g in enumerate(_PSEUDO)})  # fmt: skip
+    # Each channel's curves REACH times tighter than a marker's, per unit of its largest weight (v - c).
+    reach = {key_name(c, a): REACH * max(1.0, float(np.abs(w[:, b]).max())) for b, c in enumerate(corejaw.CHANNELS)
+             for a in range(3)}  # fmt: skip
+    channels = JawChannels(reach, {g: w[:, b] for b, g in enumerate(_PSEUDO)})
     # The skin moves by its share of the jaw: the markers' weights carry what is left of their motion.
     have = [j for j, n in enumerate(names) if n in fps]
     fpv = weights.nearest_vertices(rest, local_positions(ob, [fps[names[j]] for j in have]))

@@ -59,29 +59,44 @@ def add_keys(ob, names, deltas) -> list:
     return made
 
 
-def key_offsets(ob, names, vertices, basis) -> tuple:
+def key_offsets(ob, names, vertices, basis, lengths=False) -> tuple:
     """((K, M, 3) each named key's offset from the reference key (basis: its positions) at the given
-    vertices (face-local), (K,) the largest offset of each key over the whole mesh)."""
+    vertices (face-local), (K,) the largest offset of each key over the whole mesh[, (N, K) float32 every
+    vertex's offset length in each key, with lengths])."""
     key = ob.data.shape_keys
     n = len(basis)
     buf = np.empty(3 * n, dtype=np.float32)
     out = np.empty((len(names), len(vertices), 3))
     reach = np.zeros(len(names))
+    norms = np.empty((n, len(names)), dtype=np.float32) if lengths else None
     for k, name in enumerate(names):
         key.key_blocks[name].points.foreach_get("co", buf)
         delta = buf.reshape(n, 3) - basis
         out[k] = delta[vertices]
-        reach[k] = np.sqrt((delta**2).sum(axis=1).max()) if n else 0.0
-    return out, reach
+        length = np.sqrt((delta**2).sum(axis=1))
+        reach[k] = length.max() if n else 0.0
+        if lengths:
+            norms[:, k] = length
+    return (out, reach, norms) if lengths else (out, reach)
 
 
-def weight_curves(ob, frames, weights, reach, size) -> tuple:
-    """([(frames, values)] per column of weights (F, K), the reduction or None): reduced
-    (ob.facelbs.reduce_keys) so that no vertex moves by more than the tolerance off its sampled place; a
-    weight error e moves the vertex of a key's largest offset (reach) by e * reach."""
+def weight_curves(ob, frames, weights, lengths, size) -> tuple:
+    """([(frames, values)] per column of weights (F, K), the reduction or None, the most any vertex can be
+    off the unreduced weights' face or None): reduced (ob.facelbs.reduce_keys) so that no vertex moves by
+    more than the tolerance off it, all keys together. A weight error e_k moves vertex v by at most
+    e_k |d_k(v)| (lengths (N, K): |d_k(v)|), so the keys' errors scaled by 1 / their largest offset (each
+    key's share by its size) sum at a vertex to the tolerance at most."""
     s = ob.facelbs
     tol = keyreduce.key_tolerance(s.reduce_keys, s.key_tolerance, size)
-    return keyreduce.reduce_scaled(frames, weights, tol, np.maximum(reach, 1e-12 * size))
+    reach = np.maximum(lengths.max(axis=0).astype(np.float64), 1e-12 * size) if len(lengths) else np.zeros(0)
+    crowd = float((lengths / reach.astype(np.float32)).sum(axis=1).max()) if lengths.size else 1.0
+    scale = reach * max(crowd, 1.0)
+    curves, red = keyreduce.reduce_scaled(frames, weights, tol, scale)
+    if red is None:
+        return curves, None, None
+    # red.error is each key's weight error times its scale: back to weights, then summed on each vertex.
+    bound = float((lengths @ (red.error / scale).astype(np.float32)).max()) if lengths.size else 0.0
+    return curves, red, bound
 
 
 _seen_cache: dict = {}
@@ -163,10 +178,10 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     rest = rest_positions(ob)
     verts = _feature_vertices(ob, names, rest)
     size = bbox_diagonal(rest)
-    B, reach = key_offsets(ob, have, verts, rest)
+    B, _reach, lengths = key_offsets(ob, have, verts, rest, lengths=True)
     sol = solve_core(dF, B, have, size, smoothing=smoothing, sparsity=sparsity, curvature=curvature,
                      keys=wanted)  # fmt: skip
-    curves, red = weight_curves(ob, frames, sol.weights[:, sol.used], reach[sol.used], size)
+    curves, red, bound = weight_curves(ob, frames, sol.weights[:, sol.used], lengths[:, sol.used], size)
     key = ob.data.shape_keys
     take = s.take or "take"
     pushed = push_user_action(ob, key)
@@ -205,7 +220,7 @@ def solve_shapes(ob, *, keys=None, residual="NONE", smoothing=SMOOTHING, sparsit
     if sol.left_out:
         msg += f"; left out: {', '.join(sol.left_out)}"
     if red is not None:
-        msg += f"; {keyreduce.reduction_note('weight', red, size)}"
+        msg += f"; {keyreduce.reduction_note('weight', red, size, bound)}"
     if pushed:
         msg += f"; {pushed}"
     warnings = warnings + [f"{a} and {b} move the markers alike: their weights share the motion" for a, b in sol.alike]

@@ -194,15 +194,19 @@ def test_reduced_weight_curves_stay_within_the_tolerance(ict):
     assert red.fraction < 0.5
     size = float(np.linalg.norm(np.ptp(rest, axis=0)))
     k_of = {n: k for k, n in enumerate(names)}
-    worst = 0.0
     n_keys = 0
-    for n in used:
+    diff = np.zeros((len(frames[::5]), len(used)))
+    for i, n in enumerate(used):
         at, val = anim.read_fcurve(key, pipeline.key_path(n))
         n_keys += len(at)
-        reach = np.linalg.norm(D[k_of[n]], axis=1).max()
-        worst = max(worst, float(np.abs(np.interp(frames, at, val) - sampled[n]).max() * reach))
+        diff[:, i] = (np.interp(frames, at, val) - sampled[n])[::5]
     assert n_keys < 0.5 * len(used) * len(frames)
-    assert worst <= 0.0005 * size * 1.001  # 0.05 % of the face size, float32 keys
+    # The whole face, every key together: each vertex's distance from where the unreduced curves put it.
+    face = np.einsum("fk,kvc->fvc", diff, D[[k_of[n] for n in used]])
+    worst = float(np.linalg.norm(face, axis=2).max())
+    said = float(res.message.split("off by more than ")[1].split(" %")[0]) / 100 * size
+    print(f"the face off by {100 * worst / size:.4f} % at most, {100 * said / size:.4f} % said")
+    assert worst <= said * 1.001 + 1e-6 * size and said <= 0.0005 * size * 1.001  # 0.05 %, float32 keys
 
 
 def test_no_key_keeps_a_value_no_curve_drives(ict, tmp_path):

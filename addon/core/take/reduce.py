@@ -216,11 +216,39 @@ def reduce_scaled(x, y, tol, scale) -> tuple:
     return curves, red
 
 
-def reduction_note(what, red, size) -> str:
-    """'marker keys: 9.6 % of 184,377 samples kept, largest change 0.05 % of the face size' ('' for none)."""
+# The share of the tolerance each axis' keys may use: a vertex's error is the sum of its keys' errors
+# times their weights (which sum to at most 1 on an axis), and three axes make a distance of sqrt(3)
+# times one; the jaw's channels, reduced REACH times tighter, take the last hundredth.
+AXIS_SHARE = 1.0 / (np.sqrt(3.0) * 1.01)
+
+
+def face_bound(weights, columns, axes, error) -> float:
+    """The largest distance any vertex can be off the unreduced result: weights (N, G) (a key's vertex
+    weights, |w|), columns (K,) each key's weight column, axes (K,) its axis, error (K,) its largest value
+    error times its scale (what one unit of its curve moves a vertex of weight 1 by): max over the
+    vertices of sqrt(sum over axes of (sum over the axis' keys of |w_k| error_k)^2)."""
+    w = np.abs(np.asarray(weights, dtype=np.float32))
+    columns, axes = np.asarray(columns, dtype=np.int64), np.asarray(axes, dtype=np.int64)
+    error = np.asarray(error, dtype=np.float64)
+    total = np.zeros(len(w))
+    for a in range(3):
+        on = axes == a
+        if on.any():
+            # Keys on one group share its column: their errors add on it.
+            e = np.bincount(columns[on], weights=error[on], minlength=w.shape[1])
+            total += (w @ e.astype(np.float32)).astype(np.float64) ** 2
+    return float(np.sqrt(total.max())) if len(total) else 0.0
+
+
+def reduction_note(what, red, size, bound=None) -> str:
+    """'marker keys: 9.6 % of 184,377 samples kept, largest change 0.05 % of the face size' ('' for none);
+    bound: the largest change any vertex of the face can see (face_bound), said instead of the curves'."""
     if red is None or red.n_samples == 0:
         return ""
     worst = float(red.error.max()) if red.error.size else 0.0
-    pct = f"{100 * worst / size:.3g} %" if size > 0 else f"{worst:.3g}"
     kept = f"{100 * red.fraction:.1f} % of {red.n_samples:,} samples kept"
+    if bound is not None:
+        pct = f"{100 * bound / size:.3g} %" if size > 0 else f"{bound:.3g}"
+        return f"{what} keys: {kept}, no vertex of the face off by more than {pct} of the face size"
+    pct = f"{100 * worst / size:.3g} %" if size > 0 else f"{worst:.3g}"
     return f"{what} keys: {kept}, largest change {pct} of the face size"
