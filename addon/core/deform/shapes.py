@@ -39,6 +39,9 @@ CURVATURE = None
 CURVATURE_FIXED = 30.0  # a fixed choice's starting value (in the operator, with the automatic one off)
 CURVATURE_GRID = np.concatenate([[0.0], np.geomspace(1e-2, 1e4, 25)])
 SPARSITY = 0.0005
+# With the curvature chosen by GCV, the sparsity is scaled by it over this (at most 1): clean takes get next
+# to no curvature (under 1) and so next to no shrinking, noisy ones (ICT-FaceKit, 0.1 % noise: 18-180) all.
+NOISY_CURVATURE = 10.0
 # The ADMM penalty, in units of the mean eigenvalue of B^T B: with a strong curvature (a noisy take) a
 # larger one converges in half the rounds (ICT-FaceKit, 10,000 frames: 250-300 rounds against 500).
 # Residual balancing and Nesterov restarts were tried: no fewer rounds over clean, noisy and real takes.
@@ -128,6 +131,8 @@ def solve_shapes(
         A = B[used].reshape(used.sum(), -1).T
         basis = _Basis(_padded(d), A)
         chosen = basis.gcv_curvature(smoothing) if curvature is None else float(curvature)
+        if curvature is None:  # the sparsity follows the take's noise too: a clean take is fitted, not shrunk
+            sparsity = sparsity * min(1.0, chosen / NOISY_CURVATURE)
         sol, _dual, rounds = _levels(basis, d, A, smoothing, chosen, sparsity)
         W[:, used] = sol[:F]
     fit = (W @ B.reshape(K, -1)).reshape(dF.shape)  # a matrix product: einsum took a sixth of the solve
