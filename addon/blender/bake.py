@@ -67,11 +67,12 @@ def sample_markers(ob, frames=None) -> np.ndarray:
         e = empties.get(m)
         if e is None:
             continue
+        own = samples.kept_of(e, len(at))
         for a in range(3):
             cur = anim.read_fcurve(e, "location", a)
-            own = samples.kept(e, a, cur, len(at))
-            if own is not None:
-                out[:, j, a] = own if frames is at else np.interp(frames, at, own)
+            y = samples.kept(own, a, cur)
+            if y is not None:
+                out[:, j, a] = y if frames is at else np.interp(frames, at, y)
             elif cur is None or len(cur[0]) == 0:
                 out[:, j, a] = e.location[a]
             else:

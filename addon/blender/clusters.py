@@ -97,21 +97,13 @@ def build_clusters(ob, *, method=METHOD, falloff=FALLOFF, mask_group="", replace
     rest = rest_positions(ob)
     if len(rest) == 0:
         raise FaceLBSError(f"{ob.name!r} has no vertices")
-    mask = None
-    if mask_group:
-        if mask_group not in ob.vertex_groups:
-            raise FaceLBSError(f"mask group {mask_group!r} is not a vertex group of {ob.name!r}")
-        mask = vgroups.read_groups(ob, [mask_group])[:, 0] > 0
-        if not mask.any():
-            raise FaceLBSError(f"mask group {mask_group!r} has no vertices with weight > 0")
+    mask = mask_of(ob, mask_group)
     pos = local_positions(ob, [fps[m] for m in use])
     with Progress(len(use) + 1, context) as prog:
         edges, tris = mesh_connectivity(ob)
         up = face_up(ob)
         parts = keep_part_kinds(ob, head_parts(ob, rest, edges, tris, pos, up))
-        bound = mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
-        # Rigid parts never bend, and the parts on the skin take its weights: neither is clustered.
-        clustered = headparts.clustered(len(rest), parts, mask, bound)
+        bound, clustered = cluster_domain(len(rest), parts, mask)
         surface = method == "GEODESIC" or falloff in weights.SURFACE_FALLOFFS
         cw = weights.build_clusters(rest, pos, falloff=falloff, method=method, mask=clustered,
                                     edges=edges if surface else None, tris=tris if surface else None)  # fmt: skip
@@ -192,6 +184,27 @@ def painted_groups(ob, names) -> set:
         return set()
     w = vgroups.read_groups(ob, have)
     return {g for i, g in enumerate(have) if not np.allclose(_fingerprint(w[:, i]), old[g], rtol=1e-9, atol=1e-9)}
+
+
+def mask_of(ob, mask_group, strict=True) -> np.ndarray | None:
+    """(N,) bool: the vertices of the mask group (None: no mask); strict: a missing or empty group is an
+    error, else no mask."""
+    if not mask_group or (not strict and mask_group not in ob.vertex_groups):
+        return None
+    if mask_group not in ob.vertex_groups:
+        raise FaceLBSError(f"mask group {mask_group!r} is not a vertex group of {ob.name!r}")
+    mask = vgroups.read_groups(ob, [mask_group])[:, 0] > 0
+    if strict and not mask.any():
+        raise FaceLBSError(f"mask group {mask_group!r} has no vertices with weight > 0")
+    return mask
+
+
+def cluster_domain(n, parts, mask) -> tuple:
+    """(bound, clustered): whether the parts on the skin are bound to it (they are, unless a mask rules),
+    and the vertices clustered (core parts.clustered): rigid parts never bend, and the parts on the skin
+    take its weights, so neither is clustered."""
+    bound = mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
+    return bound, headparts.clustered(n, parts, mask, bound)
 
 
 FEW = 2  # a marker whose weights reach its own vertex alone moves a spike, not a part of the face

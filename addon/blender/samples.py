@@ -32,21 +32,29 @@ def keep(e, positions) -> None:
     e[PRINTS_PROP] = np.asarray(prints, dtype=np.float64)
 
 
-def kept(e, a, curve, n_frames) -> np.ndarray | None:
-    """(n_frames,) the samples of axis a of the marker empty ``e`` if it has them and that axis' curve
-    (frames, values) is still as the import wrote it, else None. Gaps are bridged as the curve bridges
-    them (linear between the samples around, held at the ends)."""
-    if SAMPLES_PROP not in e or PRINTS_PROP not in e or curve is None:
+def kept_of(e, n_frames) -> tuple | None:
+    """(samples (n_frames, 3), prints (3, 4)) kept on the marker empty ``e``, or None (none, or not this take's
+    length): read once a marker, for kept() to check each axis against."""
+    if SAMPLES_PROP not in e or PRINTS_PROP not in e:
         return None
     flat = np.asarray(e[SAMPLES_PROP], dtype=np.float64)
     prints = np.asarray(e[PRINTS_PROP], dtype=np.float64)
-    if flat.size != 3 * n_frames or prints.size != 12 or tuple(prints[4 * a : 4 * a + 4]) != curve_print(*curve):
+    if flat.size != 3 * n_frames or prints.size != 12:
         return None
-    y = flat.reshape(n_frames, 3)[:, a]
+    return flat.reshape(n_frames, 3), prints.reshape(3, 4)
+
+
+def kept(own, a, curve) -> np.ndarray | None:
+    """(n_frames,) axis a of the kept samples ``own`` (kept_of) if that axis' curve (frames, values) is still
+    as the import wrote it, else None. Gaps are bridged as the curve bridges them (linear between the
+    samples around, held at the ends)."""
+    if own is None or curve is None or tuple(own[1][a]) != curve_print(*curve):
+        return None
+    y = own[0][:, a]
     ok = np.isfinite(y)
     if not ok.any():
         return None
     if ok.all():
         return y
-    k = np.arange(n_frames)
+    k = np.arange(len(y))
     return np.interp(k, k[ok], y[ok])

@@ -12,7 +12,7 @@ from ..core.deform import surface_weights, weights
 from ..core.errors import FaceLBSError
 from . import vgroups
 from .bake import bake, take_is_baked
-from .clusters import apply_part_kinds, head_parts
+from .clusters import apply_part_kinds, cluster_domain, head_parts, mask_of
 from .faceobjects import (
     Result,
     check_face,
@@ -49,12 +49,7 @@ def _surface(ob, names):
     have = [m for m in names if m in fps]
     pos = local_positions(ob, [fps[m] for m in have])
     parts = apply_part_kinds(ob, head_parts(ob, rest, edges, tris, pos, face_up(ob)))
-    mask_group = ob.facelbs.built_mask_group
-    mask = None
-    if mask_group and mask_group in ob.vertex_groups:
-        mask = vgroups.read_groups(ob, [mask_group])[:, 0] > 0
-    bound = mask is None and any(p.kind == headparts.ON_SKIN for p in parts)
-    clustered = headparts.clustered(len(rest), parts, mask, bound)
+    bound, clustered = cluster_domain(len(rest), parts, mask_of(ob, ob.facelbs.built_mask_group, strict=False))
     graph = surface_weights.mesh_graph(rest, edges, None, clustered)
     fpv = dict(zip(have, weights.nearest_vertices(rest, pos, clustered)))
     return rest, tris, parts, graph, bound, fpv
